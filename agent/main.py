@@ -1,0 +1,225 @@
+"""One robot process: `flowfl agent --id N`.
+
+The robot talks only over Zenoh, and only with the world: it reads its `View` on its own `down`
+key and answers with one `Command` on its own `up` key per step. Its radio packets reach other
+robots only through the world's link filter.
+
+Tiers (paper Section IV-A): the application tier runs the behaviour's controller and the
+recorder that turns neighbour observations into training samples; radio tiers (the beacon
+probe here; the learning tier with its stigmergy replica in Flow-FL mode) read the packets
+delivered each step and return what to broadcast.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import queue
+import signal
+import threading
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Protocol
+
+from agent.controllers import make_controller
+from flowfl import codec, keys
+from flowfl.config import Config
+from flowfl.errors import MessageError
+from flowfl.log import Drops
+from flowfl.messages import Command, Packet, Sample, View
+from flowfl.recorder import Recorder
+
+log = logging.getLogger("flowfl.agent")
+
+#: How long the robot waits for its first view, and then between views, before it checks that
+#: the world is still there.
+IDLE_CHECK_S = 1.0
+
+
+class RadioTier(Protocol):
+    """A tier that reads radio packets and broadcasts; called once per step, in step order."""
+
+    def on_step(self, view: View, inbox: list[Packet], new_samples: list[Sample]) -> list[bytes]: ...
+
+
+class Beacon:
+    """Connectivity probe: broadcast (id, step) every `period` steps; count what is heard."""
+
+    TAG = codec.TAG_BEACON
+
+    def __init__(self, robot: int, period: int) -> None:
+        self.robot = robot
+        self.period = period
+        self.heard: Counter[int] = Counter()
+
+    def on_step(self, view: View, inbox: list[Packet], new_samples: list[Sample]) -> list[bytes]:
+        for p in inbox:
+            self.heard[p.sender] += 1
+        if self.period and view.step % self.period == 0:
+            return [codec.encode_beacon(self.robot, view.step)]
+        return []
+
+
+@dataclass
+class AgentStats:
+    views: int = 0
+    commands: int = 0
+    resent: int = 0
+    samples: int = 0
+    packets_in: int = 0
+    packets_out: int = 0
+    bytes_in: int = 0
+    bytes_out: int = 0
+    heard_from: dict[int, int] = field(default_factory=dict)
+
+
+class Robot:
+    """The robot's logic between views and commands (no I/O: `handle` maps a view to a command)."""
+
+    def __init__(self, rid: int, cfg: Config) -> None:
+        self.rid = rid
+        self.cfg = cfg
+        self.controller = make_controller(cfg.run.behavior, rid, cfg.run.seed, cfg.robot.max_speed or None)
+        self.recorder = Recorder(rid, cfg.robot.sample_length)
+        self.beacon = Beacon(rid, cfg.radio.beacon_period)
+        self.tiers: list[tuple[str | None, RadioTier]] = [(codec.TAG_BEACON, self.beacon)]
+        self.stats = AgentStats()
+        self.drops = Drops(log)
+        self.last_step = -1
+        self.last_command: bytes | None = None
+
+    def handle(self, view: View) -> bytes | None:
+        """The encoded command answering `view`, or None if the view is dropped."""
+        if view.robot != self.rid:
+            self.drops.drop("view for another robot", f"robot {view.robot}")
+            return None
+        if view.step == self.last_step:
+            self.stats.resent += 1
+            return self.last_command  # the world re-sent a view we answered: answer again
+        if view.step < self.last_step:
+            self.drops.drop("stale view", f"step {view.step} < {self.last_step}")
+            return None
+        self.stats.views += 1
+        wheels = self.controller.step(view)
+        samples = self.recorder.observe(view.step, view.pose, view.neighbours)
+        self.stats.samples += len(samples)
+        self.stats.packets_in += len(view.inbox)
+        self.stats.bytes_in += sum(len(p.payload) for p in view.inbox)
+        by_tag: dict[str | None, list[Packet]] = {}
+        for p in view.inbox:
+            by_tag.setdefault(codec.payload_tag(p.payload), []).append(p)
+        out: list[bytes] = []
+        for tag, tier in self.tiers:
+            out.extend(tier.on_step(view, by_tag.pop(tag, []), samples))
+        for tag, packets in by_tag.items():
+            self.drops.drop("radio payload nobody reads", f"tag {tag!r}, {len(packets)} packets")
+        self.stats.packets_out += len(out)
+        self.stats.bytes_out += sum(len(b) for b in out)
+        cmd = Command(view.step, self.rid, (float(wheels[0]), float(wheels[1])), tuple(out), tuple(samples))
+        self.last_step = view.step
+        self.last_command = codec.encode_command(cmd)
+        self.stats.commands += 1
+        return self.last_command
+
+    def summary(self) -> dict:
+        self.stats.heard_from = dict(sorted(self.beacon.heard.items()))
+        return {"robot": self.rid, "last_step": self.last_step, **self.stats.__dict__,
+                "dropped": self.drops.as_dict(), "recorder": str(self.recorder.stats())}
+
+
+def fetch_config(bus, run: str | None, timeout_s: float = 30.0) -> Config:
+    """Ask the world for the run's configuration (the only run, if `run` is None)."""
+    import tomllib
+
+    from flowfl.config import from_dict
+    from flowfl.errors import TransportError
+
+    import time
+
+    keyexpr = keys.config(run) if run else keys.any_config()
+    t_end = time.monotonic() + timeout_s
+    replies = bus.query(keyexpr, 1.0)
+    while not replies and time.monotonic() < t_end:
+        log.info("waiting for a world to answer on %s", keyexpr)
+        time.sleep(0.5)
+        replies = bus.query(keyexpr, 1.0)
+    if not replies:
+        raise TransportError(
+            f"no world answered on {keyexpr} within {timeout_s:.0f} s: "
+            "start the run with `flowfl up` first (or check --run)"
+        )
+    if len(replies) > 1:
+        runs = sorted(keys.run_of(k) for k, _ in replies)
+        raise TransportError(f"several runs on this router ({', '.join(runs)}): choose one with --run")
+    key, text = replies[0]
+    return from_dict(tomllib.loads(text.decode()), f"config from {key}")
+
+
+def main(rid: int, connect: str, run: str | None = None, out: Path | None = None,
+         cfg: Config | None = None) -> int:
+    """Run robot `rid` against the router at `connect` until the world says stop."""
+    from flowfl.errors import FlowflError, TransportError
+    from flowfl.transport import ZenohBus
+
+    stop = threading.Event()
+
+    def on_signal(signum, _frame) -> None:
+        stop.set()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    try:
+        with ZenohBus(connect=connect) as bus:
+            if cfg is None:
+                cfg = fetch_config(bus, run)
+            if not 0 <= rid < cfg.run.robots:
+                log.error("robot id %d is out of range: run %s has robots 0..%d", rid, cfg.run.name, cfg.run.robots - 1)
+                return 2
+            robot = Robot(rid, cfg)
+            name = cfg.run.name
+            inq: queue.Queue = queue.Queue()
+            world_alive = threading.Event()
+            bus.watch_alive(keys.world_alive(name), lambda _k, alive: (world_alive.set() if alive else world_alive.clear(), inq.put(None)))
+            bus.subscribe(keys.down(name, rid), lambda _k, payload: inq.put(payload))
+            pub = bus.publisher(keys.up(name, rid))
+            bus.declare_alive(keys.robot_alive(name, rid))
+            log.info("robot %d up in run %s", rid, name)
+            seen_world = False
+            while not stop.is_set():
+                try:
+                    item = inq.get(timeout=IDLE_CHECK_S)
+                except queue.Empty:
+                    item = None
+                if world_alive.is_set():
+                    seen_world = True
+                elif seen_world:
+                    log.warning("the world is gone: stopping")
+                    break
+                if item is None:
+                    continue
+                try:
+                    view = codec.decode_view(item)
+                except MessageError as exc:
+                    robot.drops.drop("malformed view", str(exc))
+                    continue
+                if view.stop:
+                    log.info("the world ended the run at step %d", view.step)
+                    break
+                answer = robot.handle(view)
+                if answer is not None:
+                    pub.put(answer)
+            summary = robot.summary()
+    except TransportError as exc:
+        log.error("robot %d: %s", rid, exc)
+        return 2
+    except FlowflError as exc:
+        log.error("robot %d: %s", rid, exc)
+        return 2
+    if out is not None:
+        d = out / "agents"
+        d.mkdir(parents=True, exist_ok=True)
+        (d / f"robot-{rid}.json").write_text(json.dumps(summary, indent=1))
+    log.info("robot %d done: %d views, %d samples, dropped %s", rid, summary["views"], summary["samples"],
+             summary["dropped"] or "nothing")
+    return 0

@@ -1,0 +1,110 @@
+"""The robot template: a process that imports the heavy modules once, then forks robots.
+
+60 robot processes that each import torch from scratch cost ~13 GB and over two minutes here;
+children forked from a process that already imported it share those pages (PLATFORM.md). The
+template opens no Zenoh session (children forked from a process with an open session never
+showed up); each child opens its own after the fork, and is its own OS process and session.
+
+Protocol on stdin/stdout, one line each (the launcher speaks it):
+    -> spawn ID           fork robot ID
+    <- pid ID PID         robot ID runs as PID
+    <- exit ID CODE       robot ID exited (CODE < 0: killed by signal -CODE)
+    stdin closed          wait for the children, then exit
+"""
+
+from __future__ import annotations
+
+import importlib
+import os
+import select
+import signal
+import sys
+import time
+from pathlib import Path
+
+#: Imported before any fork so that every robot shares them.
+PRELOAD = ("numpy", "msgpack", "zenoh", "pymunk", "torch", "torch.nn", "torch.optim", "torch._dynamo",
+           "agent.main", "agent.controllers", "flowfl.recorder")
+
+
+def preload(modules=PRELOAD) -> None:
+    for name in modules:
+        try:
+            importlib.import_module(name)
+        except ImportError:  # a module of a later feature, not installed: the child imports what it needs
+            pass
+
+
+def _child(rid: int, connect: str, run_toml: Path, out: Path, log_dir: Path) -> int:
+    os.setsid()
+    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGCHLD):
+        signal.signal(sig, signal.SIG_DFL)
+    log_dir.mkdir(parents=True, exist_ok=True)
+    fd = os.open(log_dir / f"robot-{rid}.log", os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
+    devnull = os.open(os.devnull, os.O_RDONLY)
+    os.dup2(devnull, 0)
+    os.dup2(fd, 1)
+    os.dup2(fd, 2)
+    from agent.main import main
+    from flowfl import config, log
+
+    log.setup(f"robot-{rid}")
+    return main(rid, connect, out=out, cfg=config.load(run_toml))
+
+
+def serve(connect: str, run_toml: Path, out: Path, log_dir: Path) -> int:
+    """Read spawn requests on stdin until it closes; report pids and exits on stdout."""
+    preload()
+    children: dict[int, int] = {}  # pid -> robot id
+
+    def say(line: str) -> None:
+        sys.stdout.write(line + "\n")
+        sys.stdout.flush()
+
+    def reap() -> None:
+        while children:
+            try:
+                pid, status = os.waitpid(-1, os.WNOHANG)
+            except ChildProcessError:
+                return
+            if pid == 0:
+                return
+            rid = children.pop(pid, None)
+            if rid is not None:
+                say(f"exit {rid} {os.waitstatus_to_exitcode(status)}")
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the launcher decides when robots stop
+    say("ready")
+    stdin_open = True
+    while stdin_open or children:
+        if stdin_open:
+            r, _, _ = select.select([sys.stdin], [], [], 0.2)
+            if r:
+                line = sys.stdin.readline()
+                if not line:
+                    stdin_open = False
+                else:
+                    parts = line.split()
+                    if len(parts) == 2 and parts[0] == "spawn" and parts[1].isdigit():
+                        rid = int(parts[1])
+                        sys.stdout.flush()
+                        pid = os.fork()
+                        if pid == 0:
+                            code = 1
+                            try:
+                                code = _child(rid, connect, run_toml, out, log_dir)
+                            except BaseException:
+                                import traceback
+
+                                traceback.print_exc()
+                            finally:
+                                sys.stderr.flush()
+                                os._exit(code)
+                        children[pid] = rid
+                        say(f"pid {rid} {pid}")
+                    else:
+                        say(f"error unknown request {line.strip()!r}")
+        else:
+            time.sleep(0.2)
+        reap()
+    return 0

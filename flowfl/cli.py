@@ -1,0 +1,171 @@
+"""The `flowfl` command. Argument parsing lives here only; each subcommand calls a `main`."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+
+from flowfl import log as flog
+from flowfl.errors import FlowflError
+
+log = logging.getLogger("flowfl")
+
+
+def _add_zenoh(p: argparse.ArgumentParser, connect_required: bool = True) -> None:
+    p.add_argument("--connect", required=connect_required, metavar="ENDPOINT",
+                   help="Zenoh router endpoint, e.g. tcp/127.0.0.1:7447")
+
+
+def _add_exit_with(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--exit-with", type=int, metavar="PID", help=argparse.SUPPRESS)
+
+
+def _exit_with(pid: int | None) -> None:
+    """Stop this process (SIGTERM to itself) once process `pid` (its launcher) is gone."""
+    if pid is None:
+        return
+
+    def watch() -> None:
+        while True:
+            time.sleep(1.0)
+            try:
+                os.kill(pid, 0)
+            except ProcessLookupError:
+                os.kill(os.getpid(), signal.SIGTERM)
+                return
+
+    threading.Thread(target=watch, daemon=True).start()
+
+
+def parse_ids(text: str) -> list[int]:
+    """'0-4,7' -> [0, 1, 2, 3, 4, 7]."""
+    ids: set[int] = set()
+    for part in text.split(","):
+        part = part.strip()
+        if not part:
+            continue
+        a, _, b = part.partition("-")
+        try:
+            lo, hi = int(a), int(b or a)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"bad robot id list {text!r}: use e.g. 0-4,7") from None
+        ids.update(range(lo, hi + 1))
+    return sorted(ids)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="flowfl", description="Emulated robot swarm with federated learning.")
+    ap.add_argument("--log-level", default="INFO")
+    sub = ap.add_subparsers(dest="cmd", required=True)
+
+    p = sub.add_parser("up", help="start a run: router, world and robot processes")
+    p.add_argument("config", type=Path, help="compose/<name>.toml")
+    p.add_argument("--out", type=Path, help="run directory (default runs/<name>-<time>)")
+    p.add_argument("--steps", type=int)
+    p.add_argument("--seed", type=int)
+    p.add_argument("--robots", type=int)
+    p.add_argument("--set", action="append", default=[], metavar="SECTION.FIELD=VALUE",
+                   help="override a config field (repeatable)")
+    p.add_argument("--agents", type=parse_ids, metavar="IDS",
+                   help="robot ids to start here (default all; others join with `flowfl agent`)")
+    p.add_argument("--listen", metavar="ENDPOINT", help="router endpoint (overrides [zenoh] listen)")
+    p.add_argument("--no-progress", action="store_true")
+
+    p = sub.add_parser("agent", help="run one robot process")
+    p.add_argument("--id", type=int, required=True)
+    _add_zenoh(p)
+    p.add_argument("--run", help="run name (default: the only run on the router)")
+    p.add_argument("--out", type=Path, help="directory for this robot's summary")
+
+    p = sub.add_parser("world", help="run the world process (the launcher starts it)")
+    p.add_argument("--config", type=Path, required=True)
+    _add_zenoh(p)
+    p.add_argument("--out", type=Path, required=True)
+    _add_exit_with(p)
+
+    p = sub.add_parser("router", help="run a Zenoh router (the launcher starts it)")
+    p.add_argument("--listen", required=True, metavar="ENDPOINT")
+    p.add_argument("--lease-ms", type=int, default=1000)
+    _add_exit_with(p)
+
+    p = sub.add_parser("template", help=argparse.SUPPRESS)
+    p.add_argument("--config", type=Path, required=True)
+    _add_zenoh(p)
+    p.add_argument("--out", type=Path, required=True)
+    _add_exit_with(p)
+
+    p = sub.add_parser("dataset", help="federated dataset tools")
+    dsub = p.add_subparsers(dest="dataset_cmd", required=True)
+    s = dsub.add_parser("stats", help="print the paper's Table II for a run directory")
+    s.add_argument("run_dir", type=Path)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return _dispatch(args)
+    except FlowflError as exc:
+        log.error("%s", exc)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+def _dispatch(args: argparse.Namespace) -> int:
+    from flowfl import config
+
+    if args.cmd == "up":
+        from flowfl import launch
+
+        flog.setup("flowfl", args.log_level)
+        overrides = list(args.set)
+        for name, field in (("steps", "run.steps"), ("seed", "run.seed"), ("robots", "run.robots"),
+                            ("listen", "zenoh.listen")):
+            value = getattr(args, name)
+            if value is not None:
+                overrides.append(f"{field}={value!r}" if isinstance(value, str) else f"{field}={value}")
+        cfg = config.load(args.config, overrides)
+        return launch.up(cfg, args.out, args.agents, progress=not args.no_progress)
+    if args.cmd == "agent":
+        from agent.main import main as agent_main
+
+        flog.setup(f"robot-{args.id}", args.log_level)
+        return agent_main(args.id, args.connect, run=args.run, out=args.out)
+    if args.cmd == "world":
+        from world.main import main as world_main
+
+        flog.setup("world", args.log_level)
+        _exit_with(args.exit_with)
+        return world_main(config.load(args.config), args.out, args.connect)
+    if args.cmd == "router":
+        from flowfl.router import main as router_main
+
+        flog.setup("router", args.log_level)
+        _exit_with(args.exit_with)
+        return router_main(args.listen, args.lease_ms)
+    if args.cmd == "template":
+        from agent.template import serve
+
+        flog.setup("template", args.log_level)
+        _exit_with(args.exit_with)
+        return serve(args.connect, args.config, args.out, args.out / "logs")
+    if args.cmd == "dataset":
+        from flowfl import dataset, rundir
+
+        cfg = config.load(args.run_dir / rundir.RUN_TOML)
+        samples = rundir.read_trajectories(args.run_dir / rundir.TRAJECTORIES)
+        stats = dataset.dataset_stats(samples, robots=cfg.run.robots, total_steps=cfg.run.steps)
+        sys.stdout.write(dataset.format_table(stats, cfg.run.behavior) + "\n")
+        return 0
+    raise AssertionError(args.cmd)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

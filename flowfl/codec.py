@@ -1,0 +1,219 @@
+"""Bytes <-> message objects, over msgpack; the one place where wire formats live.
+
+Every message is a msgpack array whose first element is a type tag, so a message sent on the
+wrong key is recognised as such. Arrays travel as raw bytes + dtype + shape. Every `decode_x`
+raises `MessageError` (and only that) for anything it cannot turn into a valid `x`.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import msgpack
+import numpy as np
+
+from flowfl.errors import MessageError
+from flowfl.messages import N_PROXIMITY, Command, Neighbour, Packet, Sample, Sensors, View
+
+TAG_VIEW = "view"
+TAG_COMMAND = "cmd"
+TAG_STATUS = "status"
+
+#: Hard cap on what a decoder accepts, so one absurd message cannot eat a process's memory.
+MAX_MESSAGE_BYTES = 64 * 1024 * 1024
+
+
+def _pack(obj: Any) -> bytes:
+    return msgpack.packb(obj, use_bin_type=True)
+
+
+def _unpack(data: bytes, tag: str) -> list:
+    if not isinstance(data, (bytes, bytearray, memoryview)):
+        raise MessageError(f"{tag}: expected bytes, got {type(data).__name__}")
+    if len(data) > MAX_MESSAGE_BYTES:
+        raise MessageError(f"{tag}: message of {len(data)} bytes exceeds {MAX_MESSAGE_BYTES}")
+    try:
+        obj = msgpack.unpackb(data, raw=False, strict_map_key=False)
+    except Exception as exc:  # msgpack raises several unrelated types
+        raise MessageError(f"{tag}: not msgpack ({exc.__class__.__name__}: {exc})") from None
+    if not isinstance(obj, list) or not obj or obj[0] != tag:
+        head = obj[0] if isinstance(obj, list) and obj else type(obj).__name__
+        raise MessageError(f"expected a '{tag}' message, got {head!r}")
+    return obj
+
+
+def _int(v: Any, what: str, lo: int | None = 0) -> int:
+    if not isinstance(v, int) or isinstance(v, bool) or (lo is not None and v < lo):
+        raise MessageError(f"{what}: expected an integer >= {lo}, got {v!r}")
+    return v
+
+
+def _float(v: Any, what: str) -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        raise MessageError(f"{what}: expected a finite number, got {v!r}")
+    return float(v)
+
+
+def _list(v: Any, what: str, n: int | None = None) -> list:
+    if not isinstance(v, list) or (n is not None and len(v) != n):
+        raise MessageError(f"{what}: expected a list{'' if n is None else f' of {n}'}, got {v!r:.60}")
+    return v
+
+
+def _bytes(v: Any, what: str) -> bytes:
+    if not isinstance(v, bytes):
+        raise MessageError(f"{what}: expected bytes, got {type(v).__name__}")
+    return v
+
+
+def encode_array(a: np.ndarray) -> list:
+    """Encode an array as [dtype, shape, raw bytes]."""
+    a = np.ascontiguousarray(a)
+    return [a.dtype.str, list(a.shape), a.tobytes()]
+
+
+def decode_array(v: Any, what: str, dtype: str | None = None, shape: tuple | None = None) -> np.ndarray:
+    """Decode [dtype, shape, bytes]; check dtype and shape when given (None in shape = any)."""
+    dt, shp, raw = _list(v, what, 3)
+    try:
+        d = np.dtype(dt)
+    except TypeError:
+        raise MessageError(f"{what}: unknown dtype {dt!r}") from None
+    if d.kind not in "fiu" or (dtype is not None and d != np.dtype(dtype)):
+        raise MessageError(f"{what}: dtype {dt!r} not accepted")
+    dims = tuple(_int(x, f"{what} shape") for x in _list(shp, f"{what} shape"))
+    if shape is not None and (
+        len(dims) != len(shape) or any(s is not None and s != x for s, x in zip(shape, dims, strict=True))
+    ):
+        raise MessageError(f"{what}: shape {dims} does not match {shape}")
+    raw = _bytes(raw, what)
+    if len(raw) != int(np.prod(dims, dtype=np.int64)) * d.itemsize:
+        raise MessageError(f"{what}: {len(raw)} bytes do not fill shape {dims} of {d}")
+    return np.frombuffer(raw, dtype=d).reshape(dims)
+
+
+# ---------------------------------------------------------------- View (world -> robot)
+
+
+def encode_view(v: View) -> bytes:
+    s = v.sensors
+    nb = [x for n in v.neighbours for x in (n.id, n.x, n.y)]
+    return _pack(
+        [
+            TAG_VIEW,
+            v.step,
+            v.robot,
+            list(v.pose),
+            nb,
+            [list(s.proximity), s.light[0], s.light[1], s.on_nest, s.carrying, s.zone],
+            [[p.sender, p.payload] for p in v.inbox],
+            v.stop,
+        ]
+    )
+
+
+def decode_view(data: bytes) -> View:
+    o = _unpack(data, TAG_VIEW)
+    _list(o, "view", 8)
+    step = _int(o[1], "view.step")
+    robot = _int(o[2], "view.robot")
+    pose = tuple(_float(x, "view.pose") for x in _list(o[3], "view.pose", 3))
+    nb = _list(o[4], "view.neighbours")
+    if len(nb) % 3:
+        raise MessageError("view.neighbours: length is not a multiple of 3")
+    neighbours = tuple(
+        Neighbour(_int(nb[i], "neighbour.id"), _float(nb[i + 1], "neighbour.x"), _float(nb[i + 2], "neighbour.y"))
+        for i in range(0, len(nb), 3)
+    )
+    so = _list(o[5], "view.sensors", 6)
+    prox = tuple(_float(x, "sensors.proximity") for x in _list(so[0], "sensors.proximity", N_PROXIMITY))
+    if not isinstance(so[3], bool) or not isinstance(so[4], bool):
+        raise MessageError("view.sensors: on_nest and carrying must be booleans")
+    sensors = Sensors(prox, (_float(so[1], "light.x"), _float(so[2], "light.y")), so[3], so[4], _int(so[5], "zone", -1))
+    inbox = tuple(
+        Packet(_int(p[0], "packet.sender"), _bytes(p[1], "packet.payload"))
+        for p in (_list(x, "view.inbox[]", 2) for x in _list(o[6], "view.inbox"))
+    )
+    if not isinstance(o[7], bool):
+        raise MessageError("view.stop must be a boolean")
+    return View(step, robot, pose, neighbours, sensors, inbox, o[7])  # type: ignore[arg-type]
+
+
+# ---------------------------------------------------------------- Command (robot -> world)
+
+
+def encode_sample(s: Sample) -> list:
+    return [s.observer, s.neighbour, s.start, encode_array(np.asarray(s.xy, dtype=np.float64))]
+
+
+def decode_sample(v: Any) -> Sample:
+    o = _list(v, "sample", 4)
+    xy = decode_array(o[3], "sample.xy", "<f8", (None, 2))
+    if not np.isfinite(xy).all():
+        raise MessageError("sample.xy holds NaN or infinite values")
+    return Sample(_int(o[0], "sample.observer"), _int(o[1], "sample.neighbour"), _int(o[2], "sample.start"), xy)
+
+
+def encode_command(c: Command) -> bytes:
+    return _pack(
+        [
+            TAG_COMMAND,
+            c.step,
+            c.robot,
+            [float(c.wheels[0]), float(c.wheels[1])],
+            list(c.broadcast),
+            [encode_sample(s) for s in c.samples],
+        ]
+    )
+
+
+def decode_command(data: bytes) -> Command:
+    o = _unpack(data, TAG_COMMAND)
+    _list(o, "command", 6)
+    wheels = tuple(_float(x, "command.wheels") for x in _list(o[3], "command.wheels", 2))
+    broadcast = tuple(_bytes(b, "command.broadcast[]") for b in _list(o[4], "command.broadcast"))
+    samples = tuple(decode_sample(s) for s in _list(o[5], "command.samples"))
+    robot = _int(o[2], "command.robot")
+    if any(s.observer != robot for s in samples):
+        raise MessageError(f"command from robot {robot} carries samples of another observer")
+    return Command(_int(o[1], "command.step"), robot, wheels, broadcast, samples)  # type: ignore[arg-type]
+
+
+# ---------------------------------------------------------------- World status (progress)
+
+
+def encode_status(status: dict) -> bytes:
+    return _pack([TAG_STATUS, status])
+
+
+def decode_status(data: bytes) -> dict:
+    o = _unpack(data, TAG_STATUS)
+    _list(o, "status", 2)
+    if not isinstance(o[1], dict):
+        raise MessageError("status: expected a map")
+    return o[1]
+
+
+# ---------------------------------------------------------------- Radio beacon (connectivity probe)
+
+TAG_BEACON = "beacon"
+
+
+def encode_beacon(robot: int, step: int) -> bytes:
+    return _pack([TAG_BEACON, robot, step])
+
+
+def decode_beacon(data: bytes) -> tuple[int, int]:
+    o = _unpack(data, TAG_BEACON)
+    _list(o, "beacon", 3)
+    return _int(o[1], "beacon.robot"), _int(o[2], "beacon.step")
+
+
+def payload_tag(data: bytes) -> str | None:
+    """The type tag of a radio payload, or None if it is not a flowfl message."""
+    try:
+        obj = msgpack.unpackb(data, raw=False, strict_map_key=False)
+    except Exception:
+        return None
+    return obj[0] if isinstance(obj, list) and obj and isinstance(obj[0], str) else None

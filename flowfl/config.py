@@ -1,0 +1,275 @@
+"""Run configuration: frozen dataclasses loaded from a TOML file in compose/, with overrides.
+
+A file has one table per section below (`[run]`, `[clock]`, ...); every field is optional and
+has the default shown. An unknown section or field, or a value of the wrong type or range, is a
+`ConfigError` whose one-line message names the file and the field.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from flowfl.errors import ConfigError
+from flowfl.keys import check_run_name
+
+BEHAVIORS = ("avoidance", "flocking", "foraging", "mixed")
+CLOCK_MODES = ("lockstep", "realtime")
+
+
+@dataclass(frozen=True)
+class RunSection:
+    name: str = "run"
+    """Run name: the Zenoh key prefix flowfl/<name>/ and the default run-directory name."""
+    behavior: str = "avoidance"
+    """Swarm behaviour and arena: avoidance, flocking, foraging or mixed."""
+    robots: int = 15
+    """Number of robots K."""
+    steps: int = 50_000
+    """Control steps to simulate (10 per simulated second)."""
+    seed: int = 0
+    """Seed of the arena, sensing noise, wheel biases, radio loss and every robot's generator."""
+
+
+@dataclass(frozen=True)
+class ClockSection:
+    mode: str = "lockstep"
+    """lockstep: a step advances when every live robot answered (or at the deadline); realtime: fixed rate."""
+    speed: float = 1.0
+    """realtime only: simulated seconds per wall second."""
+    deadline_s: float = 5.0
+    """lockstep only: longest wait for a live robot's answer before the step advances without it."""
+    startup_timeout_s: float = 60.0
+    """How long the world waits for all K robots to come up before it starts with those that did."""
+
+
+@dataclass(frozen=True)
+class RadioSection:
+    range: float = 2.0
+    """Communication range, m: a broadcast reaches exactly the robots this close at that step."""
+    loss: float = 0.0
+    """Probability that one packet on one link is lost."""
+    delay_steps: int = 0
+    """Extra steps a packet waits before delivery (the minimum is one hop per step)."""
+    max_payload: int = 1 << 20
+    """Largest radio payload, bytes; larger ones are dropped and counted."""
+    beacon_period: int = 0
+    """Every robot broadcasts a small beacon every this many steps (a connectivity probe); 0 = off."""
+
+
+@dataclass(frozen=True)
+class SensingSection:
+    range: float = 2.0
+    """Range-and-bearing sensing range, m."""
+    noise: float = 0.01
+    """Standard deviation of the Gaussian noise on each neighbour coordinate, m."""
+
+
+@dataclass(frozen=True)
+class ArenaSection:
+    size: float = 0.0
+    """Side of the square arena, m; 0 keeps the behaviour's default (4, 5, 4, 6)."""
+    boxes: int = -1
+    """Number of 0.3 m boxes; -1 keeps the behaviour's default."""
+    cylinders: int = -1
+    """Number of 0.15 m-radius cylinders; -1 keeps the behaviour's default."""
+    food: int = -1
+    """Number of food items (foraging, mixed); -1 keeps the default (30)."""
+    placement: tuple = ()
+    """Explicit start poses [[x, y, theta], ...], one per robot; empty = the behaviour's placement."""
+
+
+@dataclass(frozen=True)
+class RobotSection:
+    max_speed: float = 0.0
+    """Wheel speed, m/s; 0 keeps the behaviour's default (0.05 avoidance, 0.10 otherwise)."""
+    sample_length: int = 100
+    """Steps in one training sample (a neighbour trajectory)."""
+
+
+@dataclass(frozen=True)
+class ZenohSection:
+    listen: str = "tcp/127.0.0.1:0"
+    """Router endpoint; port 0 picks a free port. Use the host's address for robots on other hosts."""
+    lease_ms: int = 1000
+    """Transport lease: a frozen process is declared dead after about this long."""
+
+
+@dataclass(frozen=True)
+class Config:
+    run: RunSection = field(default_factory=RunSection)
+    clock: ClockSection = field(default_factory=ClockSection)
+    radio: RadioSection = field(default_factory=RadioSection)
+    sensing: SensingSection = field(default_factory=SensingSection)
+    arena: ArenaSection = field(default_factory=ArenaSection)
+    robot: RobotSection = field(default_factory=RobotSection)
+    zenoh: ZenohSection = field(default_factory=ZenohSection)
+
+    def to_dict(self) -> dict[str, dict[str, Any]]:
+        """The resolved configuration as plain TOML-able data."""
+        out: dict[str, dict[str, Any]] = {}
+        for f in dataclasses.fields(self):
+            sec = getattr(self, f.name)
+            out[f.name] = {
+                g.name: _plain(getattr(sec, g.name)) for g in dataclasses.fields(sec)
+            }
+        return out
+
+    def replace(self, section: str, **changes: Any) -> Config:
+        return dataclasses.replace(self, **{section: dataclasses.replace(getattr(self, section), **changes)})
+
+
+def _plain(v: Any) -> Any:
+    if isinstance(v, tuple):
+        return [_plain(x) for x in v]
+    return v
+
+
+def _check(source: str, section: str, name: str, typ: Any, value: Any) -> Any:
+    where = f"{source}: [{section}] {name}"
+    if typ is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{where}: expected true or false, got {value!r}")
+        return value
+    if typ is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{where}: expected an integer, got {value!r}")
+        return value
+    if typ is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{where}: expected a number, got {value!r}")
+        return float(value)
+    if typ is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{where}: expected a string, got {value!r}")
+        return value
+    if typ is tuple:
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{where}: expected a list, got {value!r}")
+        return tuple(tuple(x) if isinstance(x, list) else x for x in value)
+    raise AssertionError(typ)
+
+
+def _validate(cfg: Config, source: str) -> None:
+    def bad(section: str, name: str, why: str) -> ConfigError:
+        return ConfigError(f"{source}: [{section}] {name}: {why}, got {getattr(getattr(cfg, section), name)!r}")
+
+    r = cfg.run
+    try:
+        check_run_name(r.name)
+    except ValueError:
+        raise bad("run", "name", "use 1-64 letters, digits, '-' or '_'") from None
+    if r.behavior not in BEHAVIORS:
+        raise bad("run", "behavior", f"expected one of {', '.join(BEHAVIORS)}")
+    if not 1 <= r.robots <= 1000:
+        raise bad("run", "robots", "expected 1..1000")
+    if r.steps < 1:
+        raise bad("run", "steps", "expected >= 1")
+    if r.seed < 0:
+        raise bad("run", "seed", "expected >= 0")
+    c = cfg.clock
+    if c.mode not in CLOCK_MODES:
+        raise bad("clock", "mode", f"expected one of {', '.join(CLOCK_MODES)}")
+    if c.speed <= 0:
+        raise bad("clock", "speed", "expected > 0")
+    if c.deadline_s <= 0:
+        raise bad("clock", "deadline_s", "expected > 0")
+    if c.startup_timeout_s <= 0:
+        raise bad("clock", "startup_timeout_s", "expected > 0")
+    if cfg.radio.range <= 0:
+        raise bad("radio", "range", "expected > 0")
+    if not 0.0 <= cfg.radio.loss <= 1.0:
+        raise bad("radio", "loss", "expected a probability in [0, 1]")
+    if cfg.radio.delay_steps < 0:
+        raise bad("radio", "delay_steps", "expected >= 0")
+    if cfg.radio.beacon_period < 0:
+        raise bad("radio", "beacon_period", "expected >= 0 (0 = off)")
+    if cfg.radio.max_payload < 1:
+        raise bad("radio", "max_payload", "expected >= 1")
+    if cfg.sensing.range <= 0:
+        raise bad("sensing", "range", "expected > 0")
+    if cfg.sensing.noise < 0:
+        raise bad("sensing", "noise", "expected >= 0")
+    a = cfg.arena
+    if a.size < 0:
+        raise bad("arena", "size", "expected >= 0")
+    for n in ("boxes", "cylinders", "food"):
+        if getattr(a, n) < -1:
+            raise bad("arena", n, "expected -1 (default) or a count >= 0")
+    if a.placement:
+        if len(a.placement) != r.robots:
+            raise bad("arena", "placement", f"expected {r.robots} poses (one per robot)")
+        for p in a.placement:
+            if not isinstance(p, tuple) or len(p) != 3 or not all(
+                isinstance(x, (int, float)) and not isinstance(x, bool) for x in p
+            ):
+                raise bad("arena", "placement", "expected [x, y, theta] numbers for each robot")
+    if cfg.robot.max_speed < 0:
+        raise bad("robot", "max_speed", "expected >= 0")
+    if cfg.robot.sample_length < 2:
+        raise bad("robot", "sample_length", "expected >= 2")
+    if not cfg.zenoh.listen.startswith(("tcp/", "udp/")):
+        raise bad("zenoh", "listen", "expected an endpoint like tcp/127.0.0.1:7447")
+    if cfg.zenoh.lease_ms < 100:
+        raise bad("zenoh", "lease_ms", "expected >= 100")
+
+
+def from_dict(data: dict[str, Any], source: str = "<config>") -> Config:
+    """Build and validate a Config from parsed TOML data."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"{source}: expected a table of sections")
+    sections: dict[str, Any] = {}
+    fields = {f.name: f for f in dataclasses.fields(Config)}
+    for sec_name, values in data.items():
+        if sec_name not in fields:
+            raise ConfigError(f"{source}: unknown section [{sec_name}]; known: {', '.join(fields)}")
+        if not isinstance(values, dict):
+            raise ConfigError(f"{source}: [{sec_name}] must be a table")
+        cls = fields[sec_name].default_factory  # type: ignore[misc]
+        hints = typing.get_type_hints(cls)
+        known = {f.name for f in dataclasses.fields(cls)}
+        kwargs = {}
+        for k, v in values.items():
+            if k not in known:
+                raise ConfigError(f"{source}: [{sec_name}] {k}: unknown field; known: {', '.join(sorted(known))}")
+            kwargs[k] = _check(source, sec_name, k, hints[k], v)
+        sections[sec_name] = cls(**kwargs)
+    cfg = Config(**sections)
+    _validate(cfg, source)
+    return cfg
+
+
+def load(path: str | Path, overrides: typing.Iterable[str] = ()) -> Config:
+    """Load a TOML config file, apply `section.field=value` overrides, validate."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read config ({exc.strerror})") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML ({exc})") from None
+    for ov in overrides:
+        apply_override(data, ov, str(path))
+    return from_dict(data, str(path))
+
+
+def apply_override(data: dict[str, Any], override: str, source: str = "<override>") -> None:
+    """Apply one `section.field=value` override (value parsed as TOML, else a string)."""
+    key, sep, raw = override.partition("=")
+    sec, dot, name = key.strip().partition(".")
+    if not sep or not dot or not sec or not name:
+        raise ConfigError(f"override {override!r}: expected section.field=value")
+    try:
+        value = tomllib.loads(f"v = {raw.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw.strip()
+    data.setdefault(sec, {})
+    if not isinstance(data[sec], dict):
+        raise ConfigError(f"{source}: [{sec}] must be a table")
+    data[sec][name] = value

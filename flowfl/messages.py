@@ -1,0 +1,113 @@
+"""Wire messages between the world and the robots (typed, frozen; bytes live in `codec`).
+
+One message each way per robot per control step (DESIGN.md):
+
+- `View`, world -> robot N: the step, the robot's own pose (positioning sensor), the
+  neighbours in sensing range in the robot's frame with sensing noise, the controller's
+  sensors, and every radio packet the world delivered to this robot at this step.
+- `Command`, robot N -> world: the step it answers, its wheel speeds, the radio payloads it
+  broadcasts this step, and the training samples its recorder completed this step (the world
+  writes them to the run's `trajectories.dat`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+RobotId = int
+Step = int
+
+#: Number of Khepera IV-like proximity rays, evenly spaced, ray 0 pointing forward.
+N_PROXIMITY = 8
+
+#: Zones of the mixed arena (`Sensors.zone`); NO_ZONE in the single-behaviour arenas.
+NO_ZONE, ZONE_AVOIDANCE, ZONE_FLOCKING, ZONE_FORAGING = -1, 0, 1, 2
+
+
+@dataclass(frozen=True)
+class Neighbour:
+    """A neighbour seen by range-and-bearing: its id and noisy position in the robot's frame."""
+
+    id: RobotId
+    x: float
+    y: float
+
+
+@dataclass(frozen=True)
+class Sensors:
+    """What a controller reads besides its neighbours."""
+
+    proximity: tuple[float, ...] = (0.0,) * N_PROXIMITY
+    """Proximity ray readings in [0, 1] (0 nothing in range, 1 touching); ray k at angle 2*pi*k/8."""
+    light: tuple[float, float] = (0.0, 0.0)
+    """Sum over visible lights of (intensity * unit vector to the light), in the robot's frame."""
+    on_nest: bool = False
+    """The ground sensor sees the nest area (foraging)."""
+    carrying: bool = False
+    """The robot carries a food item (the world picks items up and drops them in the nest)."""
+    zone: int = NO_ZONE
+    """Behaviour zone of the mixed arena the robot is in, or NO_ZONE."""
+
+
+@dataclass(frozen=True)
+class Packet:
+    """A radio packet as delivered: who broadcast it, and its opaque payload."""
+
+    sender: RobotId
+    payload: bytes
+
+
+@dataclass(frozen=True)
+class View:
+    """World -> robot, once per step."""
+
+    step: Step
+    robot: RobotId
+    pose: tuple[float, float, float]
+    """Own pose (x, y, theta) in the arena frame, from the positioning sensor."""
+    neighbours: tuple[Neighbour, ...] = ()
+    sensors: Sensors = field(default_factory=Sensors)
+    inbox: tuple[Packet, ...] = ()
+    stop: bool = False
+    """The run is over: the robot flushes what it holds and exits."""
+
+
+@dataclass(frozen=True, eq=False)
+class Sample:
+    """One training sample: a neighbour's trajectory in the observer's frame fixed at `start`.
+
+    `xy` has shape (length, 2), float64; row k was observed at step `start + k`.
+    """
+
+    observer: RobotId
+    neighbour: RobotId
+    start: Step
+    xy: np.ndarray
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, Sample):
+            return NotImplemented
+        return (
+            self.observer == other.observer
+            and self.neighbour == other.neighbour
+            and self.start == other.start
+            and self.xy.shape == other.xy.shape
+            and bool(np.array_equal(self.xy, other.xy))
+        )
+
+    __hash__ = None  # type: ignore[assignment]
+
+
+@dataclass(frozen=True)
+class Command:
+    """Robot -> world, once per step."""
+
+    step: Step
+    robot: RobotId
+    wheels: tuple[float, float] = (0.0, 0.0)
+    """Left and right wheel speeds, m/s."""
+    broadcast: tuple[bytes, ...] = ()
+    """Radio payloads for every robot in communication range at this step."""
+    samples: tuple[Sample, ...] = ()

@@ -1,0 +1,227 @@
+"""The one seam between flowfl's logic and the network: a small bus Protocol.
+
+`ZenohBus` is the real one (a Zenoh client or router session, set up the way PLATFORM.md says
+works here: explicit tcp endpoints, no multicast scouting, no shared memory, BLOCK congestion
+control for everything, every session closed). `MemoryBus` is an in-process stand-in for unit
+tests of pure logic; features are always also tested over `ZenohBus` with real processes.
+
+Handlers run on the transport's threads: keep them short (decode into a queue).
+"""
+
+from __future__ import annotations
+
+import fnmatch
+import json
+import threading
+from collections.abc import Callable
+from typing import Protocol
+
+from flowfl.errors import TransportError
+
+Handler = Callable[[str, bytes], None]
+AliveHandler = Callable[[str, bool], None]
+QueryHandler = Callable[[str], bytes]
+
+
+class Publisher(Protocol):
+    def put(self, payload: bytes) -> None: ...
+
+
+class Bus(Protocol):
+    """What a flowfl process needs from the network."""
+
+    def publisher(self, key: str) -> Publisher: ...
+    def put(self, key: str, payload: bytes) -> None: ...
+    def subscribe(self, keyexpr: str, handler: Handler) -> None: ...
+    def declare_alive(self, key: str) -> None: ...
+    def watch_alive(self, keyexpr: str, handler: AliveHandler) -> None: ...
+    def serve(self, key: str, handler: QueryHandler) -> None: ...
+    def query(self, keyexpr: str, timeout_s: float) -> list[tuple[str, bytes]]: ...
+    def close(self) -> None: ...
+
+
+def zenoh_config(
+    mode: str,
+    listen: str | None = None,
+    connect: str | None = None,
+    lease_ms: int = 1000,
+    connect_timeout_ms: int = 3000,
+    extra_json5: dict[str, str] | None = None,
+):
+    """A zenoh.Config for a flowfl router or client."""
+    import zenoh
+
+    cfg = zenoh.Config()
+    cfg.insert_json5("mode", json.dumps(mode))
+    cfg.insert_json5("scouting/multicast/enabled", "false")
+    cfg.insert_json5("scouting/gossip/enabled", "false")
+    cfg.insert_json5("transport/shared_memory/enabled", "false")
+    cfg.insert_json5("transport/link/tx/lease", str(int(lease_ms)))
+    cfg.insert_json5("listen/endpoints", json.dumps([listen] if listen else []))
+    cfg.insert_json5("connect/endpoints", json.dumps([connect] if connect else []))
+    if mode == "client":
+        cfg.insert_json5("connect/timeout_ms", str(int(connect_timeout_ms)))
+    for path, value in (extra_json5 or {}).items():
+        cfg.insert_json5(path, value)
+    return cfg
+
+
+class ZenohBus:
+    """A Zenoh session behind the Bus protocol. Use as a context manager."""
+
+    def __init__(self, connect: str | None = None, listen: str | None = None, mode: str = "client",
+                 lease_ms: int = 1000, connect_timeout_ms: int = 3000) -> None:
+        import zenoh
+
+        self._z = zenoh
+        self.endpoint = connect or listen or ""
+        try:
+            self._session = zenoh.open(
+                zenoh_config(mode, listen=listen, connect=connect, lease_ms=lease_ms,
+                             connect_timeout_ms=connect_timeout_ms)
+            )
+        except zenoh.ZError as exc:
+            where = connect or listen
+            raise TransportError(
+                f"cannot {'reach the Zenoh router at' if connect else 'listen on'} {where}: {exc}. "
+                + ("Is `flowfl up` running, and is the address right?" if connect else
+                   "Is the port taken? Pick another with [zenoh] listen.")
+            ) from None
+        self._entities: list = []  # keep every declared entity alive (tokens vanish when GC'd)
+        self._lock = threading.Lock()
+        self._closed = False
+
+    def publisher(self, key: str):
+        pub = self._session.declare_publisher(key, congestion_control=self._z.CongestionControl.BLOCK)
+        self._entities.append(pub)
+        return pub
+
+    def put(self, key: str, payload: bytes) -> None:
+        self._session.put(key, payload, congestion_control=self._z.CongestionControl.BLOCK)
+
+    def subscribe(self, keyexpr: str, handler: Handler) -> None:
+        def on_sample(sample) -> None:
+            handler(str(sample.key_expr), sample.payload.to_bytes())
+
+        self._entities.append(self._session.declare_subscriber(keyexpr, on_sample))
+
+    def declare_alive(self, key: str) -> None:
+        self._entities.append(self._session.liveliness().declare_token(key))
+
+    def watch_alive(self, keyexpr: str, handler: AliveHandler) -> None:
+        put = self._z.SampleKind.PUT
+
+        def on_sample(sample) -> None:
+            handler(str(sample.key_expr), sample.kind == put)
+
+        self._entities.append(
+            self._session.liveliness().declare_subscriber(keyexpr, on_sample, history=True)
+        )
+
+    def serve(self, key: str, handler: QueryHandler) -> None:
+        def on_query(query) -> None:
+            try:
+                query.reply(key, handler(str(query.key_expr)))
+            finally:
+                query.drop()
+
+        self._entities.append(self._session.declare_queryable(key, on_query))
+
+    def query(self, keyexpr: str, timeout_s: float) -> list[tuple[str, bytes]]:
+        out = []
+        for reply in self._session.get(keyexpr, timeout=timeout_s):
+            if reply.ok is not None:
+                out.append((str(reply.ok.key_expr), reply.ok.payload.to_bytes()))
+        return out
+
+    def close(self) -> None:
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+        for e in reversed(self._entities):
+            try:
+                e.undeclare()
+            except Exception:  # already gone with a dying router: nothing left to release
+                pass
+        self._entities.clear()
+        self._session.close()
+
+    def __enter__(self) -> ZenohBus:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+class MemoryBus:
+    """In-process bus for unit tests: synchronous delivery, `*` / `**` key patterns."""
+
+    class _Hub:
+        def __init__(self) -> None:
+            self.subs: list[tuple[str, Handler]] = []
+            self.alive: set[str] = set()
+            self.alive_watchers: list[tuple[str, AliveHandler]] = []
+            self.queryables: dict[str, QueryHandler] = {}
+
+    def __init__(self, hub: MemoryBus._Hub | None = None) -> None:
+        self.hub = hub or MemoryBus._Hub()
+        self._tokens: list[str] = []
+
+    def connect(self) -> MemoryBus:
+        """Another bus on the same hub (another 'process')."""
+        return MemoryBus(self.hub)
+
+    @staticmethod
+    def _match(pattern: str, key: str) -> bool:
+        return fnmatch.fnmatchcase(key, pattern.replace("**", "*"))
+
+    def publisher(self, key: str):
+        bus = self
+
+        class _Pub:
+            def put(self, payload: bytes) -> None:
+                bus.put(key, payload)
+
+        return _Pub()
+
+    def put(self, key: str, payload: bytes) -> None:
+        for pattern, handler in list(self.hub.subs):
+            if self._match(pattern, key):
+                handler(key, bytes(payload))
+
+    def subscribe(self, keyexpr: str, handler: Handler) -> None:
+        self.hub.subs.append((keyexpr, handler))
+
+    def declare_alive(self, key: str) -> None:
+        self.hub.alive.add(key)
+        self._tokens.append(key)
+        for pattern, handler in list(self.hub.alive_watchers):
+            if self._match(pattern, key):
+                handler(key, True)
+
+    def watch_alive(self, keyexpr: str, handler: AliveHandler) -> None:
+        self.hub.alive_watchers.append((keyexpr, handler))
+        for key in sorted(self.hub.alive):
+            if self._match(keyexpr, key):
+                handler(key, True)
+
+    def serve(self, key: str, handler: QueryHandler) -> None:
+        self.hub.queryables[key] = handler
+
+    def query(self, keyexpr: str, timeout_s: float) -> list[tuple[str, bytes]]:
+        return [(k, h(k)) for k, h in list(self.hub.queryables.items()) if self._match(keyexpr, k)]
+
+    def close(self) -> None:
+        for key in self._tokens:
+            self.hub.alive.discard(key)
+            for pattern, handler in list(self.hub.alive_watchers):
+                if self._match(pattern, key):
+                    handler(key, False)
+        self._tokens.clear()
+
+    def __enter__(self) -> MemoryBus:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

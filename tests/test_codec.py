@@ -1,0 +1,105 @@
+"""Round trips of every wire message, and garbage that must raise MessageError only."""
+
+from __future__ import annotations
+
+import msgpack
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from flowfl import codec
+from flowfl.errors import MessageError
+from flowfl.messages import Command, Neighbour, Packet, Sample, Sensors, View
+
+
+def a_view(**kw) -> View:
+    base = dict(
+        step=12, robot=3, pose=(0.5, -1.25, 3.0),
+        neighbours=(Neighbour(1, 0.25, -0.5), Neighbour(7, 1.5, 0.0)),
+        sensors=Sensors(tuple(float(i) / 8 for i in range(8)), (0.1, -0.2), True, False, 2),
+        inbox=(Packet(1, b"abc"), Packet(7, b"\x00" * 100)),
+        stop=False,
+    )
+    base.update(kw)
+    return View(**base)
+
+
+def a_command(**kw) -> Command:
+    xy = np.arange(200, dtype=np.float64).reshape(100, 2) / 7.0
+    base = dict(step=12, robot=3, wheels=(0.05, -0.05), broadcast=(b"x", b"yz"),
+                samples=(Sample(3, 1, 0, xy), Sample(3, 7, 5, xy + 1)))
+    base.update(kw)
+    return Command(**base)
+
+
+def test_view_round_trip():
+    v = a_view()
+    assert codec.decode_view(codec.encode_view(v)) == v
+
+
+def test_empty_view_round_trip():
+    v = View(0, 0, (0.0, 0.0, 0.0))
+    assert codec.decode_view(codec.encode_view(v)) == v
+
+
+def test_command_round_trip():
+    c = a_command()
+    assert codec.decode_command(codec.encode_command(c)) == c
+
+
+def test_status_and_beacon_round_trip():
+    st_ = {"step": 3, "steps": 10, "final": False}
+    assert codec.decode_status(codec.encode_status(st_)) == st_
+    assert codec.decode_beacon(codec.encode_beacon(4, 99)) == (4, 99)
+    assert codec.payload_tag(codec.encode_beacon(4, 99)) == codec.TAG_BEACON
+    assert codec.payload_tag(b"\xc1garbage") is None
+
+
+def test_view_is_not_a_command():
+    with pytest.raises(MessageError, match="expected a 'cmd' message"):
+        codec.decode_command(codec.encode_view(a_view()))
+
+
+@pytest.mark.parametrize(
+    "obj",
+    [
+        ["cmd", 1, 2, [0.0], [], []],  # one wheel
+        ["cmd", -1, 2, [0.0, 0.0], [], []],  # negative step
+        ["cmd", 1, 2, [float("nan"), 0.0], [], []],  # NaN wheel
+        ["cmd", 1, 2, [0.0, 0.0], ["notbytes"], []],
+        ["cmd", 1, 2, [0.0, 0.0], [], [[2, 1, 0, ["<f8", [100, 2], b"short"]]]],  # wrong byte count
+        ["cmd", 1, 2, [0.0, 0.0], [], [[2, 1, 0, ["<f8", [100, 3], b"\0" * 2400]]]],  # wrong shape
+        ["cmd", 1, 2, [0.0, 0.0], [], [[5, 1, 0, ["<f8", [1, 2], b"\0" * 16]]]],  # another observer
+        ["cmd", 1, 2, [0.0, 0.0], [], [[2, 1, 0, ["<f8", [1, 2], np.array([np.nan, 0]).tobytes()]]]],
+        ["cmd", True, 2, [0.0, 0.0], [], []],
+        {"cmd": 1},
+        [],
+    ],
+)
+def test_bad_commands_raise_message_error(obj):
+    with pytest.raises(MessageError):
+        codec.decode_command(msgpack.packb(obj, use_bin_type=True))
+
+
+@given(st.binary(max_size=300))
+@settings(max_examples=300, deadline=None)
+def test_garbage_never_raises_anything_but_message_error(data):
+    for decode in (codec.decode_view, codec.decode_command, codec.decode_status, codec.decode_beacon):
+        try:
+            decode(data)
+        except MessageError:
+            pass
+
+
+@given(st.lists(st.integers(0, 5), max_size=10))
+@settings(max_examples=100, deadline=None)
+def test_mutated_views_raise_message_error_only(positions):
+    raw = msgpack.unpackb(codec.encode_view(a_view()), raw=False)
+    for p in positions:
+        if p < len(raw):
+            raw[p] = "junk"
+    try:
+        codec.decode_view(msgpack.packb(raw, use_bin_type=True))
+    except MessageError:
+        pass

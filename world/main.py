@@ -1,0 +1,341 @@
+"""The world process: physics, sensing, the radio and the clock of one run.
+
+Each control step the world (1) computes every live robot's `View` (pose, neighbours within the
+sensing range in its frame with noise, controller sensors, and the radio packets delivered to it)
+and publishes it on that robot's own key; (2) collects every live robot's `Command` (lockstep:
+until all answered or the deadline; realtime: until the next tick); (3) hands each broadcast to
+the radio, which delivers it to exactly the robots in communication range at this step, one hop
+per step; (4) writes ground truth, the communication graph and the robots' samples; (5) steps
+the physics. Robots are noticed dead through their liveliness tokens; a dead robot stops.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import queue
+import signal
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from flowfl import codec, keys, rundir
+from flowfl.config import Config
+from flowfl.errors import MessageError
+from flowfl.log import Drops
+from flowfl.messages import Command, Neighbour, View
+from flowfl.radio import Radio, in_range_pairs
+from flowfl.transport import Bus
+from world.sim import ArenaParams, Sim
+
+log = logging.getLogger("flowfl.world")
+
+#: Lockstep: re-send a robot's view if it has not answered after this long (a subscription
+#: that was still propagating through the router when the view was first sent).
+RESEND_AFTER_S = 0.5
+STATUS_PERIOD_S = 0.5
+
+
+@dataclass
+class Membership:
+    """Which robots have a live process (liveliness tokens), and when each change happened."""
+
+    k: int
+    live: set[int] = field(default_factory=set)
+    events: list[tuple[int, int, str]] = field(default_factory=list)  # (step, robot, "up"/"down")
+
+    def update(self, robot: int, alive: bool, step: int) -> bool:
+        """Apply a token change; True if membership changed."""
+        if not 0 <= robot < self.k:
+            return False
+        if alive and robot not in self.live:
+            self.live.add(robot)
+            self.events.append((step, robot, "up"))
+            log.info("robot %d is up (step %d)", robot, step)
+            return True
+        if not alive and robot in self.live:
+            self.live.discard(robot)
+            self.events.append((step, robot, "down"))
+            log.warning("robot %d is gone (step %d): it stops moving", robot, step)
+            return True
+        return False
+
+
+def arena_params(cfg: Config) -> ArenaParams:
+    a = cfg.arena
+    return ArenaParams(
+        size_m=a.size or None,
+        n_boxes=None if a.boxes < 0 else a.boxes,
+        n_cylinders=None if a.cylinders < 0 else a.cylinders,
+        n_food=None if a.food < 0 else a.food,
+        placement=[tuple(float(x) for x in p) for p in a.placement] or None,
+    )
+
+
+def neighbour_views(poses: np.ndarray, pairs: np.ndarray, noise: np.ndarray) -> dict[int, list[Neighbour]]:
+    """Per observer, its neighbours (id, x, y) in its own frame, plus the given noise."""
+    out: dict[int, list[Neighbour]] = {}
+    if len(pairs) == 0:
+        return out
+    i, j = pairs[:, 0], pairs[:, 1]
+    d = poses[j, :2] - poses[i, :2]
+    c, s = np.cos(poses[i, 2]), np.sin(poses[i, 2])
+    lx = c * d[:, 0] + s * d[:, 1] + noise[:, 0]
+    ly = -s * d[:, 0] + c * d[:, 1] + noise[:, 1]
+    for a, b, x, y in zip(i.tolist(), j.tolist(), lx.tolist(), ly.tolist(), strict=True):
+        out.setdefault(a, []).append(Neighbour(b, x, y))
+    return out
+
+
+class World:
+    """One run's world, driven step by step; the process shell in `main` owns the I/O."""
+
+    def __init__(self, cfg: Config, bus: Bus, out: Path, stop: threading.Event, clock=time.monotonic) -> None:
+        self.cfg = cfg
+        self.bus = bus
+        self.out = out
+        self.stop = stop
+        self.clock = clock
+        r = cfg.run
+        self.k = r.robots
+        self.run = r.name
+        self.sim = Sim(r.behavior, r.robots, r.seed, arena_params(cfg))
+        self.noise_rng = np.random.default_rng([r.seed, 1])
+        self.radio = Radio(
+            radius=cfg.radio.range, loss=cfg.radio.loss, delay_steps=cfg.radio.delay_steps,
+            rng=np.random.default_rng([r.seed, 2]), max_payload=cfg.radio.max_payload,
+        )
+        self.members = Membership(self.k)
+        self.drops = Drops(log)
+        self.inq: queue.Queue = queue.Queue()
+        self.wheels = np.zeros((self.k, 2))
+        self.step = 0
+        self.samples_written = 0
+        self.late_commands = 0
+        self.missed = 0  # robot-steps that passed without the robot's answer (lockstep)
+        self.t_start = 0.0
+
+    # ---------------------------------------------------------------- transport glue
+
+    def _on_up(self, key: str, payload: bytes) -> None:
+        self.inq.put(("up", key, payload))
+
+    def _on_alive(self, key: str, alive: bool) -> None:
+        self.inq.put(("alive", key, alive))
+
+    def connect(self) -> None:
+        b, run = self.bus, self.run
+        b.subscribe(keys.all_up(run), self._on_up)
+        b.watch_alive(keys.all_robot_alive(run), self._on_alive)
+        toml = rundir.dumps_toml(self.cfg.to_dict()).encode()
+        b.serve(keys.config(run), lambda _key: toml)
+        self.pubs = [b.publisher(keys.down(run, i)) for i in range(self.k)]
+        self.status_pub = b.publisher(keys.world_status(run))
+        b.declare_alive(keys.world_alive(run))
+
+    # ---------------------------------------------------------------- inputs
+
+    def _handle(self, item, pending: set[int], commands: dict[int, Command]) -> None:
+        kind, key, value = item
+        try:
+            rid = keys.robot_of(key)
+        except ValueError:
+            self.drops.drop("bad key", key)
+            return
+        if kind == "alive":
+            self.members.update(rid, value, self.step)
+            if not value:
+                pending.discard(rid)
+            return
+        try:
+            cmd = codec.decode_command(value)
+        except MessageError as exc:
+            self.drops.drop("malformed command", f"{key}: {exc}")
+            return
+        if cmd.robot != rid:
+            self.drops.drop("command robot id does not match its key", key)
+            return
+        if cmd.step > self.step:
+            self.drops.drop("command for a future step", f"{key}: step {cmd.step} > {self.step}")
+            return
+        if rid in commands and commands[rid].step == cmd.step:
+            return  # a re-sent answer we already have
+        if cmd.step < self.step:
+            self.late_commands += 1
+        commands[rid] = cmd
+        pending.discard(rid)
+
+    def wait_for_robots(self) -> None:
+        """Start when all K robots are up, or at the startup timeout with those that are."""
+        t_end = self.clock() + self.cfg.clock.startup_timeout_s
+        last_log = 0.0
+        while not self.stop.is_set() and len(self.members.live) < self.k:
+            now = self.clock()
+            if now >= t_end:
+                log.warning("startup timeout: starting with %d of %d robots (missing: %s)",
+                            len(self.members.live), self.k,
+                            sorted(set(range(self.k)) - self.members.live))
+                break
+            if now - last_log > 5:
+                log.info("waiting for robots: %d of %d up", len(self.members.live), self.k)
+                last_log = now
+            self._publish_status(now)
+            try:
+                item = self.inq.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            self._handle(item, set(), {})
+        log.info("%d of %d robots up", len(self.members.live), self.k)
+
+    # ---------------------------------------------------------------- one step
+
+    def _views(self, step: int, poses: np.ndarray, stop: bool = False) -> dict[int, bytes]:
+        sensors = self.sim.sensors()
+        sense_pairs = in_range_pairs(poses[:, :2], self.cfg.sensing.range)
+        noise = self.noise_rng.normal(0.0, self.cfg.sensing.noise, (len(sense_pairs), 2))
+        seen = neighbour_views(poses, sense_pairs, noise)
+        inbox = self.radio.deliver(step)
+        views = {}
+        for i in sorted(self.members.live):
+            v = View(step, i, tuple(poses[i].tolist()), tuple(seen.get(i, ())), sensors[i],
+                     tuple(inbox.get(i, ())), stop)
+            views[i] = codec.encode_view(v)
+        return views
+
+    def _collect(self, views: dict[int, bytes], tick_end: float | None) -> dict[int, Command]:
+        """Gather this step's commands: lockstep until all live answered, realtime until the tick."""
+        commands: dict[int, Command] = {}
+        pending = set(views)
+        lockstep = tick_end is None
+        now = self.clock()
+        deadline = now + self.cfg.clock.deadline_s if lockstep else tick_end
+        resend = now + RESEND_AFTER_S
+        while not self.stop.is_set():
+            if lockstep and not pending:
+                break
+            now = self.clock()
+            if now >= deadline:
+                break
+            if lockstep and now >= resend:
+                for i in sorted(pending):
+                    self.pubs[i].put(views[i])
+                resend = now + RESEND_AFTER_S
+            try:
+                item = self.inq.get(timeout=max(0.0, min(deadline, resend if lockstep else deadline) - now))
+            except queue.Empty:
+                continue
+            self._handle(item, pending, commands)
+        # Whatever else already arrived (late answers, token changes) is handled now, not lost.
+        while True:
+            try:
+                self._handle(self.inq.get_nowait(), pending, commands)
+            except queue.Empty:
+                break
+        if lockstep:
+            self.missed += len(pending & self.members.live)
+        return commands
+
+    def _apply(self, step: int, commands: dict[int, Command], pairs: np.ndarray, traj) -> None:
+        for i in sorted(commands):
+            cmd = commands[i]
+            self.wheels[i] = cmd.wheels
+            self.radio.send(step, i, cmd.broadcast, pairs)
+            for s in cmd.samples:
+                traj.write(s)
+                self.samples_written += 1
+        dead = np.ones(self.k, dtype=bool)
+        dead[list(self.members.live)] = False
+        self.wheels[dead] = 0.0
+
+    def _publish_status(self, now: float, final: bool = False) -> None:
+        wall = max(now - self.t_start, 1e-9) if self.t_start else 0.0
+        status = {
+            "step": self.step, "steps": self.cfg.run.steps, "sim_time": self.step / 10.0,
+            "wall": wall, "steps_per_s": (self.step / wall) if wall else 0.0,
+            "live": len(self.members.live), "k": self.k, "samples": self.samples_written,
+            "final": final,
+        }
+        self.status_pub.put(codec.encode_status(status))
+
+    def run_loop(self) -> None:
+        cfg = self.cfg
+        lockstep = cfg.clock.mode == "lockstep"
+        tick = 0.1 / cfg.clock.speed
+        next_status = 0.0
+        with rundir.TrajectoryWriter(self.out / rundir.TRAJECTORIES) as traj, \
+                rundir.CommGraphWriter(self.out / rundir.COMM_GRAPH) as graph, \
+                rundir.PoseWriter(self.out / rundir.POSES) as posef:
+            self.t_start = self.clock()
+            for step in range(cfg.run.steps):
+                if self.stop.is_set():
+                    log.info("stopped at step %d", step)
+                    break
+                self.step = step
+                poses = self.sim.poses()
+                live_mask = np.zeros(self.k, dtype=bool)
+                live_mask[list(self.members.live)] = True
+                pairs = in_range_pairs(poses[:, :2], cfg.radio.range, live_mask)
+                views = self._views(step, poses)
+                for i, payload in views.items():
+                    self.pubs[i].put(payload)
+                tick_end = None if lockstep else self.t_start + (step + 1) * tick
+                commands = self._collect(views, tick_end)
+                self._apply(step, commands, pairs, traj)
+                posef.write(step, poses)
+                graph.write(step, pairs)
+                self.sim.step(self.wheels)
+                now = self.clock()
+                if now >= next_status:
+                    self._publish_status(now)
+                    next_status = now + STATUS_PERIOD_S
+            else:
+                self.step = cfg.run.steps
+        self.finish()
+
+    def finish(self) -> None:
+        """Tell every live robot the run is over, publish a final status, write the summary."""
+        poses = self.sim.poses()
+        for i, payload in self._views(self.step, poses, stop=True).items():
+            self.pubs[i].put(payload)
+        now = self.clock()
+        self._publish_status(now, final=True)
+        wall = now - self.t_start
+        summary = {
+            "steps": self.step, "wall_s": wall, "steps_per_s": self.step / wall if wall > 0 else 0.0,
+            "samples": self.samples_written, "live_at_end": sorted(self.members.live),
+            "membership": self.members.events, "late_commands": self.late_commands,
+            "missed_answers": self.missed, "dropped": self.drops.as_dict(),
+            "radio": self.radio.stats().__dict__ if hasattr(self.radio.stats(), "__dict__") else self.radio.stats(),
+        }
+        (self.out / "world.json").write_text(json.dumps(summary, indent=1, default=str))
+        log.info("done: %d steps in %.1f s (%.1f steps/s), %d samples, dropped %s",
+                 self.step, wall, summary["steps_per_s"], self.samples_written, summary["dropped"] or "nothing")
+
+
+def main(cfg: Config, out: Path, connect: str) -> int:
+    """Run the world of `cfg` against the router at `connect`, writing into `out`."""
+    from flowfl.errors import TransportError
+    from flowfl.transport import ZenohBus
+
+    stop = threading.Event()
+
+    def on_signal(signum, _frame) -> None:
+        log.info("signal %d: stopping", signum)
+        stop.set()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    out.mkdir(parents=True, exist_ok=True)
+    try:
+        with ZenohBus(connect=connect, lease_ms=cfg.zenoh.lease_ms) as bus:
+            world = World(cfg, bus, out, stop)
+            world.connect()
+            world.wait_for_robots()
+            world.run_loop()
+    except TransportError as exc:
+        log.error("%s", exc)
+        return 2
+    return 0
