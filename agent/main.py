@@ -191,13 +191,14 @@ def main(rid: int, connect: str, run: str | None = None, out: Path | None = None
                     item = inq.get(timeout=IDLE_CHECK_S)
                 except queue.Empty:
                     item = None
-                if world_alive.is_set():
-                    seen_world = True
-                elif seen_world:
-                    log.warning("the world is gone: stopping")
-                    break
-                if item is None:
+                if item is None:  # a timeout or a change of the world's token
+                    if world_alive.is_set():
+                        seen_world = True
+                    elif seen_world and inq.empty():
+                        log.warning("the world is gone: stopping")
+                        break
                     continue
+                seen_world = True
                 try:
                     view = codec.decode_view(item)
                 except MessageError as exc:

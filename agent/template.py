@@ -75,36 +75,41 @@ def serve(connect: str, run_toml: Path, out: Path, log_dir: Path) -> int:
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the launcher decides when robots stop
     say("ready")
+    fd = sys.stdin.fileno()
+    buf = b""
     stdin_open = True
     while stdin_open or children:
+        lines: list[bytes] = []
         if stdin_open:
-            r, _, _ = select.select([sys.stdin], [], [], 0.2)
+            # Unbuffered reads: a buffered readline would hide queued lines from select().
+            r, _, _ = select.select([fd], [], [], 0.2)
             if r:
-                line = sys.stdin.readline()
-                if not line:
+                chunk = os.read(fd, 65536)
+                if not chunk:
                     stdin_open = False
-                else:
-                    parts = line.split()
-                    if len(parts) == 2 and parts[0] == "spawn" and parts[1].isdigit():
-                        rid = int(parts[1])
-                        sys.stdout.flush()
-                        pid = os.fork()
-                        if pid == 0:
-                            code = 1
-                            try:
-                                code = _child(rid, connect, run_toml, out, log_dir)
-                            except BaseException:
-                                import traceback
-
-                                traceback.print_exc()
-                            finally:
-                                sys.stderr.flush()
-                                os._exit(code)
-                        children[pid] = rid
-                        say(f"pid {rid} {pid}")
-                    else:
-                        say(f"error unknown request {line.strip()!r}")
+                buf += chunk
+                *lines, buf = buf.split(b"\n")
         else:
             time.sleep(0.2)
+        for raw in lines:
+            parts = raw.decode(errors="replace").split()
+            if len(parts) == 2 and parts[0] == "spawn" and parts[1].isdigit():
+                rid = int(parts[1])
+                pid = os.fork()
+                if pid == 0:
+                    code = 1
+                    try:
+                        code = _child(rid, connect, run_toml, out, log_dir)
+                    except BaseException:
+                        import traceback
+
+                        traceback.print_exc()
+                    finally:
+                        sys.stderr.flush()
+                        os._exit(code)
+                children[pid] = rid
+                say(f"pid {rid} {pid}")
+            elif parts:
+                say(f"error unknown request {raw.decode(errors='replace')!r}")
         reap()
     return 0

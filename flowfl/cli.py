@@ -18,8 +18,12 @@ log = logging.getLogger("flowfl")
 
 
 def _add_zenoh(p: argparse.ArgumentParser, connect_required: bool = True) -> None:
-    p.add_argument("--connect", required=connect_required, metavar="ENDPOINT",
-                   help="Zenoh router endpoint, e.g. tcp/127.0.0.1:7447")
+    p.add_argument(
+        "--connect",
+        required=connect_required,
+        metavar="ENDPOINT",
+        help="Zenoh router endpoint, e.g. tcp/127.0.0.1:7447",
+    )
 
 
 def _add_exit_with(p: argparse.ArgumentParser) -> None:
@@ -54,13 +58,17 @@ def parse_ids(text: str) -> list[int]:
         try:
             lo, hi = int(a), int(b or a)
         except ValueError:
-            raise argparse.ArgumentTypeError(f"bad robot id list {text!r}: use e.g. 0-4,7") from None
+            raise argparse.ArgumentTypeError(
+                f"bad robot id list {text!r}: use e.g. 0-4,7"
+            ) from None
         ids.update(range(lo, hi + 1))
     return sorted(ids)
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="flowfl", description="Emulated robot swarm with federated learning.")
+    ap = argparse.ArgumentParser(
+        prog="flowfl", description="Emulated robot swarm with federated learning."
+    )
     ap.add_argument("--log-level", default="INFO")
     sub = ap.add_subparsers(dest="cmd", required=True)
 
@@ -70,11 +78,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=int)
     p.add_argument("--seed", type=int)
     p.add_argument("--robots", type=int)
-    p.add_argument("--set", action="append", default=[], metavar="SECTION.FIELD=VALUE",
-                   help="override a config field (repeatable)")
-    p.add_argument("--agents", type=parse_ids, metavar="IDS",
-                   help="robot ids to start here (default all; others join with `flowfl agent`)")
-    p.add_argument("--listen", metavar="ENDPOINT", help="router endpoint (overrides [zenoh] listen)")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="SECTION.FIELD=VALUE",
+        help="override a config field (repeatable)",
+    )
+    p.add_argument(
+        "--agents",
+        type=parse_ids,
+        metavar="IDS",
+        help="robot ids to start here (default all; others join with `flowfl agent`)",
+    )
+    p.add_argument(
+        "--listen", metavar="ENDPOINT", help="router endpoint (overrides [zenoh] listen)"
+    )
     p.add_argument("--no-progress", action="store_true")
 
     p = sub.add_parser("agent", help="run one robot process")
@@ -126,11 +145,17 @@ def _dispatch(args: argparse.Namespace) -> int:
 
         flog.setup("flowfl", args.log_level)
         overrides = list(args.set)
-        for name, field in (("steps", "run.steps"), ("seed", "run.seed"), ("robots", "run.robots"),
-                            ("listen", "zenoh.listen")):
+        for name, field in (
+            ("steps", "run.steps"),
+            ("seed", "run.seed"),
+            ("robots", "run.robots"),
+            ("listen", "zenoh.listen"),
+        ):
             value = getattr(args, name)
             if value is not None:
-                overrides.append(f"{field}={value!r}" if isinstance(value, str) else f"{field}={value}")
+                overrides.append(
+                    f"{field}={value!r}" if isinstance(value, str) else f"{field}={value}"
+                )
         cfg = config.load(args.config, overrides)
         return launch.up(cfg, args.out, args.agents, progress=not args.no_progress)
     if args.cmd == "agent":

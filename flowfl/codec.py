@@ -57,7 +57,9 @@ def _float(v: Any, what: str) -> float:
 
 def _list(v: Any, what: str, n: int | None = None) -> list:
     if not isinstance(v, list) or (n is not None and len(v) != n):
-        raise MessageError(f"{what}: expected a list{'' if n is None else f' of {n}'}, got {v!r:.60}")
+        raise MessageError(
+            f"{what}: expected a list{'' if n is None else f' of {n}'}, got {v!r:.60}"
+        )
     return v
 
 
@@ -73,7 +75,9 @@ def encode_array(a: np.ndarray) -> list:
     return [a.dtype.str, list(a.shape), a.tobytes()]
 
 
-def decode_array(v: Any, what: str, dtype: str | None = None, shape: tuple | None = None) -> np.ndarray:
+def decode_array(
+    v: Any, what: str, dtype: str | None = None, shape: tuple | None = None
+) -> np.ndarray:
     """Decode [dtype, shape, bytes]; check dtype and shape when given (None in shape = any)."""
     dt, shp, raw = _list(v, what, 3)
     try:
@@ -84,7 +88,8 @@ def decode_array(v: Any, what: str, dtype: str | None = None, shape: tuple | Non
         raise MessageError(f"{what}: dtype {dt!r} not accepted")
     dims = tuple(_int(x, f"{what} shape") for x in _list(shp, f"{what} shape"))
     if shape is not None and (
-        len(dims) != len(shape) or any(s is not None and s != x for s, x in zip(shape, dims, strict=True))
+        len(dims) != len(shape)
+        or any(s is not None and s != x for s, x in zip(shape, dims, strict=True))
     ):
         raise MessageError(f"{what}: shape {dims} does not match {shape}")
     raw = _bytes(raw, what)
@@ -123,14 +128,29 @@ def decode_view(data: bytes) -> View:
     if len(nb) % 3:
         raise MessageError("view.neighbours: length is not a multiple of 3")
     neighbours = tuple(
-        Neighbour(_int(nb[i], "neighbour.id"), _float(nb[i + 1], "neighbour.x"), _float(nb[i + 2], "neighbour.y"))
+        Neighbour(
+            _int(nb[i], "neighbour.id"),
+            _float(nb[i + 1], "neighbour.x"),
+            _float(nb[i + 2], "neighbour.y"),
+        )
         for i in range(0, len(nb), 3)
     )
+    ids = [n.id for n in neighbours]
+    if len(set(ids)) != len(ids) or robot in ids:
+        raise MessageError(f"view.neighbours: repeated ids or the robot itself in {ids}")
     so = _list(o[5], "view.sensors", 6)
-    prox = tuple(_float(x, "sensors.proximity") for x in _list(so[0], "sensors.proximity", N_PROXIMITY))
+    prox = tuple(
+        _float(x, "sensors.proximity") for x in _list(so[0], "sensors.proximity", N_PROXIMITY)
+    )
     if not isinstance(so[3], bool) or not isinstance(so[4], bool):
         raise MessageError("view.sensors: on_nest and carrying must be booleans")
-    sensors = Sensors(prox, (_float(so[1], "light.x"), _float(so[2], "light.y")), so[3], so[4], _int(so[5], "zone", -1))
+    sensors = Sensors(
+        prox,
+        (_float(so[1], "light.x"), _float(so[2], "light.y")),
+        so[3],
+        so[4],
+        _int(so[5], "zone", -1),
+    )
     inbox = tuple(
         Packet(_int(p[0], "packet.sender"), _bytes(p[1], "packet.payload"))
         for p in (_list(x, "view.inbox[]", 2) for x in _list(o[6], "view.inbox"))
@@ -152,7 +172,12 @@ def decode_sample(v: Any) -> Sample:
     xy = decode_array(o[3], "sample.xy", "<f8", (None, 2))
     if not np.isfinite(xy).all():
         raise MessageError("sample.xy holds NaN or infinite values")
-    return Sample(_int(o[0], "sample.observer"), _int(o[1], "sample.neighbour"), _int(o[2], "sample.start"), xy)
+    return Sample(
+        _int(o[0], "sample.observer"),
+        _int(o[1], "sample.neighbour"),
+        _int(o[2], "sample.start"),
+        xy,
+    )
 
 
 def encode_command(c: Command) -> bytes:

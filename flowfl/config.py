@@ -114,13 +114,13 @@ class Config:
         out: dict[str, dict[str, Any]] = {}
         for f in dataclasses.fields(self):
             sec = getattr(self, f.name)
-            out[f.name] = {
-                g.name: _plain(getattr(sec, g.name)) for g in dataclasses.fields(sec)
-            }
+            out[f.name] = {g.name: _plain(getattr(sec, g.name)) for g in dataclasses.fields(sec)}
         return out
 
     def replace(self, section: str, **changes: Any) -> Config:
-        return dataclasses.replace(self, **{section: dataclasses.replace(getattr(self, section), **changes)})
+        return dataclasses.replace(
+            self, **{section: dataclasses.replace(getattr(self, section), **changes)}
+        )
 
 
 def _plain(v: Any) -> Any:
@@ -156,7 +156,9 @@ def _check(source: str, section: str, name: str, typ: Any, value: Any) -> Any:
 
 def _validate(cfg: Config, source: str) -> None:
     def bad(section: str, name: str, why: str) -> ConfigError:
-        return ConfigError(f"{source}: [{section}] {name}: {why}, got {getattr(getattr(cfg, section), name)!r}")
+        return ConfigError(
+            f"{source}: [{section}] {name}: {why}, got {getattr(getattr(cfg, section), name)!r}"
+        )
 
     r = cfg.run
     try:
@@ -204,8 +206,10 @@ def _validate(cfg: Config, source: str) -> None:
         if len(a.placement) != r.robots:
             raise bad("arena", "placement", f"expected {r.robots} poses (one per robot)")
         for p in a.placement:
-            if not isinstance(p, tuple) or len(p) != 3 or not all(
-                isinstance(x, (int, float)) and not isinstance(x, bool) for x in p
+            if (
+                not isinstance(p, tuple)
+                or len(p) != 3
+                or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in p)
             ):
                 raise bad("arena", "placement", "expected [x, y, theta] numbers for each robot")
     if cfg.robot.max_speed < 0:
@@ -235,7 +239,9 @@ def from_dict(data: dict[str, Any], source: str = "<config>") -> Config:
         kwargs = {}
         for k, v in values.items():
             if k not in known:
-                raise ConfigError(f"{source}: [{sec_name}] {k}: unknown field; known: {', '.join(sorted(known))}")
+                raise ConfigError(
+                    f"{source}: [{sec_name}] {k}: unknown field; known: {', '.join(sorted(known))}"
+                )
             kwargs[k] = _check(source, sec_name, k, hints[k], v)
         sections[sec_name] = cls(**kwargs)
     cfg = Config(**sections)

@@ -56,7 +56,9 @@ def wait_for_port(endpoint: str, timeout_s: float, proc: subprocess.Popen) -> No
     t_end = time.monotonic() + timeout_s
     while time.monotonic() < t_end:
         if proc.poll() is not None:
-            raise TransportError(f"the router exited with code {proc.returncode} before listening on {endpoint}")
+            raise TransportError(
+                f"the router exited with code {proc.returncode} before listening on {endpoint}"
+            )
         try:
             with socket.create_connection((host, int(port)), timeout=0.2):
                 return
@@ -98,9 +100,11 @@ class Progress:
         step, steps, rate = st.get("step", 0), st.get("steps", 0), st.get("steps_per_s", 0.0)
         eta = (steps - step) / rate if rate > 0 else float("nan")
         eta_s = time.strftime("%H:%M:%S", time.gmtime(eta)) if eta == eta else "--:--:--"
-        line = (f"step {step}/{steps}  sim {st.get('sim_time', 0.0):.1f} s  {rate / 10:.1f}x real time "
-                f"({rate:.0f} steps/s)  robots {st.get('live', 0)}/{st.get('k', 0)}  "
-                f"samples {st.get('samples', 0)}")
+        line = (
+            f"step {step}/{steps}  sim {st.get('sim_time', 0.0):.1f} s  {rate / 10:.1f}x real time "
+            f"({rate:.0f} steps/s)  robots {st.get('live', 0)}/{st.get('k', 0)}  "
+            f"samples {st.get('samples', 0)}"
+        )
         if "rounds" in st:
             line += f"  rounds {st['rounds']}"
         return line + f"  ETA {eta_s}"
@@ -129,8 +133,9 @@ class Launch:
     def _popen(self, name: str, args: list[str], **kw) -> subprocess.Popen:
         logf = open(self.logs / f"{name}.log", "ab")  # noqa: SIM115 - the child owns it
         env = dict(os.environ, PYTHONUNBUFFERED="1")
-        proc = subprocess.Popen(args, stdout=kw.pop("stdout", logf), stderr=logf, start_new_session=True,
-                                env=env, **kw)
+        proc = subprocess.Popen(
+            args, stdout=kw.pop("stdout", logf), stderr=logf, start_new_session=True, env=env, **kw
+        )
         logf.close()
         self.procs[name] = proc
         return proc
@@ -141,15 +146,52 @@ class Launch:
         run_toml = self.out / rundir.RUN_TOML
         rundir.write_run_toml(run_toml, self.cfg.to_dict())
         me = str(os.getpid())
-        router = self._popen("router", _cli("router", "--listen", self.endpoint, "--lease-ms",
-                                            str(self.cfg.zenoh.lease_ms), "--exit-with", me))
+        router = self._popen(
+            "router",
+            _cli(
+                "router",
+                "--listen",
+                self.endpoint,
+                "--lease-ms",
+                str(self.cfg.zenoh.lease_ms),
+                "--exit-with",
+                me,
+            ),
+        )
         wait_for_port(self.endpoint, 15.0, router)
-        self._popen("world", _cli("world", "--config", str(run_toml), "--connect", self.endpoint,
-                                  "--out", str(self.out), "--exit-with", me))
+        self._popen(
+            "world",
+            _cli(
+                "world",
+                "--config",
+                str(run_toml),
+                "--connect",
+                self.endpoint,
+                "--out",
+                str(self.out),
+                "--exit-with",
+                me,
+            ),
+        )
         if self.agents:
-            tpl = self._popen("template", _cli("template", "--config", str(run_toml), "--connect", self.endpoint,
-                                               "--out", str(self.out), "--exit-with", me),
-                              stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, bufsize=1)
+            tpl = self._popen(
+                "template",
+                _cli(
+                    "template",
+                    "--config",
+                    str(run_toml),
+                    "--connect",
+                    self.endpoint,
+                    "--out",
+                    str(self.out),
+                    "--exit-with",
+                    me,
+                ),
+                stdin=subprocess.PIPE,
+                stdout=subprocess.PIPE,
+                text=True,
+                bufsize=1,
+            )
             threading.Thread(target=self._read_template, args=(tpl,), daemon=True).start()
             for rid in self.agents:
                 tpl.stdin.write(f"spawn {rid}\n")
@@ -170,15 +212,20 @@ class Launch:
                 rid, code = int(parts[1]), int(parts[2])
                 self.robot_exits[rid] = code
                 if code != 0:
-                    log.warning("robot %d exited with code %d (see %s)", rid, code,
-                                self.logs / f"robot-{rid}.log")
+                    log.warning(
+                        "robot %d exited with code %d (see %s)",
+                        rid,
+                        code,
+                        self.logs / f"robot-{rid}.log",
+                    )
             elif parts and parts[0] == "error":
                 log.error("template: %s", line.strip())
         self._spawned.set()
 
     def write_processes(self) -> None:
         data = {
-            "endpoint": self.endpoint, "launcher": os.getpid(),
+            "endpoint": self.endpoint,
+            "launcher": os.getpid(),
             **{name: p.pid for name, p in self.procs.items()},
             "robots": {str(k): v for k, v in sorted(self.robot_pids.items())},
         }
@@ -205,8 +252,12 @@ class Launch:
                     break
                 for name in ("router",):
                     if self.procs[name].poll() is not None:
-                        log.error("the %s exited with code %d (see %s)", name, self.procs[name].returncode,
-                                  self.logs / f"{name}.log")
+                        log.error(
+                            "the %s exited with code %d (see %s)",
+                            name,
+                            self.procs[name].returncode,
+                            self.logs / f"{name}.log",
+                        )
                         stop.set()
         if progress:
             progress.close()
@@ -272,7 +323,9 @@ def _wait(proc: subprocess.Popen, timeout_s: float = STOP_GRACE_S) -> int | None
         return proc.wait()
 
 
-def up(cfg: Config, out: Path | None = None, agents: list[int] | None = None, progress: bool = True) -> int:
+def up(
+    cfg: Config, out: Path | None = None, agents: list[int] | None = None, progress: bool = True
+) -> int:
     """Run `cfg` to the end (or Ctrl-C); return 0 if the world finished cleanly."""
     out = out or default_out(cfg)
     launch = Launch(cfg, out, agents)
@@ -282,8 +335,11 @@ def up(cfg: Config, out: Path | None = None, agents: list[int] | None = None, pr
     try:
         log.info("run directory: %s", out)
         launch.start()
-        log.info("router on %s; robots join from other hosts with: flowfl agent --connect %s --id N",
-                 launch.endpoint, launch.endpoint)
+        log.info(
+            "router on %s; robots join from other hosts with: flowfl agent --connect %s --id N",
+            launch.endpoint,
+            launch.endpoint,
+        )
         code = launch.watch(stop, Progress() if progress else None)
         if stop.is_set():
             log.info("stopping (Ctrl-C)")

@@ -38,7 +38,9 @@ class Drops:
         self.counts[reason] += 1
         n = self.counts[reason]
         if n == 1 or n % 100 == 0:
-            self._log.warning("dropped %s (%d so far)%s", reason, n, f": {detail}" if detail else "")
+            self._log.warning(
+                "dropped %s (%d so far)%s", reason, n, f": {detail}" if detail else ""
+            )
 
     @property
     def total(self) -> int:

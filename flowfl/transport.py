@@ -69,30 +69,46 @@ def zenoh_config(
 class ZenohBus:
     """A Zenoh session behind the Bus protocol. Use as a context manager."""
 
-    def __init__(self, connect: str | None = None, listen: str | None = None, mode: str = "client",
-                 lease_ms: int = 1000, connect_timeout_ms: int = 3000) -> None:
+    def __init__(
+        self,
+        connect: str | None = None,
+        listen: str | None = None,
+        mode: str = "client",
+        lease_ms: int = 1000,
+        connect_timeout_ms: int = 3000,
+    ) -> None:
         import zenoh
 
         self._z = zenoh
         self.endpoint = connect or listen or ""
         try:
             self._session = zenoh.open(
-                zenoh_config(mode, listen=listen, connect=connect, lease_ms=lease_ms,
-                             connect_timeout_ms=connect_timeout_ms)
+                zenoh_config(
+                    mode,
+                    listen=listen,
+                    connect=connect,
+                    lease_ms=lease_ms,
+                    connect_timeout_ms=connect_timeout_ms,
+                )
             )
         except zenoh.ZError as exc:
             where = connect or listen
             raise TransportError(
                 f"cannot {'reach the Zenoh router at' if connect else 'listen on'} {where}: {exc}. "
-                + ("Is `flowfl up` running, and is the address right?" if connect else
-                   "Is the port taken? Pick another with [zenoh] listen.")
+                + (
+                    "Is `flowfl up` running, and is the address right?"
+                    if connect
+                    else "Is the port taken? Pick another with [zenoh] listen."
+                )
             ) from None
         self._entities: list = []  # keep every declared entity alive (tokens vanish when GC'd)
         self._lock = threading.Lock()
         self._closed = False
 
     def publisher(self, key: str):
-        pub = self._session.declare_publisher(key, congestion_control=self._z.CongestionControl.BLOCK)
+        pub = self._session.declare_publisher(
+            key, congestion_control=self._z.CongestionControl.BLOCK
+        )
         self._entities.append(pub)
         return pub
 

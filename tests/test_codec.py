@@ -15,7 +15,9 @@ from flowfl.messages import Command, Neighbour, Packet, Sample, Sensors, View
 
 def a_view(**kw) -> View:
     base = dict(
-        step=12, robot=3, pose=(0.5, -1.25, 3.0),
+        step=12,
+        robot=3,
+        pose=(0.5, -1.25, 3.0),
         neighbours=(Neighbour(1, 0.25, -0.5), Neighbour(7, 1.5, 0.0)),
         sensors=Sensors(tuple(float(i) / 8 for i in range(8)), (0.1, -0.2), True, False, 2),
         inbox=(Packet(1, b"abc"), Packet(7, b"\x00" * 100)),
@@ -27,8 +29,13 @@ def a_view(**kw) -> View:
 
 def a_command(**kw) -> Command:
     xy = np.arange(200, dtype=np.float64).reshape(100, 2) / 7.0
-    base = dict(step=12, robot=3, wheels=(0.05, -0.05), broadcast=(b"x", b"yz"),
-                samples=(Sample(3, 1, 0, xy), Sample(3, 7, 5, xy + 1)))
+    base = dict(
+        step=12,
+        robot=3,
+        wheels=(0.05, -0.05),
+        broadcast=(b"x", b"yz"),
+        samples=(Sample(3, 1, 0, xy), Sample(3, 7, 5, xy + 1)),
+    )
     base.update(kw)
     return Command(**base)
 
@@ -71,7 +78,14 @@ def test_view_is_not_a_command():
         ["cmd", 1, 2, [0.0, 0.0], [], [[2, 1, 0, ["<f8", [100, 2], b"short"]]]],  # wrong byte count
         ["cmd", 1, 2, [0.0, 0.0], [], [[2, 1, 0, ["<f8", [100, 3], b"\0" * 2400]]]],  # wrong shape
         ["cmd", 1, 2, [0.0, 0.0], [], [[5, 1, 0, ["<f8", [1, 2], b"\0" * 16]]]],  # another observer
-        ["cmd", 1, 2, [0.0, 0.0], [], [[2, 1, 0, ["<f8", [1, 2], np.array([np.nan, 0]).tobytes()]]]],
+        [
+            "cmd",
+            1,
+            2,
+            [0.0, 0.0],
+            [],
+            [[2, 1, 0, ["<f8", [1, 2], np.array([np.nan, 0]).tobytes()]]],
+        ],
         ["cmd", True, 2, [0.0, 0.0], [], []],
         {"cmd": 1},
         [],
@@ -85,7 +99,12 @@ def test_bad_commands_raise_message_error(obj):
 @given(st.binary(max_size=300))
 @settings(max_examples=300, deadline=None)
 def test_garbage_never_raises_anything_but_message_error(data):
-    for decode in (codec.decode_view, codec.decode_command, codec.decode_status, codec.decode_beacon):
+    for decode in (
+        codec.decode_view,
+        codec.decode_command,
+        codec.decode_status,
+        codec.decode_beacon,
+    ):
         try:
             decode(data)
         except MessageError:

@@ -42,7 +42,10 @@ def write(tmp_path, text):
         ("[clock]\nmode = 'fast'\n", "[clock] mode"),
         ("[nope]\nx = 1\n", "unknown section [nope]"),
         ("[run]\nrobotz = 3\n", "[run] robotz: unknown field"),
-        ("[run]\nrobots = 2\n[arena]\nplacement = [[0, 0, 0]]\n", "[arena] placement: expected 2 poses"),
+        (
+            "[run]\nrobots = 2\n[arena]\nplacement = [[0, 0, 0]]\n",
+            "[arena] placement: expected 2 poses",
+        ),
         ("[run]\nname = 'a/b'\n", "[run] name"),
         ("[run\n", "not valid TOML"),
     ],

@@ -11,6 +11,7 @@ the physics. Robots are noticed dead through their liveliness tokens; a dead rob
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import queue
@@ -71,7 +72,7 @@ def arena_params(cfg: Config) -> ArenaParams:
         n_boxes=None if a.boxes < 0 else a.boxes,
         n_cylinders=None if a.cylinders < 0 else a.cylinders,
         n_food=None if a.food < 0 else a.food,
-        placement=[tuple(float(x) for x in p) for p in a.placement] or None,
+        placement=tuple(tuple(float(x) for x in p) for p in a.placement) or None,
     )
 
 
@@ -107,6 +108,7 @@ class World:
         self.radio = Radio(
             radius=cfg.radio.range, loss=cfg.radio.loss, delay_steps=cfg.radio.delay_steps,
             rng=np.random.default_rng([r.seed, 2]), max_payload=cfg.radio.max_payload,
+            classify=lambda payload: codec.payload_tag(payload) or "unknown",
         )
         self.members = Membership(self.k)
         self.drops = Drops(log)
@@ -290,6 +292,8 @@ class World:
                 now = self.clock()
                 if now >= next_status:
                     self._publish_status(now)
+                    for f in (traj, graph, posef):
+                        f.flush()  # a crash of the world loses at most this period's rows
                     next_status = now + STATUS_PERIOD_S
             else:
                 self.step = cfg.run.steps
@@ -308,7 +312,7 @@ class World:
             "samples": self.samples_written, "live_at_end": sorted(self.members.live),
             "membership": self.members.events, "late_commands": self.late_commands,
             "missed_answers": self.missed, "dropped": self.drops.as_dict(),
-            "radio": self.radio.stats().__dict__ if hasattr(self.radio.stats(), "__dict__") else self.radio.stats(),
+            "radio": dataclasses.asdict(self.radio.stats()),
         }
         (self.out / "world.json").write_text(json.dumps(summary, indent=1, default=str))
         log.info("done: %d steps in %.1f s (%.1f steps/s), %d samples, dropped %s",

@@ -1,0 +1,199 @@
+"""Data-driven barrier on the virtual stigmergy (paper Section IV-A, Algorithm 1).
+
+A robot that has collected its *quota* of samples marks itself ready for a round. Following
+Buzz's barrier idiom, each robot writes its own key `barrier/{round}/{robot}` (value `READY`), so
+barrier writes never conflict and the ready list of a round is the set of such keys a replica
+holds; flooding them is Algorithm 1's `on_barrier_update`. A round is *reached* on a robot when
+its replica holds at least `quorum` ready robots.
+
+- Learners: every robot that marked ready for a round is a learner of that round (a robot that
+  marks ready late, before it heard the quorum was reached, still learns in that round).
+- Current round: a robot knows the swarm's current round as the highest round whose barrier
+  holds a quorum in its replica (0 before the first round). Non-learners learn of the round
+  advancing this way, from the flooded barrier keys; a robot that reaches its quota marks ready
+  for `next_round` = current round + 1. Rounds are numbered from 1.
+
+Every stigmergy key flowfl uses (barrier and model weights) is built and parsed here.
+"""
+
+from __future__ import annotations
+
+from decimal import ROUND_HALF_UP, Decimal
+
+from flowfl.messages import RobotId
+from flowfl.stigmergy import Stigmergy
+
+__all__ = [
+    "BARRIER",
+    "NO_ROUND",
+    "READY",
+    "WEIGHTS",
+    "Barrier",
+    "barrier_key",
+    "barrier_prefix",
+    "parse_barrier_key",
+    "parse_weights_key",
+    "quorum_for",
+    "round_of_key",
+    "weights_key",
+    "weights_prefix",
+]
+
+BARRIER = "barrier"
+WEIGHTS = "weights"
+READY = b"1"
+"""Value of a barrier key: the writer is ready for that round."""
+NO_ROUND = 0
+"""The current round before any quorum was reached."""
+
+
+# -- keys -----------------------------------------------------------------------------------
+
+
+def _check(round: int, robot: RobotId | None = None) -> None:
+    if isinstance(round, bool) or not isinstance(round, int) or round < 1:
+        raise ValueError(f"rounds are ints >= 1, got {round!r}")
+    if robot is not None and (isinstance(robot, bool) or not isinstance(robot, int) or robot < 0):
+        raise ValueError(f"robot ids are ints >= 0, got {robot!r}")
+
+
+def barrier_prefix(round: int) -> str:
+    """Return the prefix of the barrier keys of `round`."""
+    _check(round)
+    return f"{BARRIER}/{round}/"
+
+
+def barrier_key(round: int, robot: RobotId) -> str:
+    """Return the key `robot` writes to mark itself ready for `round`."""
+    _check(round, robot)
+    return f"{BARRIER}/{round}/{robot}"
+
+
+def weights_prefix(round: int) -> str:
+    """Return the prefix of the weight keys learners write at the end of `round`."""
+    _check(round)
+    return f"{WEIGHTS}/{round}/"
+
+
+def weights_key(round: int, robot: RobotId) -> str:
+    """Return the key under which learner `robot` shares its weights of `round`."""
+    _check(round, robot)
+    return f"{WEIGHTS}/{round}/{robot}"
+
+
+def _parse_natural(text: str) -> int | None:
+    """Parse a canonical decimal natural number ("0", "12"; not "012", "+1", " 1")."""
+    if not text.isascii() or not text.isdigit() or (len(text) > 1 and text[0] == "0"):
+        return None
+    return int(text)
+
+
+def _parse(key: str, kind: str) -> tuple[int, RobotId] | None:
+    parts = key.split("/") if isinstance(key, str) else []
+    if len(parts) != 3 or parts[0] != kind:
+        return None
+    round, robot = _parse_natural(parts[1]), _parse_natural(parts[2])
+    if round is None or robot is None or round < 1:
+        return None
+    return round, robot
+
+
+def parse_barrier_key(key: str) -> tuple[int, RobotId] | None:
+    """Return (round, robot) of a barrier key, or None if `key` is not one."""
+    return _parse(key, BARRIER)
+
+
+def parse_weights_key(key: str) -> tuple[int, RobotId] | None:
+    """Return (round, robot) of a weights key, or None if `key` is not one."""
+    return _parse(key, WEIGHTS)
+
+
+def round_of_key(key: str) -> int | None:
+    """Return the round of a barrier or weights key, or None for any other key."""
+    parsed = parse_barrier_key(key) or parse_weights_key(key)
+    return None if parsed is None else parsed[0]
+
+
+# -- quorum ---------------------------------------------------------------------------------
+
+
+def quorum_for(q_f: float, k: int) -> int:
+    """Return the quorum: max(1, round(q_F * K)), rounding halves up (not Python's banker's).
+
+    The product is taken in decimal on `q_f`'s shortest repr, so that 0.29 * 50 gives 15 (in
+    binary floating point the product is 14.4999...).
+    """
+    if isinstance(k, bool) or not isinstance(k, int) or k < 1:
+        raise ValueError(f"the swarm size K is an int >= 1, got {k!r}")
+    if not 0.0 <= q_f <= 1.0:
+        raise ValueError(f"the quorum fraction q_F is in [0, 1], got {q_f!r}")
+    product = Decimal(repr(float(q_f))) * k
+    return max(1, int(product.quantize(Decimal(1), rounding=ROUND_HALF_UP)))
+
+
+# -- barrier --------------------------------------------------------------------------------
+
+
+class Barrier:
+    """Algorithm 1's barrier, read from and written to one robot's stigmergy replica."""
+
+    def __init__(self, stigmergy: Stigmergy) -> None:
+        self.stigmergy = stigmergy
+
+    @property
+    def robot(self) -> RobotId:
+        """Return the id of the robot owning the replica."""
+        return self.stigmergy.robot
+
+    def mark_ready(self, round: int) -> bool:
+        """Mark this robot ready for `round` (Algorithm 1's barrier_ready); False if it was."""
+        key = barrier_key(round, self.robot)
+        local = self.stigmergy.peek(key)
+        if local is not None and local.value == READY and local.writer == self.robot:
+            return False
+        self.stigmergy.put(key, READY)
+        return True
+
+    def ready(self, round: int) -> frozenset[RobotId]:
+        """Return the robots the local replica holds as ready for `round` (the learners)."""
+        prefix = barrier_prefix(round)
+        robots = set()
+        for key, entry in self.stigmergy.items(prefix).items():
+            parsed = parse_barrier_key(key)
+            if parsed is not None and entry.value == READY:
+                robots.add(parsed[1])
+        return frozenset(robots)
+
+    def reached(self, round: int, quorum: int) -> bool:
+        """Tell whether the local replica holds at least `quorum` robots ready for `round`."""
+        return len(self.ready(round)) >= quorum
+
+    def rounds(self) -> dict[int, frozenset[RobotId]]:
+        """Return every round the local replica holds barrier keys for, with its ready robots."""
+        found: dict[int, set[RobotId]] = {}
+        for key, entry in self.stigmergy.items(f"{BARRIER}/").items():
+            parsed = parse_barrier_key(key)
+            if parsed is not None and entry.value == READY:
+                found.setdefault(parsed[0], set()).add(parsed[1])
+        return {r: frozenset(found[r]) for r in sorted(found)}
+
+    def current_round(self, quorum: int) -> int:
+        """Return the highest round whose quorum the local replica holds, or NO_ROUND."""
+        reached = [r for r, robots in self.rounds().items() if len(robots) >= quorum]
+        return max(reached, default=NO_ROUND)
+
+    def next_round(self, quorum: int) -> int:
+        """Return the round a robot that reaches its quota now marks itself ready for."""
+        return self.current_round(quorum) + 1
+
+    def prune_before(self, round: int) -> int:
+        """Forget, locally, the barrier and weight keys of rounds before `round`.
+
+        Keep `round` at most the current round, or the current round is lost with its keys.
+        """
+        return self.stigmergy.forget(lambda key: _older(key, round))
+
+
+def _older(key: str, round: int) -> bool:
+    r = round_of_key(key)
+    return r is not None and r < round

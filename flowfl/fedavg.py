@@ -1,0 +1,134 @@
+"""Model aggregation: FedAvg (McMahan et al., 2017), as the paper uses it (Section IV-A).
+
+The new global weights are the average of the learners' flat weight vectors, each weighted by the
+number of samples n_k it trained on; the federated loss is the same weighted mean of the
+learners' losses (Eq. 2). Pure numpy: the server and every Flow-FL learner call the same code.
+
+A learner never averages what it cannot trust: `aggregate` checks each update against the
+expected weight-vector size first and counts the rejects with a reason instead of raising.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from numbers import Integral, Real
+from types import MappingProxyType
+
+import numpy as np
+
+from flowfl.messages import RobotId
+
+#: The dtype of flat weight vectors on the wire and in the models.
+WEIGHT_DTYPE = np.dtype(np.float32)
+
+
+def fedavg(updates: Sequence[tuple[np.ndarray, int]]) -> np.ndarray:
+    """Average flat weight vectors weighted by sample counts (float64 sums, float32 result).
+
+    The updates are summed in a canonical order (by count, then by bytes), so the result is
+    bit-identical whatever order they arrived in: every robot holding the same set of updates
+    computes the same global weights. Raise ValueError on no update, mismatched shapes, a
+    negative count or a zero total; `aggregate` is the checked entry point.
+    """
+    if not updates:
+        raise ValueError("fedavg needs at least one update")
+    shape = np.shape(updates[0][0])
+    arrays: list[tuple[int, bytes, np.ndarray]] = []
+    for weights, n in updates:
+        w = np.asarray(weights, dtype=np.float64)
+        if w.shape != shape:
+            raise ValueError(f"update of shape {w.shape} does not match {shape}")
+        if n < 0:
+            raise ValueError(f"negative sample count {n}")
+        arrays.append((int(n), w.tobytes(), w))
+    total = sum(n for n, _, _ in arrays)
+    if total <= 0:
+        raise ValueError("the sample counts sum to zero")
+    arrays.sort(key=lambda t: (t[0], t[1]))
+    acc = np.zeros(shape, dtype=np.float64)
+    for n, _, w in arrays:
+        acc += n * w
+    return (acc / total).astype(WEIGHT_DTYPE)
+
+
+def validate_update(weights: object, n_samples: object, expected_size: int) -> str | None:
+    """Return why an update (flat weights, sample count) must not be averaged, or None if sound."""
+    if not isinstance(weights, np.ndarray):
+        return f"weights are a {type(weights).__name__}, not a numpy array"
+    if weights.dtype != WEIGHT_DTYPE:
+        return f"weights have dtype {weights.dtype}, expected {WEIGHT_DTYPE}"
+    if weights.ndim != 1:
+        return f"weights have shape {weights.shape}, expected a flat vector"
+    if weights.size != expected_size:
+        return f"weights have {weights.size} values, expected {expected_size}"
+    if isinstance(n_samples, bool) or not isinstance(n_samples, Integral):
+        return f"sample count {n_samples!r} is not an integer"
+    if n_samples <= 0:
+        return f"sample count {n_samples} is not positive"
+    if not np.isfinite(weights).all():
+        return "weights hold NaN or infinite values"
+    return None
+
+
+@dataclass(frozen=True)
+class AggregateResult:
+    """What a learner made of the updates it held."""
+
+    weights: np.ndarray | None
+    """The averaged flat weights, or None if no update was valid."""
+    used: tuple[RobotId, ...]
+    """Ids of the updates averaged, sorted."""
+    rejected: Mapping[RobotId, str] = field(default_factory=lambda: MappingProxyType({}))
+    """Id -> reason, for every update left out (read-only)."""
+    total_samples: int = 0
+    """Sum of the sample counts of the used updates."""
+
+
+def aggregate(
+    updates: Mapping[RobotId, tuple[np.ndarray, int]], expected_size: int
+) -> AggregateResult:
+    """Validate each robot's update and FedAvg the valid ones; never raise on a bad update."""
+    good: list[tuple[RobotId, np.ndarray, int]] = []
+    rejected: dict[RobotId, str] = {}
+    for robot in sorted(updates):
+        try:
+            weights, n_samples = updates[robot]
+        except (TypeError, ValueError):
+            rejected[robot] = "update is not a (weights, sample count) pair"
+            continue
+        reason = validate_update(weights, n_samples, expected_size)
+        if reason is None:
+            good.append((robot, weights, int(n_samples)))
+        else:
+            rejected[robot] = reason
+    weights = fedavg([(w, n) for _, w, n in good]) if good else None
+    return AggregateResult(
+        weights=weights,
+        used=tuple(robot for robot, _, _ in good),
+        rejected=MappingProxyType(rejected),
+        total_samples=sum(n for _, _, n in good),
+    )
+
+
+def federated_loss(losses: Sequence[tuple[float, int]]) -> float:
+    """Return the paper's Eq. 2: sum_k (n_k / n) * L_k over (loss L_k, sample count n_k) pairs.
+
+    Pairs with n_k = 0 carry no weight and are skipped even if their loss is NaN (a learner
+    without validation samples). Return NaN if no pair has a positive count; raise ValueError on
+    a negative count.
+    """
+    total = 0
+    terms: list[float] = []
+    for loss, n in losses:
+        if not isinstance(loss, Real) or isinstance(n, bool) or not isinstance(n, Integral):
+            raise ValueError(f"expected (float loss, int count), got ({loss!r}, {n!r})")
+        if n < 0:
+            raise ValueError(f"negative sample count {n}")
+        if n > 0:
+            total += int(n)
+            terms.append(int(n) * float(loss))
+    if total == 0:
+        return float("nan")
+    return math.fsum(terms) / total

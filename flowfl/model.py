@@ -1,0 +1,334 @@
+"""The trajectory forecaster of the paper (Section IV-A, "ML model architecture").
+
+One LSTM layer (16 units, no returned sequences: only the last hidden state) over the 32
+observed (x, y) positions of a neighbour, dropout 0.2, and a dense layer to 96 values reshaped to
+48 predicted (x, y) positions. MSE loss, RMSProp. Each learner trains one local epoch per round on
+its own samples, split in time 80/20 into training and validation (Section V, "Dataset split").
+
+Weights travel as one flat float32 vector in the order of `WeightSpec`; `initial_weights` gives
+the common starting point every robot derives from a shared seed, and `Trainer` turns
+(global weights, local samples) into (new weights, training loss).
+
+Departures from the authors' TensorFlow scripts, on purpose:
+- No masking layer: the scripts mask the value -10 for padding, but a recorded sample is always
+  complete (an interrupted trajectory is dropped), so there is nothing to mask.
+- torch's LSTM has two bias vectors per gate where Keras has one, so the flat vector holds 2,912
+  values (hidden 16) instead of Keras's 2,848. The model computes the same function family.
+- Initial weights follow Keras's defaults (Glorot-uniform input and dense kernels, orthogonal
+  recurrent kernel, zero biases with forget-gate bias 1), drawn with numpy so that they do not
+  depend on torch's random streams.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from functools import cache
+
+import numpy as np
+import torch
+from torch import nn
+
+from flowfl.messages import Sample
+
+#: Observed steps fed to the LSTM (3.2 s at 10 steps per second).
+OBSERVED = 32
+#: Predicted steps (4.8 s).
+PREDICTED = 48
+#: Defaults of the paper's text (the released scripts used 32 LSTM units).
+HIDDEN = 16
+DROPOUT = 0.2
+#: Keras's RMSprop defaults, which the scripts used (`optimizer='rmsprop'`).
+LEARNING_RATE = 1e-3
+RMSPROP_RHO = 0.9
+RMSPROP_EPSILON = 1e-7
+BATCH_SIZE = 32
+
+
+class Forecaster(nn.Module):
+    """LSTM encoder + dense decoder: (N, observed, 2) positions -> (N, predicted, 2) positions."""
+
+    def __init__(
+        self,
+        hidden: int = HIDDEN,
+        dropout: float = DROPOUT,
+        observed: int = OBSERVED,
+        predicted: int = PREDICTED,
+    ) -> None:
+        super().__init__()
+        if hidden < 1 or observed < 1 or predicted < 1:
+            raise ValueError("hidden, observed and predicted must be positive")
+        if not 0.0 <= dropout < 1.0:
+            raise ValueError(f"dropout must be in [0, 1), got {dropout}")
+        self.hidden = hidden
+        self.dropout = dropout
+        self.observed = observed
+        self.predicted = predicted
+        self.lstm = nn.LSTM(input_size=2, hidden_size=hidden, batch_first=True)
+        self.dense = nn.Linear(hidden, predicted * 2)
+
+    def forward(self, x: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+        """Predict; in training mode draw the dropout mask from `generator` (global RNG if None).
+
+        Dropout is written out rather than taken from `nn.Dropout` so that its mask comes from
+        an explicit generator: a seeded epoch then repeats exactly without touching torch's
+        global random state.
+        """
+        _, (h, _) = self.lstm(x)
+        last = h[-1]
+        if self.training and self.dropout > 0.0:
+            keep = 1.0 - self.dropout
+            mask = torch.rand(last.shape, generator=generator, dtype=last.dtype) < keep
+            last = last * mask / keep
+        return self.dense(last).reshape(-1, self.predicted, 2)
+
+
+@dataclass(frozen=True)
+class WeightSpec:
+    """Names and shapes of the parameters, in the order they sit in a flat weight vector."""
+
+    names: tuple[str, ...]
+    shapes: tuple[tuple[int, ...], ...]
+
+    @property
+    def size(self) -> int:
+        """Total number of values in a flat vector."""
+        return sum(math.prod(s) for s in self.shapes)
+
+    @classmethod
+    def of(cls, model: nn.Module) -> WeightSpec:
+        """Read the spec of a model."""
+        params = list(model.named_parameters())
+        return cls(tuple(n for n, _ in params), tuple(tuple(p.shape) for _, p in params))
+
+    def check(self, flat: np.ndarray) -> None:
+        """Raise ValueError unless `flat` is a 1-D vector of `size` values."""
+        if flat.ndim != 1 or flat.size != self.size:
+            raise ValueError(
+                f"flat weights have shape {flat.shape}, expected ({self.size},) for {self.names}"
+            )
+
+
+@cache
+def weight_spec(hidden: int = HIDDEN, predicted: int = PREDICTED) -> WeightSpec:
+    """Return the spec of a `Forecaster` with these sizes (2,912 values for the defaults)."""
+    return WeightSpec.of(Forecaster(hidden=hidden, predicted=predicted))
+
+
+def flatten(model: nn.Module) -> np.ndarray:
+    """Copy a model's parameters into one flat float32 vector (order: `WeightSpec.of(model)`)."""
+    with torch.no_grad():
+        parts = [p.detach().reshape(-1).numpy() for p in model.parameters()]
+    return np.concatenate(parts).astype(np.float32, copy=False)
+
+
+def load_flat(model: nn.Module, flat: np.ndarray) -> None:
+    """Copy a flat vector into a model's parameters; raise ValueError if its size is wrong."""
+    flat = np.asarray(flat)
+    WeightSpec.of(model).check(flat)
+    source = torch.from_numpy(np.ascontiguousarray(flat, dtype=np.float32))
+    offset = 0
+    with torch.no_grad():
+        for p in model.parameters():
+            n = p.numel()
+            p.copy_(source[offset : offset + n].reshape(p.shape))
+            offset += n
+
+
+def initial_weights(seed: int, hidden: int = HIDDEN, predicted: int = PREDICTED) -> np.ndarray:
+    """Draw the common initial flat weights from `seed` (numpy only: same seed, same bits).
+
+    Keras's default initialisation, which the authors' model started from: Glorot-uniform
+    kernels, an orthogonal recurrent kernel, zero biases except 1 on the forget gate (carried by
+    `bias_ih`; `bias_hh` stays 0). torch's gate order (input, forget, cell, output) is Keras's.
+    """
+    rng = np.random.default_rng(seed)
+    spec = weight_spec(hidden, predicted)
+    parts: dict[str, np.ndarray] = {}
+    for name, shape in zip(spec.names, spec.shapes, strict=True):
+        if name == "lstm.weight_hh_l0":
+            parts[name] = _orthogonal(rng, shape)
+        elif name.endswith("weight_ih_l0") or name == "dense.weight":
+            fan_out, fan_in = shape
+            limit = math.sqrt(6.0 / (fan_in + fan_out))
+            parts[name] = rng.uniform(-limit, limit, size=shape)
+        else:
+            parts[name] = np.zeros(shape)
+    parts["lstm.bias_ih_l0"][hidden : 2 * hidden] = 1.0
+    flat = np.concatenate([parts[n].reshape(-1) for n in spec.names]).astype(np.float32)
+    spec.check(flat)
+    return flat
+
+
+def _orthogonal(rng: np.random.Generator, shape: tuple[int, ...]) -> np.ndarray:
+    """Draw a matrix with orthonormal columns (rows >= columns), as Keras's Orthogonal does."""
+    rows, cols = shape
+    a = rng.standard_normal((max(rows, cols), min(rows, cols)))
+    q, r = np.linalg.qr(a)
+    q = q * np.sign(np.diag(r))
+    return q if rows >= cols else q.T
+
+
+def windows(
+    samples: Sequence[Sample], observed: int = OBSERVED, predicted: int = PREDICTED
+) -> tuple[np.ndarray, np.ndarray]:
+    """Cut each sample into model input X = xy[:32] and target Y = xy[32:80] (float32).
+
+    One window per sample, taken from its start, as the authors' scripts do: the sample is
+    expressed in the observer's frame fixed at its first step, so the observed part is the part
+    closest in time to that frame, and one window per trajectory keeps a learner's sample count
+    n_k (the FedAvg weight) equal to its number of trajectories. A 100-step sample leaves its
+    last 20 steps unused. Raise ValueError for a sample shorter than observed + predicted (80).
+    """
+    need = observed + predicted
+    xs, ys = [], []
+    for s in samples:
+        xy = np.asarray(s.xy)
+        if xy.ndim != 2 or xy.shape[1] != 2:
+            raise ValueError(f"sample xy must have shape (length, 2), got {xy.shape}")
+        if xy.shape[0] < need:
+            raise ValueError(f"sample has {xy.shape[0]} steps, a window needs {need}")
+        xs.append(xy[:observed])
+        ys.append(xy[observed:need])
+    if not xs:
+        return np.zeros((0, observed, 2), np.float32), np.zeros((0, predicted, 2), np.float32)
+    return np.stack(xs).astype(np.float32), np.stack(ys).astype(np.float32)
+
+
+def split(
+    samples: Sequence[Sample], train_fraction: float = 0.8
+) -> tuple[list[Sample], list[Sample]]:
+    """Split a learner's samples in time: the first 80% train, the last 20% validate.
+
+    Samples are ordered by start step (stable for ties). The training part holds
+    round(train_fraction * n) samples (half up), as the scripts did; with the default fraction a
+    learner with one or two samples trains on all of them and has no validation sample.
+    """
+    if not 0.0 <= train_fraction <= 1.0:
+        raise ValueError(f"train_fraction must be in [0, 1], got {train_fraction}")
+    ordered = sorted(samples, key=lambda s: s.start)
+    n_train = math.floor(len(ordered) * train_fraction + 0.5)
+    return ordered[:n_train], ordered[n_train:]
+
+
+class Trainer:
+    """One robot's local learner: one model and one RMSProp instance, reused every round.
+
+    Not thread-safe: use one Trainer per thread. Creating one sets torch to one intra-op thread
+    for the whole process (one thread per robot).
+
+    The RMSProp state (running mean of squared gradients) is reset at the start of every
+    `train_epoch`: a FedAvg client starts each round from the global weights with a fresh
+    optimizer, as the authors' scripts did (a new compiled Keras model per round). Carrying the
+    state over would tie a robot's update to its own past rounds, which the aggregate erased.
+
+    `seed` is the robot's own stream (e.g. derived from its id); together with `epoch_seed` it
+    fixes the shuffle and the dropout masks of an epoch, so (seed, epoch_seed, weights, data)
+    gives bit-identical new weights in any process.
+    """
+
+    def __init__(
+        self,
+        hidden: int = HIDDEN,
+        lr: float = LEARNING_RATE,
+        batch_size: int = BATCH_SIZE,
+        seed: int = 0,
+        *,
+        dropout: float = DROPOUT,
+        steps: int | None = None,
+    ) -> None:
+        """Build the model; `steps` minibatch steps per epoch if given, else one pass over the data.
+
+        The authors' scripts ran `steps_per_epoch=len(train)` steps over a repeating dataset,
+        i.e. many passes per "epoch"; `steps=None` is the paper's one local epoch.
+        """
+        if batch_size < 1:
+            raise ValueError(f"batch_size must be positive, got {batch_size}")
+        if seed < 0:
+            raise ValueError(f"seed must be non-negative, got {seed}")
+        if steps is not None and steps < 1:
+            raise ValueError(f"steps must be positive or None, got {steps}")
+        torch.set_num_threads(1)
+        self.hidden = hidden
+        self.lr = lr
+        self.batch_size = batch_size
+        self.seed = seed
+        self.steps = steps
+        self.model = Forecaster(hidden=hidden, dropout=dropout)
+        self.spec = WeightSpec.of(self.model)
+        self._optimizer = torch.optim.RMSprop(
+            self.model.parameters(), lr=lr, alpha=RMSPROP_RHO, eps=RMSPROP_EPSILON
+        )
+        self._loss = nn.MSELoss()
+
+    def train_epoch(
+        self, weights_flat: np.ndarray, train_X: np.ndarray, train_Y: np.ndarray, epoch_seed: int
+    ) -> tuple[np.ndarray, float]:
+        """Train one local epoch from `weights_flat`; return the new flat weights and the loss.
+
+        The loss is the sample-weighted mean of the minibatch MSEs seen during the epoch (in
+        training mode, with dropout), as Keras reports it. Raise ValueError on empty data.
+        """
+        x, y = self._tensors(train_X, train_Y)
+        n = x.shape[0]
+        if n == 0:
+            raise ValueError("cannot train on zero samples")
+        if epoch_seed < 0:
+            raise ValueError(f"epoch_seed must be non-negative, got {epoch_seed}")
+        load_flat(self.model, weights_flat)
+        self._optimizer.state.clear()
+        rng = np.random.default_rng([self.seed, epoch_seed])
+        generator = torch.Generator().manual_seed(int(rng.integers(2**62)))
+        self.model.train()
+        total, seen = 0.0, 0
+        for idx in self._batches(rng, n):
+            xb, yb = x[idx], y[idx]
+            self._optimizer.zero_grad(set_to_none=True)
+            loss = self._loss(self.model(xb, generator=generator), yb)
+            loss.backward()
+            self._optimizer.step()
+            total += loss.item() * len(idx)
+            seen += len(idx)
+        return flatten(self.model), total / seen
+
+    def evaluate(self, weights_flat: np.ndarray, X: np.ndarray, Y: np.ndarray) -> float:
+        """Return the MSE of `weights_flat` on (X, Y) in eval mode (NaN when there is no sample)."""
+        x, y = self._tensors(X, Y)
+        if x.shape[0] == 0:
+            return float("nan")
+        load_flat(self.model, weights_flat)
+        self.model.eval()
+        with torch.inference_mode():
+            return float(self._loss(self.model(x), y).item())
+
+    def predict(self, weights_flat: np.ndarray, X: np.ndarray) -> np.ndarray:
+        """Predict (N, 48, 2) float32 positions from (N, 32, 2) observed positions."""
+        x = self._input(X)
+        load_flat(self.model, weights_flat)
+        self.model.eval()
+        with torch.inference_mode():
+            return self.model(x).numpy().copy()
+
+    def _batches(self, rng: np.random.Generator, n: int) -> list[np.ndarray]:
+        """Index batches of one epoch: seeded shuffled passes, cut to `steps` if set."""
+        passes = 1 if self.steps is None else math.ceil(self.steps / math.ceil(n / self.batch_size))
+        batches: list[np.ndarray] = []
+        for _ in range(passes):
+            order = rng.permutation(n)
+            batches.extend(order[i : i + self.batch_size] for i in range(0, n, self.batch_size))
+        return batches if self.steps is None else batches[: self.steps]
+
+    def _input(self, X: np.ndarray) -> torch.Tensor:
+        x = np.asarray(X, dtype=np.float32)
+        if x.ndim != 3 or x.shape[2] != 2:
+            raise ValueError(f"X must have shape (N, observed, 2), got {x.shape}")
+        return torch.from_numpy(np.ascontiguousarray(x))
+
+    def _tensors(self, X: np.ndarray, Y: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+        x = self._input(X)
+        y = np.asarray(Y, dtype=np.float32)
+        expected = (x.shape[0], self.model.predicted, 2)
+        if y.shape != expected:
+            raise ValueError(f"Y must have shape {expected}, got {y.shape}")
+        return x, torch.from_numpy(np.ascontiguousarray(y))

@@ -1,0 +1,322 @@
+"""Virtual stigmergy: the swarm's gossip-based shared memory (paper Section IV-A, "Shared memory").
+
+A replica of a (key -> value) tuple space on each robot, after Pinciroli et al., "Buzz: a
+programming language for robot swarms" (virtual stigmergy). Keys are `str`, values opaque
+`bytes`. Every entry carries a per-key Lamport timestamp and the id of the robot that wrote it.
+
+The replica is a state-based CRDT: `merge` is the join of a total order on entries (higher
+timestamp wins; equal timestamps are a *conflict* settled by a rule, by default the higher writer
+id). A replica only ever moves up that order, so replicas that exchange messages converge to the
+join of everything written, whatever the order, delays or duplicates of delivery.
+
+Protocol (all messages are broadcast to radio neighbours; the caller moves them):
+
+- `put(key, value)` stamps the entry (local timestamp + 1) and queues a `Put`.
+- `get(key)` answers from the local replica at once and queues a `Query` carrying the local
+  entry (or none), so that neighbours holding newer data answer with a `Put`.
+- `receive(msg)`: a newer entry replaces the local one and is re-broadcast (`Put`); an older
+  entry, or a `Query` without entry, is answered with the local entry (`Put`); an equal entry
+  is dropped. Malformed messages are counted in `stats().rejects` and dropped.
+- `outgoing()` drains the queue, which keeps one message per key (the newest).
+
+Flooding only happens when something changes or someone asks. A robot that meets new
+neighbours (or comes back with an old state) calls `announce()` to push what it holds; the
+neighbours answer what they hold newer.
+
+Pruning (`forget`, `prune`) is local: it does not propagate, and a forgotten key comes back if a
+neighbour sends it again.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass
+
+from flowfl.messages import RobotId
+
+__all__ = [
+    "ConflictHook",
+    "ConflictLostHook",
+    "ConflictRule",
+    "Entry",
+    "Message",
+    "Put",
+    "Query",
+    "Stigmergy",
+    "StigmergyStats",
+    "higher_writer",
+    "merge",
+]
+
+
+@dataclass(frozen=True)
+class Entry:
+    """One tuple of the stigmergy: an opaque value, its Lamport timestamp and its writer."""
+
+    value: bytes
+    timestamp: int
+    writer: RobotId
+
+
+@dataclass(frozen=True)
+class Put:
+    """Broadcast an entry: a neighbour adopts it if newer, answers with its own if older."""
+
+    key: str
+    value: bytes
+    timestamp: int
+    writer: RobotId
+
+    @property
+    def entry(self) -> Entry:
+        """Return the entry this message carries."""
+        return Entry(self.value, self.timestamp, self.writer)
+
+
+@dataclass(frozen=True)
+class Query:
+    """Ask neighbours for a key, carrying the asker's entry (`value` None: the asker has none)."""
+
+    key: str
+    value: bytes | None = None
+    timestamp: int = 0
+    writer: RobotId = 0
+
+    @property
+    def entry(self) -> Entry | None:
+        """Return the entry this message carries, or None."""
+        if self.value is None:
+            return None
+        return Entry(self.value, self.timestamp, self.writer)
+
+
+Message = Put | Query
+
+ConflictRule = Callable[[Entry, Entry], Entry]
+"""Pick the winner of two different entries with equal timestamps; must return one of them."""
+
+ConflictHook = Callable[[str, Entry, Entry], Entry]
+"""`on_conflict(key, local, remote) -> winner`, a `ConflictRule` that also sees the key."""
+
+ConflictLostHook = Callable[[str, Entry, Entry], None]
+"""`on_conflict_lost(key, lost, winner)`: this robot's own write lost a conflict."""
+
+
+def higher_writer(a: Entry, b: Entry) -> Entry:
+    """Settle a conflict: the higher writer id wins, then (same writer) the greater value."""
+    return a if (a.writer, a.value) >= (b.writer, b.value) else b
+
+
+def merge(a: Entry | None, b: Entry | None, rule: ConflictRule = higher_writer) -> Entry | None:
+    """Join two entries of one key: the higher timestamp wins, `rule` settles equal timestamps.
+
+    `merge` is idempotent, commutative and associative as long as `rule` picks its winner by a
+    total order on entries (same winner whatever the argument order), as `higher_writer` does.
+    """
+    if a is None:
+        return b
+    if b is None or a == b:
+        return a
+    if a.timestamp != b.timestamp:
+        return a if a.timestamp > b.timestamp else b
+    winner = rule(a, b)
+    if winner != a and winner != b:
+        raise ValueError(f"conflict rule returned {winner!r}, neither of {a!r} and {b!r}")
+    return winner
+
+
+@dataclass(frozen=True)
+class StigmergyStats:
+    """What a replica has done so far (for the viewer and tests)."""
+
+    entries: int
+    """Keys held in the local replica."""
+    queued: int
+    """Messages waiting in the outgoing queue."""
+    puts: int
+    """Local `put` calls."""
+    gets: int
+    """Local `get` calls."""
+    received: int
+    """Well-formed messages received."""
+    sent: int
+    """Messages drained by `outgoing`."""
+    conflicts: int
+    """Received entries with the local timestamp but a different writer or value."""
+    rejects: int
+    """Malformed messages dropped by `receive`."""
+
+
+def _is_int(x: object) -> bool:
+    return isinstance(x, int) and not isinstance(x, bool)
+
+
+def _well_formed(msg: object) -> bool:
+    """Tell whether `msg` is a `Put` or `Query` whose fields have the right types and ranges."""
+    if type(msg) is Put:
+        value_ok = isinstance(msg.value, bytes)
+    elif type(msg) is Query:
+        if msg.value is None:
+            return isinstance(msg.key, str)
+        value_ok = isinstance(msg.value, bytes)
+    else:
+        return False
+    return (
+        isinstance(msg.key, str)
+        and value_ok
+        and _is_int(msg.timestamp)
+        and msg.timestamp >= 1
+        and _is_int(msg.writer)
+    )
+
+
+class Stigmergy:
+    """One robot's replica of the virtual stigmergy.
+
+    `on_conflict(key, local, remote)` replaces the default rule (`higher_writer`); like any
+    rule it must pick the same winner whatever the argument order, or replicas may diverge.
+    `on_conflict_lost(key, lost, winner)` fires when an entry this robot wrote is replaced in
+    its own replica by a conflict winner: at most once per own write.
+    `entries` restores a replica from an earlier `snapshot()`.
+    """
+
+    def __init__(
+        self,
+        robot: RobotId,
+        *,
+        on_conflict: ConflictHook | None = None,
+        on_conflict_lost: ConflictLostHook | None = None,
+        entries: Mapping[str, Entry] | None = None,
+    ) -> None:
+        self.robot = robot
+        self._on_conflict = on_conflict
+        self._on_conflict_lost = on_conflict_lost
+        self._entries: dict[str, Entry] = dict(entries or {})
+        self._queue: dict[str, Message] = {}
+        self._puts = self._gets = self._received = self._sent = 0
+        self._conflicts = self._rejects = 0
+
+    # -- local operations -------------------------------------------------------------------
+
+    def put(self, key: str, value: bytes) -> Entry:
+        """Write `value` under `key` with the next local timestamp and queue its broadcast."""
+        if not isinstance(key, str) or not isinstance(value, bytes):
+            raise TypeError("stigmergy keys are str and values bytes")
+        local = self._entries.get(key)
+        entry = Entry(value, 1 if local is None else local.timestamp + 1, self.robot)
+        self._entries[key] = entry
+        self._puts += 1
+        self._queue_put(key, entry)
+        return entry
+
+    def get(self, key: str) -> Entry | None:
+        """Return the local entry for `key` (or None) and queue a query to the neighbours."""
+        local = self._entries.get(key)
+        self._gets += 1
+        if local is None:
+            self._queue[key] = Query(key)
+        else:
+            self._queue[key] = Query(key, local.value, local.timestamp, local.writer)
+        return local
+
+    def peek(self, key: str) -> Entry | None:
+        """Return the local entry for `key` (or None) without asking the neighbours."""
+        return self._entries.get(key)
+
+    def announce(self, prefix: str = "") -> int:
+        """Queue a `Put` of every local entry under `prefix` (e.g. on meeting new neighbours)."""
+        keys = [k for k in self._entries if k.startswith(prefix)]
+        for key in keys:
+            self._queue_put(key, self._entries[key])
+        return len(keys)
+
+    # -- network ----------------------------------------------------------------------------
+
+    def receive(self, msg: object) -> bool:
+        """Handle a message from a neighbour; return whether the local replica changed."""
+        if not _well_formed(msg):
+            self._rejects += 1
+            return False
+        assert isinstance(msg, Put | Query)
+        self._received += 1
+        key, remote = msg.key, msg.entry
+        local = self._entries.get(key)
+        if remote is None:  # a query from a robot that holds nothing
+            if local is not None:
+                self._queue_put(key, local)
+            return False
+        if remote == local:
+            return False
+        conflict = local is not None and local.timestamp == remote.timestamp
+        if conflict:
+            self._conflicts += 1
+        winner = merge(local, remote, self._rule(key))
+        if winner == local:  # the sender is behind: answer with what we hold
+            assert local is not None
+            self._queue_put(key, local)
+            return False
+        assert winner is not None
+        self._entries[key] = winner
+        self._queue_put(key, winner)
+        if conflict and local is not None and local.writer == self.robot and self._on_conflict_lost:
+            self._on_conflict_lost(key, local, winner)
+        return True
+
+    def outgoing(self) -> list[Message]:
+        """Drain the outgoing queue: one message per key, ordered by key."""
+        messages = [self._queue[k] for k in sorted(self._queue)]
+        self._queue.clear()
+        self._sent += len(messages)
+        return messages
+
+    # -- reading and pruning ----------------------------------------------------------------
+
+    def snapshot(self) -> dict[str, Entry]:
+        """Return a copy of the local replica, ordered by key."""
+        return {k: self._entries[k] for k in sorted(self._entries)}
+
+    def items(self, prefix: str = "") -> dict[str, Entry]:
+        """Return the local entries whose key starts with `prefix`, ordered by key."""
+        return {k: self._entries[k] for k in sorted(self._entries) if k.startswith(prefix)}
+
+    def forget(self, predicate: Callable[[str], bool]) -> int:
+        """Drop the local entries (and queued messages) whose key satisfies `predicate`.
+
+        Local only: neighbours keep their copies, and a forgotten key comes back if one of them
+        sends it again. Return the number of entries dropped.
+        """
+        dropped = [k for k in self._entries if predicate(k)]
+        for key in dropped:
+            del self._entries[key]
+        for key in [k for k in self._queue if predicate(k)]:
+            del self._queue[key]
+        return len(dropped)
+
+    def prune(self, prefixes: str | Iterable[str]) -> int:
+        """Forget, locally, every key starting with one of `prefixes`; return how many."""
+        starts = (prefixes,) if isinstance(prefixes, str) else tuple(prefixes)
+        return self.forget(lambda key: key.startswith(starts))
+
+    def stats(self) -> StigmergyStats:
+        """Return a frozen snapshot of the counters."""
+        return StigmergyStats(
+            entries=len(self._entries),
+            queued=len(self._queue),
+            puts=self._puts,
+            gets=self._gets,
+            received=self._received,
+            sent=self._sent,
+            conflicts=self._conflicts,
+            rejects=self._rejects,
+        )
+
+    # -- internals --------------------------------------------------------------------------
+
+    def _queue_put(self, key: str, entry: Entry) -> None:
+        self._queue[key] = Put(key, entry.value, entry.timestamp, entry.writer)
+
+    def _rule(self, key: str) -> ConflictRule:
+        hook = self._on_conflict
+        if hook is None:
+            return higher_writer
+        return lambda local, remote: hook(key, local, remote)

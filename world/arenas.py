@@ -1,0 +1,374 @@
+"""The four arenas of the Flow-FL experiments (paper Sec. V, `scenarios.md` "Arenas").
+
+Pure geometry, no physics: `build_layout` draws obstacles, lights, food items and the robots'
+start poses from a numpy Generator, so the same seed gives the same arena. `world.sim` turns a
+`Layout` into a pymunk space.
+
+All arenas are squares centred at the origin, walls on x = +-half and y = +-half (inner faces).
+
+- avoidance: 4 m; 5 boxes 0.3 m x 0.3 m (random orientation) and 5 cylinders r = 0.15 m,
+  uniformly placed, not overlapping each other, the walls or the robots; robots uniform.
+- flocking: 5 m; one movable light; robots start in a 2 m x 2 m square in the (-x, -y) corner.
+- foraging: 4 m; nest = the strip x < -half + 1 (x < -1 m); 4 lights on the nest wall (x = -half)
+  mark it; 30 food items r = 0.1 m scattered outside the nest; robots start inside the nest.
+- mixed: 6 m, split by x into three equal zones: avoidance (x < -1, obstacles), flocking
+  (-1 <= x < 1, one movable light) and foraging (x >= 1, nest = strip x > half - 0.75 with 4
+  lights on the east wall, 20 food items); robots uniform over the whole arena.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from flowfl.messages import NO_ZONE, ZONE_AVOIDANCE, ZONE_FLOCKING, ZONE_FORAGING
+
+BEHAVIORS = ("avoidance", "flocking", "foraging", "mixed")
+
+#: Khepera IV body: a disc of diameter 0.14 m.
+ROBOT_RADIUS = 0.07
+BOX_SIDE = 0.3
+CYLINDER_RADIUS = 0.15
+FOOD_RADIUS = 0.1
+#: Clearance kept between placed objects (robots, obstacles, walls), m.
+CLEARANCE = 0.03
+#: Width of the foraging nest strip in the foraging arena / in the mixed arena's foraging zone.
+NEST_WIDTH = 1.0
+MIXED_NEST_WIDTH = 0.75
+#: Side of the flocking start square in the corner.
+FLOCK_START_SIDE = 2.0
+#: A new light position is at least this far from the swarm centroid.
+LIGHT_MIN_JUMP = 1.5
+#: Fraction of a region's area robots may cover before placement is declared impossible.
+MAX_PACKING = 0.45
+
+Rect = tuple[float, float, float, float]
+"""xmin, ymin, xmax, ymax."""
+Pose = tuple[float, float, float]
+
+
+@dataclass(frozen=True)
+class ArenaParams:
+    """Overrides of an arena's defaults; None keeps the behaviour's default."""
+
+    size_m: float | None = None
+    """Side of the square arena (inner wall faces), m."""
+    n_boxes: int | None = None
+    """Number of 0.3 m x 0.3 m boxes (avoidance and mixed arenas)."""
+    n_cylinders: int | None = None
+    """Number of r = 0.15 m cylinders (avoidance and mixed arenas)."""
+    n_food: int | None = None
+    """Number of food items (foraging and mixed arenas)."""
+    placement: tuple[Pose, ...] | None = None
+    """Explicit start pose (x, y, theta) per robot instead of random placement."""
+
+
+_DEFAULTS: dict[str, tuple[float, int, int, int]] = {
+    # size_m, n_boxes, n_cylinders, n_food
+    "avoidance": (4.0, 5, 5, 0),
+    "flocking": (5.0, 0, 0, 0),
+    "foraging": (4.0, 0, 0, 30),
+    "mixed": (6.0, 5, 5, 20),
+}
+
+
+@dataclass(frozen=True)
+class Box:
+    """A square obstacle: centre, orientation, half side."""
+
+    x: float
+    y: float
+    angle: float
+    half: float
+
+    def corners(self) -> list[tuple[float, float]]:
+        """Return the four corners, counter-clockwise."""
+        c, s = math.cos(self.angle), math.sin(self.angle)
+        out = []
+        for hx, hy in ((-1, -1), (1, -1), (1, 1), (-1, 1)):
+            lx, ly = hx * self.half, hy * self.half
+            out.append((self.x + c * lx - s * ly, self.y + s * lx + c * ly))
+        return out
+
+
+@dataclass(frozen=True)
+class Light:
+    """A light source; `zone` is the mixed-arena zone it is visible in (NO_ZONE: everywhere)."""
+
+    x: float
+    y: float
+    zone: int
+    movable: bool
+
+
+@dataclass(frozen=True)
+class Zone:
+    """A behaviour zone of the mixed arena: the band xmin <= x < xmax."""
+
+    xmin: float
+    xmax: float
+    zone: int
+
+
+@dataclass(frozen=True)
+class Layout:
+    """A drawn arena: everything `world.sim.Sim` needs to build its space."""
+
+    behavior: str
+    half: float
+    boxes: tuple[Box, ...]
+    cylinders: tuple[tuple[float, float, float], ...]
+    nest: Rect | None
+    lights: tuple[Light, ...]
+    light_region: Rect | None
+    """Where a movable light may be placed."""
+    food: tuple[tuple[float, float], ...]
+    food_region: Rect | None
+    """Where food items are (re)spawned: outside the nest."""
+    zones: tuple[Zone, ...]
+    robots: tuple[Pose, ...]
+
+
+def resolve(behavior: str, params: ArenaParams | None) -> tuple[float, int, int, int]:
+    """Return (size_m, n_boxes, n_cylinders, n_food) for `behavior` with `params` applied."""
+    if behavior not in _DEFAULTS:
+        raise ValueError(f"unknown behavior {behavior!r}: expected one of {', '.join(BEHAVIORS)}")
+    size, nb, nc, nf = _DEFAULTS[behavior]
+    p = params or ArenaParams()
+    size = size if p.size_m is None else float(p.size_m)
+    nb = nb if p.n_boxes is None else p.n_boxes
+    nc = nc if p.n_cylinders is None else p.n_cylinders
+    nf = nf if p.n_food is None else p.n_food
+    if not math.isfinite(size) or size < 1.0:
+        raise ValueError(f"arena size_m must be a finite number >= 1.0 m, got {size}")
+    for name, n in (("n_boxes", nb), ("n_cylinders", nc), ("n_food", nf)):
+        if int(n) != n or n < 0:
+            raise ValueError(f"{name} must be a non-negative integer, got {n}")
+    if behavior == "mixed" and size < 3.0:
+        raise ValueError(f"the mixed arena needs size_m >= 3.0 m for its three zones, got {size}")
+    return size, int(nb), int(nc), int(nf)
+
+
+def build_layout(
+    behavior: str, n_robots: int, rng: np.random.Generator, params: ArenaParams | None = None
+) -> Layout:
+    """Draw the arena for `behavior` with `n_robots` robots; raise ValueError if impossible."""
+    size, n_boxes, n_cyl, n_food = resolve(behavior, params)
+    if int(n_robots) != n_robots or n_robots < 1:
+        raise ValueError(f"n_robots must be a positive integer, got {n_robots}")
+    half = size / 2.0
+    placement = params.placement if params is not None else None
+
+    nest: Rect | None = None
+    food_region: Rect | None = None
+    light_region: Rect | None = None
+    obstacle_region: Rect | None = None
+    zones: tuple[Zone, ...] = ()
+    lights: list[Light] = []
+    arena: Rect = (-half, -half, half, half)
+
+    if behavior == "avoidance":
+        obstacle_region = arena
+        start = arena
+    elif behavior == "flocking":
+        light_region = arena
+        side = min(FLOCK_START_SIDE, size)
+        start = (-half, -half, -half + side, -half + side)
+    elif behavior == "foraging":
+        nest = (-half, -half, -half + NEST_WIDTH, half)
+        food_region = (-half + NEST_WIDTH, -half, half, half)
+        lights = _nest_lights(x=-half, half=half, zone=NO_ZONE)
+        start = nest
+    else:  # mixed
+        third = size / 3.0
+        x1, x2 = -half + third, -half + 2 * third
+        zones = (
+            Zone(-math.inf, x1, ZONE_AVOIDANCE),
+            Zone(x1, x2, ZONE_FLOCKING),
+            Zone(x2, math.inf, ZONE_FORAGING),
+        )
+        obstacle_region = (-half, -half, x1, half)
+        light_region = (x1, -half, x2, half)
+        nest_width = min(MIXED_NEST_WIDTH, third / 2)
+        nest = (half - nest_width, -half, half, half)
+        food_region = (x2, -half, half - nest_width, half)
+        lights = _nest_lights(x=half, half=half, zone=ZONE_FORAGING)
+        start = arena
+
+    robots = _place_robots(n_robots, rng, start, half, placement)
+    boxes, cylinders = _place_obstacles(rng, obstacle_region, n_boxes, n_cyl, robots)
+    if light_region is not None:
+        zone = ZONE_FLOCKING if behavior == "mixed" else NO_ZONE
+        centroid = _centroid(robots, zones, zone)
+        lx, ly = draw_light(rng, light_region, centroid)
+        lights.insert(0, Light(lx, ly, zone, movable=True))
+    food: tuple[tuple[float, float], ...] = ()
+    if food_region is not None:
+        food = _place_food(rng, food_region, n_food)
+    return Layout(
+        behavior=behavior,
+        half=half,
+        boxes=boxes,
+        cylinders=cylinders,
+        nest=nest,
+        lights=tuple(lights),
+        light_region=light_region,
+        food=food,
+        food_region=food_region,
+        zones=zones,
+        robots=robots,
+    )
+
+
+def zone_of(zones: tuple[Zone, ...], x: float) -> int:
+    """Return the mixed-arena zone containing abscissa `x`, or NO_ZONE."""
+    for z in zones:
+        if z.xmin <= x < z.xmax:
+            return z.zone
+    return NO_ZONE
+
+
+def draw_light(
+    rng: np.random.Generator, region: Rect, away_from: tuple[float, float] | None
+) -> tuple[float, float]:
+    """Draw a light position in `region` (0.3 m from its sides), far from `away_from` if given."""
+    xmin, ymin, xmax, ymax = _shrink(region, 0.3)
+    best, best_d = (0.0, 0.0), -1.0
+    for _ in range(100):
+        x, y = float(rng.uniform(xmin, xmax)), float(rng.uniform(ymin, ymax))
+        if away_from is None:
+            return x, y
+        d = math.hypot(x - away_from[0], y - away_from[1])
+        if d >= LIGHT_MIN_JUMP:
+            return x, y
+        if d > best_d:
+            best, best_d = (x, y), d
+    return best
+
+
+def draw_food(rng: np.random.Generator, region: Rect) -> tuple[float, float]:
+    """Draw one food position uniformly in `region`, fully inside it."""
+    xmin, ymin, xmax, ymax = _shrink(region, FOOD_RADIUS)
+    return float(rng.uniform(xmin, xmax)), float(rng.uniform(ymin, ymax))
+
+
+def _nest_lights(x: float, half: float, zone: int) -> list[Light]:
+    step = 2 * half / 4
+    return [Light(x, -half + (k + 0.5) * step, zone, movable=False) for k in range(4)]
+
+
+def _shrink(r: Rect, m: float) -> Rect:
+    xmin, ymin, xmax, ymax = r
+    if xmax - xmin <= 2 * m or ymax - ymin <= 2 * m:
+        raise ValueError(f"region {r} is too small for an object of radius {m}")
+    return xmin + m, ymin + m, xmax - m, ymax - m
+
+
+def _centroid(
+    robots: tuple[Pose, ...], zones: tuple[Zone, ...], zone: int
+) -> tuple[float, float] | None:
+    pts = [(x, y) for x, y, _ in robots if zone == NO_ZONE or zone_of(zones, x) == zone]
+    if not pts:
+        return None
+    a = np.asarray(pts)
+    return float(a[:, 0].mean()), float(a[:, 1].mean())
+
+
+def _place_robots(
+    n: int,
+    rng: np.random.Generator,
+    start: Rect,
+    half: float,
+    placement: tuple[Pose, ...] | None,
+) -> tuple[Pose, ...]:
+    r = ROBOT_RADIUS
+    if placement is not None:
+        poses = [tuple(float(v) for v in p) for p in placement]
+        if len(poses) != n:
+            raise ValueError(f"placement has {len(poses)} poses for {n} robots")
+        for i, p in enumerate(poses):
+            if len(p) != 3 or not all(math.isfinite(v) for v in p):
+                raise ValueError(f"placement[{i}] must be a finite (x, y, theta), got {p}")
+            if abs(p[0]) > half - r or abs(p[1]) > half - r:
+                raise ValueError(
+                    f"placement[{i}] = ({p[0]}, {p[1]}) puts robot {i} outside the walls "
+                    f"(|x|, |y| must be <= {half - r:.3f} m)"
+                )
+        a = np.asarray([p[:2] for p in poses])
+        d = np.hypot(a[:, None, 0] - a[None, :, 0], a[:, None, 1] - a[None, :, 1])
+        d[np.diag_indices(n)] = np.inf
+        i, j = np.unravel_index(int(np.argmin(d)), d.shape)
+        if d[i, j] < 2 * r:
+            raise ValueError(
+                f"placement puts robots {min(i, j)} and {max(i, j)} on top of each other"
+            )
+        return tuple(poses)  # type: ignore[arg-type]
+
+    xmin, ymin, xmax, ymax = _shrink(start, r + CLEARANCE)
+    area = (start[2] - start[0]) * (start[3] - start[1])
+    footprint = math.pi * (r + CLEARANCE / 2) ** 2
+    if n * footprint > MAX_PACKING * area:
+        raise ValueError(
+            f"{n} robots do not fit in the {start[2] - start[0]:.2f} m x {start[3] - start[1]:.2f} m "
+            f"start area (at most {int(MAX_PACKING * area / footprint)})"
+        )
+    pts: list[Pose] = []
+    min_d2 = (2 * r + CLEARANCE) ** 2
+    for _ in range(n):
+        for _attempt in range(5000):
+            x, y = float(rng.uniform(xmin, xmax)), float(rng.uniform(ymin, ymax))
+            if all((x - px) ** 2 + (y - py) ** 2 >= min_d2 for px, py, _t in pts):
+                pts.append((x, y, float(rng.uniform(-math.pi, math.pi))))
+                break
+        else:
+            raise ValueError(f"{n} robots do not fit in the start area {start}")
+    return tuple(pts)
+
+
+def _place_obstacles(
+    rng: np.random.Generator,
+    region: Rect | None,
+    n_boxes: int,
+    n_cyl: int,
+    robots: tuple[Pose, ...],
+) -> tuple[tuple[Box, ...], tuple[tuple[float, float, float], ...]]:
+    if region is None or n_boxes + n_cyl == 0:
+        return (), ()
+    box_r = BOX_SIDE / math.sqrt(2)  # circumradius
+    placed: list[tuple[float, float, float]] = [(x, y, ROBOT_RADIUS) for x, y, _ in robots]
+    boxes: list[Box] = []
+    cylinders: list[tuple[float, float, float]] = []
+    kinds = ["box"] * n_boxes + ["cylinder"] * n_cyl
+    area = (region[2] - region[0]) * (region[3] - region[1])
+    if n_boxes * BOX_SIDE**2 + n_cyl * math.pi * CYLINDER_RADIUS**2 > 0.3 * area:
+        raise ValueError(f"{n_boxes} boxes and {n_cyl} cylinders do not fit in region {region}")
+    for kind in kinds:
+        rad = box_r if kind == "box" else CYLINDER_RADIUS
+        # Keep a robot-wide corridor to the walls so no robot gets trapped behind an obstacle.
+        xmin, ymin, xmax, ymax = _shrink(region, rad + CLEARANCE)
+        for _attempt in range(5000):
+            x, y = float(rng.uniform(xmin, xmax)), float(rng.uniform(ymin, ymax))
+            if all(math.hypot(x - px, y - py) >= rad + pr + CLEARANCE for px, py, pr in placed):
+                break
+        else:
+            raise ValueError(f"{n_boxes} boxes and {n_cyl} cylinders do not fit among the robots")
+        placed.append((x, y, rad))
+        if kind == "box":
+            boxes.append(Box(x, y, float(rng.uniform(0, math.pi / 2)), BOX_SIDE / 2))
+        else:
+            cylinders.append((x, y, CYLINDER_RADIUS))
+    return tuple(boxes), tuple(cylinders)
+
+
+def _place_food(rng: np.random.Generator, region: Rect, n: int) -> tuple[tuple[float, float], ...]:
+    items: list[tuple[float, float]] = []
+    for _ in range(n):
+        x, y = draw_food(rng, region)
+        for _attempt in range(200):
+            if all(math.hypot(x - fx, y - fy) >= 2 * FOOD_RADIUS for fx, fy in items):
+                break
+            x, y = draw_food(rng, region)
+        items.append((x, y))
+    return tuple(items)
