@@ -293,3 +293,52 @@ def test_bad_config_is_one_line_naming_the_field(tmp_path):
     assert res.returncode == 2
     lines = [line for line in res.stderr.splitlines() if line.strip()]
     assert len(lines) == 1 and "[radio] loss" in lines[0] and str(bad) in lines[0]
+
+
+def test_realtime_mode_runs_at_a_speed_factor(run_factory):
+    run = run_factory(cfg_text("rt", 3, 200, extra="[clock]\nmode = \"realtime\"\nspeed = 20.0\n"), "rt")
+    run.check()
+    world = json.loads((run.out / "world.json").read_text())
+    assert world["steps"] == 200
+    steps, poses = rundir.read_poses(run.out / rundir.POSES)
+    assert poses.shape == (200, 3, 3)
+    graph = rundir.read_comm_graph(run.out / rundir.COMM_GRAPH)
+    for t in range(200):
+        got = {tuple(p) for p in graph.get(t, np.empty((0, 2), int)).tolist()}
+        assert got == brute_pairs(poses[t, :, :2])
+    moved = np.abs(poses[-1, :, :2] - poses[0, :, :2]).sum()
+    assert moved > 0.05, "robots drive in realtime mode too"
+
+
+def test_ctrl_c_stops_every_process_and_keeps_the_files(run_factory):
+    port = free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    run = run_factory(cfg_text("stop", 3, 20000), "stop", "--listen", ep)
+    wait_for_step(ep, "stop", 100)
+    info = run.processes()
+    os.kill(run.proc.pid, signal.SIGINT)
+    code = run.wait(60)
+    assert code == 130, run.output()
+    pids = [info["router"], info["world"], info["template"], *info["robots"].values()]
+    t_end = time.monotonic() + 10
+    while time.monotonic() < t_end and any(_alive(p) for p in pids):
+        time.sleep(0.1)
+    assert not [p for p in pids if _alive(p)], "every process of the run has exited"
+    world = json.loads((run.out / "world.json").read_text())
+    assert 100 <= world["steps"] < 20000
+    steps, _ = rundir.read_poses(run.out / rundir.POSES)
+    assert len(steps) == world["steps"]
+    for rid in range(3):
+        assert (run.out / "agents" / f"robot-{rid}.json").exists()
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(int(pid), 0)
+    except ProcessLookupError:
+        return False
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False

@@ -115,6 +115,7 @@ class World:
         self.inq: queue.Queue = queue.Queue()
         self.wheels = np.zeros((self.k, 2))
         self.step = 0
+        self.steps_done = 0
         self.samples_written = 0
         self.late_commands = 0
         self.missed = 0  # robot-steps that passed without the robot's answer (lockstep)
@@ -289,14 +290,14 @@ class World:
                 posef.write(step, poses)
                 graph.write(step, pairs)
                 self.sim.step(self.wheels)
+                self.steps_done = step + 1
                 now = self.clock()
                 if now >= next_status:
                     self._publish_status(now)
                     for f in (traj, graph, posef):
                         f.flush()  # a crash of the world loses at most this period's rows
                     next_status = now + STATUS_PERIOD_S
-            else:
-                self.step = cfg.run.steps
+        self.step = self.steps_done
         self.finish()
 
     def finish(self) -> None:
@@ -308,7 +309,8 @@ class World:
         self._publish_status(now, final=True)
         wall = now - self.t_start
         summary = {
-            "steps": self.step, "wall_s": wall, "steps_per_s": self.step / wall if wall > 0 else 0.0,
+            "steps": self.steps_done, "wall_s": wall,
+            "steps_per_s": self.steps_done / wall if wall > 0 else 0.0,
             "samples": self.samples_written, "live_at_end": sorted(self.members.live),
             "membership": self.members.events, "late_commands": self.late_commands,
             "missed_answers": self.missed, "dropped": self.drops.as_dict(),
@@ -316,7 +318,7 @@ class World:
         }
         (self.out / "world.json").write_text(json.dumps(summary, indent=1, default=str))
         log.info("done: %d steps in %.1f s (%.1f steps/s), %d samples, dropped %s",
-                 self.step, wall, summary["steps_per_s"], self.samples_written, summary["dropped"] or "nothing")
+                 self.steps_done, wall, summary["steps_per_s"], self.samples_written, summary["dropped"] or "nothing")
 
 
 def main(cfg: Config, out: Path, connect: str) -> int:
