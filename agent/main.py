@@ -84,6 +84,16 @@ class Robot:
         self.recorder = Recorder(rid, cfg.robot.sample_length)
         self.beacon = Beacon(rid, cfg.radio.beacon_period)
         self.tiers: list[tuple[str | None, RadioTier]] = [(codec.TAG_BEACON, self.beacon)]
+        self._pool = None
+        self.learning = None
+        if cfg.learning.mode != "none":
+            from concurrent.futures import ThreadPoolExecutor
+
+            # Training runs beside the control loop: torch releases the GIL in its kernels.
+            self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"learner-{rid}")
+            self.learning = make_learning_tier(rid, cfg, self._pool.submit)
+        if self.learning is not None:
+            self.tiers.append((codec.TAG_VS, self.learning))
         self.stats = AgentStats()
         self.drops = Drops(log)
         self.last_step = -1
@@ -116,7 +126,9 @@ class Robot:
             self.drops.drop("radio payload nobody reads", f"tag {tag!r}, {len(packets)} packets")
         self.stats.packets_out += len(out)
         self.stats.bytes_out += sum(len(b) for b in out)
-        cmd = Command(view.step, self.rid, (float(wheels[0]), float(wheels[1])), tuple(out), tuple(samples))
+        records = tuple(self.learning.take_records()) if self.learning is not None else ()
+        cmd = Command(view.step, self.rid, (float(wheels[0]), float(wheels[1])), tuple(out), tuple(samples),
+                      records)
         self.last_step = view.step
         self.last_command = codec.encode_command(cmd)
         self.stats.commands += 1
@@ -124,18 +136,53 @@ class Robot:
 
     def summary(self) -> dict:
         self.stats.heard_from = dict(sorted(self.beacon.heard.items()))
-        return {"robot": self.rid, "last_step": self.last_step, **self.stats.__dict__,
-                "dropped": self.drops.as_dict(), "recorder": str(self.recorder.stats())}
+        out = {"robot": self.rid, "last_step": self.last_step, **self.stats.__dict__,
+               "dropped": self.drops.as_dict(), "recorder": str(self.recorder.stats())}
+        if self.learning is not None:
+            out["learning"] = self.learning.summary()
+        return out
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+
+
+def make_train(rid: int, cfg: Config):
+    """The learner's local epoch: 80/20 split, one epoch of RMSProp from `base`, validation MSE."""
+    from flowfl import model
+
+    lc = cfg.learning
+    trainer = model.Trainer(hidden=lc.hidden, lr=lc.lr, batch_size=lc.batch_size,
+                            seed=cfg.run.seed * 100_003 + rid, dropout=lc.dropout)
+
+    def train(base, samples: list[Sample], epoch_seed: int):
+        train_s, val_s = model.split(samples)
+        x, y = model.windows(train_s)
+        steps = None if lc.batches_per_epoch == 0 else (len(train_s) if lc.batches_per_epoch < 0 else lc.batches_per_epoch)
+        weights, _ = trainer.train_epoch(base, x, y, epoch_seed, steps=steps)
+        vx, vy = model.windows(val_s)
+        return weights, trainer.evaluate(weights, vx, vy)
+
+    return train
+
+
+def make_learning_tier(rid: int, cfg: Config, submit):
+    """The learning tier of the configured mode; `submit` runs a training job off the loop."""
+    from flowfl import model
+    from flowfl.learning import FlowFLTier
+
+    lc = cfg.learning
+    return FlowFLTier(rid, cfg.run.robots, lc, make_train(rid, cfg), submit,
+                      model.initial_weights(lc.seed, lc.hidden), lockstep=cfg.clock.mode == "lockstep")
 
 
 def fetch_config(bus, run: str | None, timeout_s: float = 30.0) -> Config:
     """Ask the world for the run's configuration (the only run, if `run` is None)."""
+    import time
     import tomllib
 
     from flowfl.config import from_dict
     from flowfl.errors import TransportError
-
-    import time
 
     keyexpr = keys.config(run) if run else keys.any_config()
     t_end = time.monotonic() + timeout_s
@@ -211,6 +258,7 @@ def main(rid: int, connect: str, run: str | None = None, out: Path | None = None
                 if answer is not None:
                     pub.put(answer)
             summary = robot.summary()
+            robot.close()
     except TransportError as exc:
         log.error("robot %d: %s", rid, exc)
         return 2
@@ -221,6 +269,11 @@ def main(rid: int, connect: str, run: str | None = None, out: Path | None = None
         d = out / "agents"
         d.mkdir(parents=True, exist_ok=True)
         (d / f"robot-{rid}.json").write_text(json.dumps(summary, indent=1))
+        if robot.learning is not None:
+            import numpy as np
+
+            final_round, weights = robot.learning.final_model()
+            np.savez(d / f"robot-{rid}-model.npz", weights=weights, round=final_round, hidden=cfg.learning.hidden)
     log.info("robot %d done: %d views, %d samples, dropped %s", rid, summary["views"], summary["samples"],
              summary["dropped"] or "nothing")
     return 0

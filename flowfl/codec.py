@@ -14,7 +14,18 @@ import msgpack
 import numpy as np
 
 from flowfl.errors import MessageError
-from flowfl.messages import N_PROXIMITY, Command, Neighbour, Packet, Sample, Sensors, View
+from flowfl.messages import (
+    LEARNER,
+    N_PROXIMITY,
+    OBSERVER,
+    Command,
+    Neighbour,
+    Packet,
+    RoundRecord,
+    Sample,
+    Sensors,
+    View,
+)
 
 TAG_VIEW = "view"
 TAG_COMMAND = "cmd"
@@ -189,20 +200,42 @@ def encode_command(c: Command) -> bytes:
             [float(c.wheels[0]), float(c.wheels[1])],
             list(c.broadcast),
             [encode_sample(s) for s in c.samples],
+            [encode_round(r) for r in c.rounds],
         ]
     )
 
 
 def decode_command(data: bytes) -> Command:
     o = _unpack(data, TAG_COMMAND)
-    _list(o, "command", 6)
+    _list(o, "command", 7)
     wheels = tuple(_float(x, "command.wheels") for x in _list(o[3], "command.wheels", 2))
     broadcast = tuple(_bytes(b, "command.broadcast[]") for b in _list(o[4], "command.broadcast"))
     samples = tuple(decode_sample(s) for s in _list(o[5], "command.samples"))
+    rounds = tuple(decode_round(r) for r in _list(o[6], "command.rounds"))
     robot = _int(o[2], "command.robot")
     if any(s.observer != robot for s in samples):
         raise MessageError(f"command from robot {robot} carries samples of another observer")
-    return Command(_int(o[1], "command.step"), robot, wheels, broadcast, samples)  # type: ignore[arg-type]
+    if any(r.robot != robot for r in rounds):
+        raise MessageError(f"command from robot {robot} carries round records of another robot")
+    return Command(_int(o[1], "command.step"), robot, wheels, broadcast, samples, rounds)  # type: ignore[arg-type]
+
+
+def encode_round(r: RoundRecord) -> list:
+    return [r.round, r.robot, r.role, r.step_ready, r.step_quorum_seen, r.step_shared, r.step_done,
+            r.n_samples, r.val_loss, r.bytes_sent, r.bytes_received]
+
+
+def decode_round(v: Any) -> RoundRecord:
+    o = _list(v, "round record", 11)
+    if o[2] not in (LEARNER, OBSERVER):
+        raise MessageError(f"round.role: expected {LEARNER!r} or {OBSERVER!r}, got {o[2]!r}")
+    loss = o[8]
+    if isinstance(loss, bool) or not isinstance(loss, (int, float)):
+        raise MessageError(f"round.val_loss: expected a number, got {loss!r}")
+    steps = [_int(x, "round.step", -1) for x in o[3:7]]
+    return RoundRecord(_int(o[0], "round.round", 1), _int(o[1], "round.robot"), o[2], *steps,
+                       _int(o[7], "round.n_samples"), float(loss), _int(o[9], "round.bytes_sent"),
+                       _int(o[10], "round.bytes_received"))
 
 
 # ---------------------------------------------------------------- World status (progress)
@@ -242,3 +275,65 @@ def payload_tag(data: bytes) -> str | None:
     except Exception:
         return None
     return obj[0] if isinstance(obj, list) and obj and isinstance(obj[0], str) else None
+
+
+# ---------------------------------------------------------------- Virtual stigmergy (radio payloads)
+
+TAG_VS = "vs"
+_VS_KINDS = {"p": "put", "q": "query"}
+
+
+def encode_vs(msg) -> bytes:
+    """A stigmergy Put or Query as one radio payload."""
+    from flowfl.stigmergy import Put, Query
+
+    if isinstance(msg, Put):
+        return _pack([TAG_VS, "p", msg.key, msg.value, msg.timestamp, msg.writer])
+    if isinstance(msg, Query):
+        return _pack([TAG_VS, "q", msg.key, msg.value, msg.timestamp, msg.writer])
+    raise TypeError(f"not a stigmergy message: {msg!r}")
+
+
+def decode_vs(data: bytes):
+    """Decode a stigmergy payload into a Put or Query (the replica validates the rest)."""
+    from flowfl.stigmergy import Put, Query
+
+    o = _unpack(data, TAG_VS)
+    _list(o, "vs", 6)
+    kind, key, value = o[1], o[2], o[3]
+    if kind not in _VS_KINDS:
+        raise MessageError(f"vs: unknown kind {kind!r}")
+    if not isinstance(key, str) or not key:
+        raise MessageError("vs.key: expected a non-empty string")
+    ts = _int(o[4], "vs.timestamp")
+    writer = _int(o[5], "vs.writer")
+    if kind == "p":
+        if ts < 1:
+            raise MessageError("vs.timestamp of a put must be >= 1")
+        return Put(key, _bytes(value, "vs.value"), ts, writer)
+    if value is not None:
+        _bytes(value, "vs.value")
+    return Query(key, value, ts, writer)
+
+
+# ---------------------------------------------------------------- A learner's update (stigmergy value)
+
+TAG_UPDATE = "upd"
+
+
+def encode_update(n_samples: int, val_loss: float, weights: np.ndarray) -> bytes:
+    """A learner's shared result: its sample count, validation loss and float32 weights."""
+    return _pack([TAG_UPDATE, int(n_samples), float(val_loss), encode_array(np.asarray(weights, np.float32))])
+
+
+def decode_update(data: bytes) -> tuple[int, float, np.ndarray]:
+    """(n_samples, val_loss, flat float32 weights). Values (NaN, size) are the aggregator's to check."""
+    o = _unpack(data, TAG_UPDATE)
+    _list(o, "update", 4)
+    n = o[1]
+    if not isinstance(n, int) or isinstance(n, bool):
+        raise MessageError(f"update.n_samples: expected an integer, got {n!r}")
+    loss = o[2]
+    if isinstance(loss, bool) or not isinstance(loss, (int, float)):
+        raise MessageError(f"update.val_loss: expected a number, got {loss!r}")
+    return n, float(loss), decode_array(o[3], "update.weights", "<f4", (None,))

@@ -91,6 +91,36 @@ class RobotSection:
     """Steps in one training sample (a neighbour trajectory)."""
 
 
+LEARNING_MODES = ("none", "flowfl")
+
+
+@dataclass(frozen=True)
+class LearningSection:
+    mode: str = "none"
+    """none: robots only move and record; flowfl: serverless Flow-FL through the virtual stigmergy."""
+    quota: int = 20
+    """Samples a robot collects before it marks itself ready for the next round."""
+    q_f: float = 0.2
+    """Quorum fraction: a round starts when round(q_f * K) robots are ready."""
+    hidden: int = 16
+    """LSTM hidden size (the paper's text says 16, the authors' scripts 32)."""
+    dropout: float = 0.2
+    """Dropout after the LSTM."""
+    lr: float = 0.001
+    """RMSProp learning rate."""
+    batch_size: int = 32
+    """Minibatch size of local training."""
+    batches_per_epoch: int = -1
+    """-1: as many minibatch steps as training samples (the authors' scripts); 0: one pass; N: N steps."""
+    epoch_steps: int = 5
+    """Control steps a local epoch is accounted for: a learner shares its weights this many steps
+    after it saw the quorum (lockstep; in realtime mode it shares when training is done)."""
+    share_timeout_steps: int = 600
+    """A robot waiting for a learner's weights gives up after this many steps and moves on."""
+    seed: int = 7
+    """Seed of the common initial weights."""
+
+
 @dataclass(frozen=True)
 class ZenohSection:
     listen: str = "tcp/127.0.0.1:0"
@@ -107,6 +137,7 @@ class Config:
     sensing: SensingSection = field(default_factory=SensingSection)
     arena: ArenaSection = field(default_factory=ArenaSection)
     robot: RobotSection = field(default_factory=RobotSection)
+    learning: LearningSection = field(default_factory=LearningSection)
     zenoh: ZenohSection = field(default_factory=ZenohSection)
 
     def to_dict(self) -> dict[str, dict[str, Any]]:
@@ -216,6 +247,31 @@ def _validate(cfg: Config, source: str) -> None:
         raise bad("robot", "max_speed", "expected >= 0")
     if cfg.robot.sample_length < 2:
         raise bad("robot", "sample_length", "expected >= 2")
+    lc = cfg.learning
+    if lc.mode not in LEARNING_MODES:
+        raise bad("learning", "mode", f"expected one of {', '.join(LEARNING_MODES)}")
+    if lc.quota < 1:
+        raise bad("learning", "quota", "expected >= 1")
+    if not 0.0 < lc.q_f <= 1.0:
+        raise bad("learning", "q_f", "expected a fraction in (0, 1]")
+    if lc.hidden < 1:
+        raise bad("learning", "hidden", "expected >= 1")
+    if not 0.0 <= lc.dropout < 1.0:
+        raise bad("learning", "dropout", "expected a probability in [0, 1)")
+    if lc.lr <= 0:
+        raise bad("learning", "lr", "expected > 0")
+    if lc.batch_size < 1:
+        raise bad("learning", "batch_size", "expected >= 1")
+    if lc.batches_per_epoch < -1:
+        raise bad("learning", "batches_per_epoch", "expected -1, 0 or a count")
+    if lc.epoch_steps < 1:
+        raise bad("learning", "epoch_steps", "expected >= 1")
+    if lc.share_timeout_steps < 1:
+        raise bad("learning", "share_timeout_steps", "expected >= 1")
+    if lc.seed < 0:
+        raise bad("learning", "seed", "expected >= 0")
+    if lc.mode != "none" and cfg.robot.sample_length < 80:
+        raise bad("robot", "sample_length", "expected >= 80 when learning (32 observed + 48 predicted steps)")
     if not cfg.zenoh.listen.startswith(("tcp/", "udp/")):
         raise bad("zenoh", "listen", "expected an endpoint like tcp/127.0.0.1:7447")
     if cfg.zenoh.lease_ms < 100:

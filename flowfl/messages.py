@@ -100,6 +100,38 @@ class Sample:
     __hash__ = None  # type: ignore[assignment]
 
 
+#: Learning-tier roles in a round (rounds.csv `role`).
+LEARNER, OBSERVER = "learner", "observer"
+
+
+@dataclass(frozen=True)
+class RoundRecord:
+    """One robot's account of one learning round (a row of rounds.csv); -1 / NaN = did not happen."""
+
+    round: int
+    robot: RobotId
+    role: str
+    """LEARNER if the robot marked itself ready in this round, else OBSERVER."""
+    step_ready: Step = -1
+    step_quorum_seen: Step = -1
+    step_shared: Step = -1
+    step_done: Step = -1
+    """When the robot saw every learner's weights (or gave up waiting) and went back to IDLE."""
+    n_samples: int = 0
+    val_loss: float = float("nan")
+    bytes_sent: int = 0
+    bytes_received: int = 0
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, RoundRecord):
+            return NotImplemented
+        a, b = self.__dict__.copy(), other.__dict__.copy()
+        la, lb = a.pop("val_loss"), b.pop("val_loss")
+        return a == b and (la == lb or (la != la and lb != lb))
+
+    __hash__ = None  # type: ignore[assignment]
+
+
 @dataclass(frozen=True)
 class Command:
     """Robot -> world, once per step."""
@@ -111,3 +143,5 @@ class Command:
     broadcast: tuple[bytes, ...] = ()
     """Radio payloads for every robot in communication range at this step."""
     samples: tuple[Sample, ...] = ()
+    rounds: tuple[RoundRecord, ...] = ()
+    """Rounds this robot finished accounting for at this step (the world writes rounds.csv)."""

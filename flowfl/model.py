@@ -263,9 +263,12 @@ class Trainer:
         self._loss = nn.MSELoss()
 
     def train_epoch(
-        self, weights_flat: np.ndarray, train_X: np.ndarray, train_Y: np.ndarray, epoch_seed: int
+        self, weights_flat: np.ndarray, train_X: np.ndarray, train_Y: np.ndarray, epoch_seed: int,
+        steps: int | None = None,
     ) -> tuple[np.ndarray, float]:
         """Train one local epoch from `weights_flat`; return the new flat weights and the loss.
+
+        `steps` overrides the Trainer's minibatch steps for this epoch (None keeps it).
 
         The loss is the sample-weighted mean of the minibatch MSEs seen during the epoch (in
         training mode, with dropout), as Keras reports it. Raise ValueError on empty data.
@@ -282,7 +285,9 @@ class Trainer:
         generator = torch.Generator().manual_seed(int(rng.integers(2**62)))
         self.model.train()
         total, seen = 0.0, 0
-        for idx in self._batches(rng, n):
+        if steps is not None and steps < 1:
+            raise ValueError(f"steps must be positive or None, got {steps}")
+        for idx in self._batches(rng, n, self.steps if steps is None else steps):
             xb, yb = x[idx], y[idx]
             self._optimizer.zero_grad(set_to_none=True)
             loss = self._loss(self.model(xb, generator=generator), yb)
@@ -310,14 +315,14 @@ class Trainer:
         with torch.inference_mode():
             return self.model(x).numpy().copy()
 
-    def _batches(self, rng: np.random.Generator, n: int) -> list[np.ndarray]:
+    def _batches(self, rng: np.random.Generator, n: int, steps: int | None) -> list[np.ndarray]:
         """Index batches of one epoch: seeded shuffled passes, cut to `steps` if set."""
-        passes = 1 if self.steps is None else math.ceil(self.steps / math.ceil(n / self.batch_size))
+        passes = 1 if steps is None else math.ceil(steps / math.ceil(n / self.batch_size))
         batches: list[np.ndarray] = []
         for _ in range(passes):
             order = rng.permutation(n)
             batches.extend(order[i : i + self.batch_size] for i in range(0, n, self.batch_size))
-        return batches if self.steps is None else batches[: self.steps]
+        return batches if steps is None else batches[:steps]
 
     def _input(self, X: np.ndarray) -> torch.Tensor:
         x = np.asarray(X, dtype=np.float32)

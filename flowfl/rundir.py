@@ -10,6 +10,10 @@ Files (paper Section IV-A, "Data format", for the first two):
   every step (a step with no pair has no row).
 - `poses.dat`: rows `t robot_id x y theta`, every robot's ground-truth pose at every step.
 - `run.toml`: the resolved configuration of the run.
+- `rounds.csv`: one row per robot per learning round it took part in or saw (`RoundRecord`):
+  `round,robot_id,role,step_ready,step_quorum_seen,step_shared,step_done,n_samples,val_loss,
+  bytes_sent,bytes_received`; -1 for a step that did not happen, empty val_loss for none.
+- `final_model.npz`: the swarm's final model (`weights` float32, `round`, `hidden`).
 
 Readers raise `RunDirError` naming the file and the line for a malformed line.
 """
@@ -29,12 +33,14 @@ from typing import IO, Any, Self
 import numpy as np
 
 from flowfl.errors import RunDirError
-from flowfl.messages import Sample, Step
+from flowfl.messages import RoundRecord, Sample, Step
 
 TRAJECTORIES = "trajectories.dat"
 COMM_GRAPH = "comm_graph.dat"
 POSES = "poses.dat"
 RUN_TOML = "run.toml"
+ROUNDS = "rounds.csv"
+FINAL_MODEL = "final_model.npz"
 
 _BUFFER = 1 << 20
 
@@ -404,3 +410,45 @@ def read_run_toml(path: PathArg) -> dict[str, Any]:
             return tomllib.load(f)
     except tomllib.TOMLDecodeError as exc:
         raise RunDirError(f"not valid TOML: {exc}", path) from None
+
+
+# ---------------------------------------------------------------------------------------------
+# rounds.csv
+
+ROUND_COLUMNS = ("round", "robot_id", "role", "step_ready", "step_quorum_seen", "step_shared",
+                 "step_done", "n_samples", "val_loss", "bytes_sent", "bytes_received")
+
+
+class RoundsWriter(_Writer):
+    """Write round records to a `rounds.csv`, header first."""
+
+    def __init__(self, path: PathArg) -> None:
+        super().__init__(path)
+        self._file.write(",".join(ROUND_COLUMNS) + "\n")
+
+    def write(self, r: RoundRecord) -> None:
+        loss = "" if math.isnan(r.val_loss) else repr(float(r.val_loss))
+        self._file.write(f"{r.round},{r.robot},{r.role},{r.step_ready},{r.step_quorum_seen},{r.step_shared},"
+                         f"{r.step_done},{r.n_samples},{loss},{r.bytes_sent},{r.bytes_received}\n")
+
+
+def read_rounds(path: PathArg) -> list[RoundRecord]:
+    """Read a `rounds.csv`; RunDirError names the line of a malformed row."""
+    out = []
+    with open(path, encoding="ascii") as f:
+        header = f.readline().strip()
+        if header != ",".join(ROUND_COLUMNS):
+            raise RunDirError(f"header is {header!r}, expected {','.join(ROUND_COLUMNS)!r}", path, 1)
+        for n, line in enumerate(f, start=2):
+            if not line.strip():
+                continue
+            cells = line.rstrip("\n").split(",")
+            try:
+                if len(cells) != len(ROUND_COLUMNS):
+                    raise ValueError(f"{len(cells)} cells")
+                ints = [int(cells[i]) for i in (0, 1, 3, 4, 5, 6, 7, 9, 10)]
+                loss = float(cells[8]) if cells[8] else float("nan")
+            except ValueError as exc:
+                raise RunDirError(f"malformed row ({exc})", path, n) from None
+            out.append(RoundRecord(ints[0], ints[1], cells[2], *ints[2:7], loss, ints[7], ints[8]))
+    return out

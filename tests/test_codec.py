@@ -10,7 +10,15 @@ from hypothesis import strategies as st
 
 from flowfl import codec
 from flowfl.errors import MessageError
-from flowfl.messages import Command, Neighbour, Packet, Sample, Sensors, View
+from flowfl.messages import (
+    Command,
+    Neighbour,
+    Packet,
+    Sample,
+    Sensors,
+    View,
+)
+from flowfl.stigmergy import Put, Query
 
 
 def a_view(**kw) -> View:
@@ -122,3 +130,20 @@ def test_mutated_views_raise_message_error_only(positions):
         codec.decode_view(msgpack.packb(raw, use_bin_type=True))
     except MessageError:
         pass
+
+
+def test_stigmergy_messages_round_trip():
+    for m in (Put("barrier/1/3", b"1", 4, 3), Query("weights/2/5", None, 0, 0), Query("k", b"v", 2, 9)):
+        assert codec.decode_vs(codec.encode_vs(m)) == m
+
+
+def test_update_round_trip_and_bad_updates():
+    w = np.linspace(-1, 1, 2912, dtype=np.float32)
+    n, loss, back = codec.decode_update(codec.encode_update(12, 0.5, w))
+    assert (n, loss) == (12, 0.5) and np.array_equal(back, w) and back.dtype == np.float32
+    with pytest.raises(MessageError):
+        codec.decode_update(msgpack.packb(["upd", 3, 0.1, ["<f8", [2], b"\0" * 16]], use_bin_type=True))
+    with pytest.raises(MessageError):
+        codec.decode_vs(msgpack.packb(["vs", "p", "k", b"v", 0, 1], use_bin_type=True))  # put at ts 0
+    with pytest.raises(MessageError):
+        codec.decode_vs(msgpack.packb(["vs", "x", "k", b"v", 1, 1], use_bin_type=True))

@@ -117,7 +117,9 @@ class World:
         self.step = 0
         self.steps_done = 0
         self.samples_written = 0
+        self.rounds_seen = 0  # highest learning round any robot reported complete
         self.late_commands = 0
+        self.applied: dict[int, int] = {}  # robot -> step of the last command applied
         self.missed = 0  # robot-steps that passed without the robot's answer (lockstep)
         self.t_start = 0.0
 
@@ -141,7 +143,7 @@ class World:
 
     # ---------------------------------------------------------------- inputs
 
-    def _handle(self, item, pending: set[int], commands: dict[int, Command]) -> None:
+    def _handle(self, item, pending: set[int], commands: dict[int, list[Command]]) -> None:
         kind, key, value = item
         try:
             rid = keys.robot_of(key)
@@ -164,12 +166,14 @@ class World:
         if cmd.step > self.step:
             self.drops.drop("command for a future step", f"{key}: step {cmd.step} > {self.step}")
             return
-        if rid in commands and commands[rid].step == cmd.step:
-            return  # a re-sent answer we already have
+        queued = commands.setdefault(rid, [])
+        if cmd.step <= self.applied.get(rid, -1) or any(c.step == cmd.step for c in queued):
+            return  # a re-sent answer already taken: each command is applied exactly once
         if cmd.step < self.step:
-            self.late_commands += 1
-        commands[rid] = cmd
-        pending.discard(rid)
+            self.late_commands += 1  # applied now (its samples and records are kept), but not an answer
+        else:
+            pending.discard(rid)
+        queued.append(cmd)
 
     def wait_for_robots(self) -> None:
         """Start when all K robots are up, or at the startup timeout with those that are."""
@@ -208,9 +212,9 @@ class World:
             views[i] = codec.encode_view(v)
         return views
 
-    def _collect(self, views: dict[int, bytes], tick_end: float | None) -> dict[int, Command]:
+    def _collect(self, views: dict[int, bytes], tick_end: float | None) -> dict[int, list[Command]]:
         """Gather this step's commands: lockstep until all live answered, realtime until the tick."""
-        commands: dict[int, Command] = {}
+        commands: dict[int, list[Command]] = {}
         pending = set(views)
         lockstep = tick_end is None
         now = self.clock()
@@ -241,14 +245,18 @@ class World:
             self.missed += len(pending & self.members.live)
         return commands
 
-    def _apply(self, step: int, commands: dict[int, Command], pairs: np.ndarray, traj) -> None:
+    def _apply(self, step: int, commands: dict[int, list[Command]], pairs: np.ndarray, traj, rounds) -> None:
         for i in sorted(commands):
-            cmd = commands[i]
-            self.wheels[i] = cmd.wheels
-            self.radio.send(step, i, cmd.broadcast, pairs)
-            for s in cmd.samples:
-                traj.write(s)
-                self.samples_written += 1
+            for cmd in sorted(commands[i], key=lambda c: c.step):
+                self.applied[i] = cmd.step
+                self.wheels[i] = cmd.wheels
+                self.radio.send(step, i, cmd.broadcast, pairs)
+                for s in cmd.samples:
+                    traj.write(s)
+                    self.samples_written += 1
+                for r in cmd.rounds:
+                    rounds.write(r)
+                    self.rounds_seen = max(self.rounds_seen, r.round)
         dead = np.ones(self.k, dtype=bool)
         dead[list(self.members.live)] = False
         self.wheels[dead] = 0.0
@@ -261,6 +269,8 @@ class World:
             "live": len(self.members.live), "k": self.k, "samples": self.samples_written,
             "final": final,
         }
+        if self.cfg.learning.mode != "none":
+            status["rounds"] = self.rounds_seen
         self.status_pub.put(codec.encode_status(status))
 
     def run_loop(self) -> None:
@@ -270,7 +280,8 @@ class World:
         next_status = 0.0
         with rundir.TrajectoryWriter(self.out / rundir.TRAJECTORIES) as traj, \
                 rundir.CommGraphWriter(self.out / rundir.COMM_GRAPH) as graph, \
-                rundir.PoseWriter(self.out / rundir.POSES) as posef:
+                rundir.PoseWriter(self.out / rundir.POSES) as posef, \
+                rundir.RoundsWriter(self.out / rundir.ROUNDS) as rounds:
             self.t_start = self.clock()
             for step in range(cfg.run.steps):
                 if self.stop.is_set():
@@ -286,7 +297,7 @@ class World:
                     self.pubs[i].put(payload)
                 tick_end = None if lockstep else self.t_start + (step + 1) * tick
                 commands = self._collect(views, tick_end)
-                self._apply(step, commands, pairs, traj)
+                self._apply(step, commands, pairs, traj, rounds)
                 posef.write(step, poses)
                 graph.write(step, pairs)
                 self.sim.step(self.wheels)
@@ -294,7 +305,7 @@ class World:
                 now = self.clock()
                 if now >= next_status:
                     self._publish_status(now)
-                    for f in (traj, graph, posef):
+                    for f in (traj, graph, posef, rounds):
                         f.flush()  # a crash of the world loses at most this period's rows
                     next_status = now + STATUS_PERIOD_S
         self.step = self.steps_done
@@ -311,7 +322,7 @@ class World:
         summary = {
             "steps": self.steps_done, "wall_s": wall,
             "steps_per_s": self.steps_done / wall if wall > 0 else 0.0,
-            "samples": self.samples_written, "live_at_end": sorted(self.members.live),
+            "samples": self.samples_written, "rounds": self.rounds_seen, "live_at_end": sorted(self.members.live),
             "membership": self.members.events, "late_commands": self.late_commands,
             "missed_answers": self.missed, "dropped": self.drops.as_dict(),
             "radio": dataclasses.asdict(self.radio.stats()),
