@@ -119,6 +119,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, required=True)
     _add_exit_with(p)
 
+    p = sub.add_parser("rounds", help="per-round federated loss and barrier time of a learning run")
+    p.add_argument("run_dir", type=Path)
+
     p = sub.add_parser("dataset", help="federated dataset tools")
     dsub = p.add_subparsers(dest="dataset_cmd", required=True)
     s = dsub.add_parser("stats", help="print the paper's Table II for a run directory")
@@ -181,6 +184,18 @@ def _dispatch(args: argparse.Namespace) -> int:
         flog.setup("template", args.log_level)
         _exit_with(args.exit_with)
         return serve(args.connect, args.config, args.out, args.out / "logs")
+    if args.cmd == "rounds":
+        from flowfl import rounds, rundir
+        from flowfl.barrier import quorum_for
+
+        cfg = config.load(args.run_dir / rundir.RUN_TOML)
+        summaries = rounds.summarize(rundir.read_rounds(args.run_dir / rundir.ROUNDS),
+                                     quorum_for(cfg.learning.q_f, cfg.run.robots))
+        graph = rundir.read_comm_graph(args.run_dir / rundir.COMM_GRAPH)
+        diam = {s.round: rounds.hop_diameter_at(graph, s.step_quorum, range(cfg.run.robots))
+                for s in summaries if s.step_quorum >= 0}
+        sys.stdout.write(rounds.format_rounds(summaries, diam) + "\n")
+        return 0
     if args.cmd == "dataset":
         from flowfl import dataset, rundir
 

@@ -41,8 +41,10 @@ class ClockSection:
     """lockstep: a step advances when every live robot answered (or at the deadline); realtime: fixed rate."""
     speed: float = 1.0
     """realtime only: simulated seconds per wall second."""
-    deadline_s: float = 5.0
-    """lockstep only: longest wait for a live robot's answer before the step advances without it."""
+    deadline_s: float = 30.0
+    """lockstep only: longest wait for a live robot's answer before the step advances without it.
+    Dead robots are noticed at once through liveliness; this only bounds a hung robot, and a
+    robot that misses it makes the run non-repeatable (the world logs it)."""
     startup_timeout_s: float = 60.0
     """How long the world waits for all K robots to come up before it starts with those that did."""
 

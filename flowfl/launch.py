@@ -323,6 +323,35 @@ def _wait(proc: subprocess.Popen, timeout_s: float = STOP_GRACE_S) -> int | None
         return proc.wait()
 
 
+def write_final_model(out: Path) -> Path | None:
+    """Write the run's final model: the newest round's aggregate that most robots agree on."""
+    import collections
+
+    import numpy as np
+
+    votes: collections.Counter = collections.Counter()
+    files: dict[tuple[int, str], Path] = {}
+    for summary in sorted((out / "agents").glob("robot-*.json")):
+        try:
+            info = json.loads(summary.read_text()).get("learning")
+        except (OSError, json.JSONDecodeError):
+            continue
+        model = summary.with_name(summary.stem + "-model.npz")
+        if not info or not model.exists():
+            continue
+        key = (int(info["final_round"]), str(info["final_digest"]))
+        votes[key] += 1
+        files.setdefault(key, model)
+    if not votes:
+        return None
+    (round_, digest), n = max(votes.items(), key=lambda kv: (kv[0][0], kv[1]))
+    with np.load(files[(round_, digest)]) as z:
+        dest = out / rundir.FINAL_MODEL
+        np.savez(dest, weights=z["weights"], round=round_, hidden=z["hidden"])
+    log.info("final model: round %d, agreed by %d of %d robots -> %s", round_, n, sum(votes.values()), dest)
+    return dest
+
+
 def up(
     cfg: Config, out: Path | None = None, agents: list[int] | None = None, progress: bool = True
 ) -> int:
@@ -347,6 +376,8 @@ def up(
         log.error("%s", exc)
     finally:
         world_code = launch.stop_all()
+        if cfg.learning.mode != "none":
+            write_final_model(out)
         for s, h in old.items():
             signal.signal(s, h)
     if code == 0 and world_code == 0:

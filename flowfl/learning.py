@@ -20,9 +20,12 @@ loop never waits for it except where lockstep accounting says it must.
   `share_timeout_steps` passed) -> IDLE. The round is then complete on this robot.
 
 A robot that is not a learner of a round still follows it: it records when it saw the quorum
-and when the round completed. Anti-entropy: on meeting a new neighbour the robot re-broadcasts
-the ready list of the open round; a robot missing a learner's weights, or behind on a round,
-asks for the keys it lacks (stigmergy `get`) every `QUERY_PERIOD` steps.
+and when the round completed. Anti-entropy (robots move, so a flood can miss a robot that was
+out of range): on meeting a new neighbour a robot re-broadcasts the ready list of the open
+round, and every `ANNOUNCE_PERIOD` steps those of the last `RECENT_ROUNDS` complete rounds; a
+robot missing a learner's weights of a recent round, or behind on a round, asks for the keys it
+lacks (stigmergy `get`) every `QUERY_PERIOD` steps. A robot that marks itself ready late (it had
+not heard the quorum) is still a learner of that round; its weights reach the others later.
 """
 
 from __future__ import annotations
@@ -56,6 +59,10 @@ log = logging.getLogger("flowfl.learning")
 
 #: Steps between two rounds of queries for missing keys.
 QUERY_PERIOD = 10
+#: Steps between two re-broadcasts of the ready lists of the recent complete rounds.
+ANNOUNCE_PERIOD = 50
+#: How many complete rounds back a robot keeps repairing (ready lists, missing weights).
+RECENT_ROUNDS = 3
 
 
 class State(enum.Enum):
@@ -184,6 +191,9 @@ class FlowFLTier:
         neighbours = frozenset(n.id for n in view.neighbours)
         if neighbours - self._neighbours:
             self.vs.announce(barrier_prefix(self.completed + 1))
+        if step % ANNOUNCE_PERIOD == 0:
+            for r in range(max(1, self.completed - RECENT_ROUNDS + 1), self.completed + 1):
+                self.vs.announce(barrier_prefix(r))
         self._neighbours = neighbours
         self._advance_completed(step)
         self._advance_state(step)
@@ -232,10 +242,11 @@ class FlowFLTier:
             r = self.round
             # Learning also waits for the previous round to be complete here, so that the
             # aggregate is over all of its learners' weights.
-            if self.barrier.reached(r, self.quorum) and self.completed >= r - 1:
-                info = self._info(r)
-                if info.step_quorum_seen < 0:
-                    info.step_quorum_seen = step
+            reached = self.barrier.reached(r, self.quorum)
+            info = self._info(r)
+            if reached and info.step_quorum_seen < 0:
+                info.step_quorum_seen = step
+            if reached and self.completed >= r - 1:
                 base = self._aggregate(r - 1) if r > 1 else self.initial
                 batch, self.samples = self.samples, []
                 info.n_samples = len(batch)
@@ -265,11 +276,13 @@ class FlowFLTier:
     def _ask_for_missing(self) -> None:
         """Query the keys this replica lacks: learners' weights, ready lists of rounds it is behind on."""
         r = self.completed + 1
+        for q in range(max(1, r - RECENT_ROUNDS), r + 1):
+            ready_q = self.barrier.ready(q)
+            if len(ready_q) >= self.quorum:
+                for j in sorted(ready_q):
+                    if self.vs.peek(weights_key(q, j)) is None:
+                        self.vs.get(weights_key(q, j))
         ready = self.barrier.ready(r)
-        if len(ready) >= self.quorum:
-            for j in sorted(ready):
-                if self.vs.peek(weights_key(r, j)) is None:
-                    self.vs.get(weights_key(r, j))
         rounds = self.barrier.rounds()
         if rounds and max(rounds) > r:
             for j in range(self.k):

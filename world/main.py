@@ -241,8 +241,11 @@ class World:
                 self._handle(self.inq.get_nowait(), pending, commands)
             except queue.Empty:
                 break
-        if lockstep:
-            self.missed += len(pending & self.members.live)
+        if lockstep and pending & self.members.live:
+            late = sorted(pending & self.members.live)
+            self.missed += len(late)
+            log.warning("step %d: no answer from robots %s within %.1f s: stepping without them",
+                        self.step, late, self.cfg.clock.deadline_s)
         return commands
 
     def _apply(self, step: int, commands: dict[int, list[Command]], pairs: np.ndarray, traj, rounds) -> None:
