@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import os
 import signal
@@ -201,7 +202,9 @@ def _dispatch(args: argparse.Namespace) -> int:
 
         cfg = config.load(args.run_dir / rundir.RUN_TOML)
         samples = rundir.read_trajectories(args.run_dir / rundir.TRAJECTORIES)
-        stats = dataset.dataset_stats(samples, robots=cfg.run.robots, total_steps=cfg.run.steps)
+        world = args.run_dir / "world.json"
+        steps = json.loads(world.read_text())["steps"] if world.exists() else cfg.run.steps
+        stats = dataset.dataset_stats(samples, robots=cfg.run.robots, total_steps=steps)
         sys.stdout.write(dataset.format_table(stats, cfg.run.behavior) + "\n")
         return 0
     raise AssertionError(args.cmd)

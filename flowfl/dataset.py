@@ -96,7 +96,7 @@ def dataset_stats(
 
 def _n(v: float) -> str:
     if math.isnan(v):
-        return "nan"
+        return "-"
     return f"{v:,.0f}" if abs(v) >= 10 else f"{v:.1f}"
 
 
@@ -138,6 +138,8 @@ def format_tables(rows: Sequence[tuple[str, DatasetStats]]) -> str:
     lines = [rule, top.rstrip(), line(["", "", "", *names[3:]]), rule]
     lines.extend(line(r) for r in body)
     lines.append(rule)
+    if any(math.isnan(st.per_window_mean) for _b, st in rows):
+        lines.append(f"-: no complete window of {min(spw):,} steps in the run")
     return "\n".join(lines) + "\n"
 
 

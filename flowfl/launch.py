@@ -159,34 +159,12 @@ class Launch:
             ),
         )
         wait_for_port(self.endpoint, 15.0, router)
-        self._popen(
-            "world",
-            _cli(
-                "world",
-                "--config",
-                str(run_toml),
-                "--connect",
-                self.endpoint,
-                "--out",
-                str(self.out),
-                "--exit-with",
-                me,
-            ),
-        )
+        common = ("--config", str(run_toml), "--connect", self.endpoint, "--out", str(self.out), "--exit-with", me)
+        self._popen("world", _cli("world", *common))
         if self.agents:
             tpl = self._popen(
                 "template",
-                _cli(
-                    "template",
-                    "--config",
-                    str(run_toml),
-                    "--connect",
-                    self.endpoint,
-                    "--out",
-                    str(self.out),
-                    "--exit-with",
-                    me,
-                ),
+                _cli("template", *common),
                 stdin=subprocess.PIPE,
                 stdout=subprocess.PIPE,
                 text=True,

@@ -367,8 +367,8 @@ def run_one(args: argparse.Namespace, k: int, passthrough: list[str], scratch: P
                 for p in procs.values():
                     p.cpu_at_win_end = p.cpu_s
             step_now = watch.last.get("step", 0) if watch and watch.last else None
-            if step_now is not None and mem_marks:
-                mem_due = win and step_now >= mem_marks[0]
+            if step_now is not None:  # by step; none after the last mark
+                mem_due = win and bool(mem_marks) and step_now >= mem_marks[0]
             else:
                 mem_due = win and now - last_mem >= args.mem_interval
             if mem_due:
