@@ -113,18 +113,25 @@ def decode_array(
 
 
 def encode_view(v: View) -> bytes:
-    s = v.sensors
-    nb = [x for n in v.neighbours for x in (n.id, n.x, n.y)]
+    return encode_view_parts(v.step, v.robot, v.pose, [x for n in v.neighbours for x in (n.id, n.x, n.y)],
+                             v.sensors, v.inbox, v.stop)
+
+
+def encode_view_parts(step: int, robot: int, pose, neighbours_flat: list, sensors: Sensors,
+                      inbox, stop: bool) -> bytes:
+    """`encode_view` without building the View: neighbours as a flat [id, x, y, ...] list (the
+    world's hot path; `decode_view` reads both the same)."""
+    s = sensors
     return _pack(
         [
             TAG_VIEW,
-            v.step,
-            v.robot,
-            list(v.pose),
-            nb,
+            step,
+            robot,
+            list(pose),
+            neighbours_flat,
             [list(s.proximity), s.light[0], s.light[1], s.on_nest, s.carrying, s.zone],
-            [[p.sender, p.payload] for p in v.inbox],
-            v.stop,
+            [[p.sender, p.payload] for p in inbox],
+            stop,
         ]
     )
 

@@ -82,14 +82,14 @@ class TrajectoryWriter(_Writer):
     """Append samples to a `trajectories.dat`."""
 
     def write(self, sample: Sample) -> None:
-        """Write one sample's rows, then the blank line that ends it."""
-        head = f"{sample.observer} {sample.neighbour} "
-        rows = [
-            f"{head}{sample.start + k} {x:.6f} {y:.6f} 0\n"
-            for k, (x, y) in enumerate(np.asarray(sample.xy, dtype=np.float64).tolist())
-        ]
-        rows.append("\n")
-        self._file.write("".join(rows))
+        """Write one sample's rows, then the blank line that ends it (one format call)."""
+        xy = np.asarray(sample.xy, dtype=np.float64)
+        n = len(xy)
+        rows = np.empty((n, 3), dtype=np.float64)
+        rows[:, 0] = np.arange(sample.start, sample.start + n)
+        rows[:, 1:] = xy
+        template = (f"{sample.observer} {sample.neighbour} %d %.6f %.6f 0\n") * n + "\n"
+        self._file.write(template % tuple(rows.ravel().tolist()))
 
 
 def iter_trajectories(path: PathArg) -> Iterator[Sample]:

@@ -27,7 +27,7 @@ from flowfl import codec, keys, rundir
 from flowfl.config import Config
 from flowfl.errors import MessageError
 from flowfl.log import Drops
-from flowfl.messages import Command, Neighbour, View
+from flowfl.messages import Command
 from flowfl.radio import Radio, in_range_pairs
 from flowfl.transport import Bus
 from world.sim import ArenaParams, Sim
@@ -76,18 +76,22 @@ def arena_params(cfg: Config) -> ArenaParams:
     )
 
 
-def neighbour_views(poses: np.ndarray, pairs: np.ndarray, noise: np.ndarray) -> dict[int, list[Neighbour]]:
-    """Per observer, its neighbours (id, x, y) in its own frame, plus the given noise."""
-    out: dict[int, list[Neighbour]] = {}
+def neighbour_views(poses: np.ndarray, pairs: np.ndarray, noise: np.ndarray) -> dict[int, list]:
+    """Per observer, its neighbours as a flat [id, x, y, ...] list in its own frame, plus noise."""
+    out: dict[int, list] = {}
     if len(pairs) == 0:
         return out
     i, j = pairs[:, 0], pairs[:, 1]
     d = poses[j, :2] - poses[i, :2]
     c, s = np.cos(poses[i, 2]), np.sin(poses[i, 2])
-    lx = c * d[:, 0] + s * d[:, 1] + noise[:, 0]
-    ly = -s * d[:, 0] + c * d[:, 1] + noise[:, 1]
-    for a, b, x, y in zip(i.tolist(), j.tolist(), lx.tolist(), ly.tolist(), strict=True):
-        out.setdefault(a, []).append(Neighbour(b, x, y))
+    lx = (c * d[:, 0] + s * d[:, 1] + noise[:, 0]).tolist()
+    ly = (-s * d[:, 0] + c * d[:, 1] + noise[:, 1]).tolist()
+    ids = j.tolist()
+    cuts = (np.flatnonzero(i[1:] != i[:-1]) + 1).tolist()  # pairs are sorted by observer
+    for a, b in zip([0, *cuts], [*cuts, len(ids)], strict=True):
+        flat = [None] * (3 * (b - a))
+        flat[0::3], flat[1::3], flat[2::3] = ids[a:b], lx[a:b], ly[a:b]
+        out[int(i[a])] = flat
     return out
 
 
@@ -206,10 +210,10 @@ class World:
         seen = neighbour_views(poses, sense_pairs, noise)
         inbox = self.radio.deliver(step)
         views = {}
+        pose_list = poses.tolist()
         for i in sorted(self.members.live):
-            v = View(step, i, tuple(poses[i].tolist()), tuple(seen.get(i, ())), sensors[i],
-                     tuple(inbox.get(i, ())), stop)
-            views[i] = codec.encode_view(v)
+            views[i] = codec.encode_view_parts(step, i, pose_list[i], seen.get(i, []), sensors[i],
+                                               inbox.get(i, ()), stop)
         return views
 
     def _collect(self, views: dict[int, bytes], tick_end: float | None) -> dict[int, list[Command]]:
