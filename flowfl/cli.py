@@ -130,7 +130,15 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+#: One compute thread per process (robots are processes): set before torch is imported. With
+#: OpenMP's default pool, 60 robots training at once spin 2 threads each on 2 cores and an
+#: epoch that takes 0.1 s alone took over a minute.
+ONE_THREAD = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
+
+
 def main(argv: list[str] | None = None) -> int:
+    for var in ONE_THREAD:
+        os.environ.setdefault(var, "1")
     args = build_parser().parse_args(argv)
     try:
         return _dispatch(args)
