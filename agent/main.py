@@ -17,6 +17,7 @@ import logging
 import queue
 import signal
 import threading
+import time
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -35,6 +36,8 @@ log = logging.getLogger("flowfl.agent")
 #: How long the robot waits for its first view, and then between views, before it checks that
 #: the world is still there.
 IDLE_CHECK_S = 1.0
+#: A robot that never sees its world gives up this long after the world's own startup timeout.
+WORLD_GRACE_S = 30.0
 
 
 class RadioTier(Protocol):
@@ -233,6 +236,7 @@ def main(rid: int, connect: str, run: str | None = None, out: Path | None = None
             bus.declare_alive(keys.robot_alive(name, rid))
             log.info("robot %d up in run %s", rid, name)
             seen_world = False
+            t_give_up = time.monotonic() + cfg.clock.startup_timeout_s + WORLD_GRACE_S
             while not stop.is_set():
                 try:
                     item = inq.get(timeout=IDLE_CHECK_S)
@@ -244,6 +248,10 @@ def main(rid: int, connect: str, run: str | None = None, out: Path | None = None
                     elif seen_world and inq.empty():
                         log.warning("the world is gone: stopping")
                         break
+                    elif not seen_world and time.monotonic() > t_give_up:
+                        log.error("robot %d: no world of run %s appeared within %.0f s: giving up", rid, name,
+                                  cfg.clock.startup_timeout_s + WORLD_GRACE_S)
+                        return 2
                     continue
                 seen_world = True
                 try:

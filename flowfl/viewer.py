@@ -1,0 +1,342 @@
+"""Process side of the viewer (issue 4): the Rerun server a run logs into, and each process's stream.
+
+- `start_server(run_dir, "web")` runs the `rerun` CLI of the installed rerun-sdk wheel as
+  `rerun --serve-web --bind 127.0.0.1 --port G --web-viewer-port W`: a gRPC proxy the processes
+  log into and the web viewer, both on loopback only (the Python `serve_*` functions bind
+  0.0.0.0). `Viewer.url` is the page to open.
+- `start_server(run_dir, "save")` runs `rerun --serve-grpc --bind 127.0.0.1 --port G --save
+  RUN_DIR/run.rrd`: every process streams to it, so the run has one .rrd whatever the number of
+  processes. That stream has no footer; `close()` rewrites it with `rerun rrd optimize` so that
+  `RrdReader(path).store()` can open it (a run that crashed keeps the footer-less file, which
+  the viewer and `RrdReader(path).stream()` still read).
+- `open_recording(...)` gives a process its `rr.RecordingStream` on the run's shared
+  application and recording ids. It first checks that the server answers a TCP connect (a
+  fraction of a second): `connect_grpc` and `disconnect` block ~5 s against a dead server, so a
+  process never connects to, nor disconnects from, a server that is not there; it gets a
+  disabled stream instead (every log call is then a no-op).
+- `view(run_dir)` serves a saved run.rrd in the web viewer on loopback.
+
+Usage analytics: the CLI and the SDK read their analytics switch from `$XDG_CONFIG_HOME/rerun`.
+The server runs with XDG_CONFIG_HOME / XDG_DATA_HOME under RUN_DIR/rerun/, after `rerun
+analytics disable` there; `Viewer.env` holds those variables for the launcher to hand to every
+process that logs.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import time
+import uuid
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import TracebackType
+from urllib.parse import quote, urlsplit
+
+import rerun as rr
+import rerun.blueprint as rrb
+
+from flowfl.errors import TransportError
+
+log = logging.getLogger("flowfl.viewer")
+
+HOST = "127.0.0.1"
+#: The run's recording, in the run directory.
+RRD = "run.rrd"
+#: Folder of the run directory holding Rerun's config/data folders (analytics off).
+RERUN_HOME = "rerun"
+MODES = ("web", "save")
+#: How long `start_server` waits for the CLI's ports to answer.
+START_TIMEOUT_S = 30.0
+#: TCP connect timeout of the probe that guards connect_grpc / disconnect.
+PROBE_TIMEOUT_S = 0.25
+
+
+def rerun_binary() -> str:
+    """Path of the `rerun` CLI shipped in the rerun-sdk wheel (RERUN_CLI_PATH overrides it)."""
+    if os.environ.get("RERUN_CLI_PATH"):
+        return os.environ["RERUN_CLI_PATH"]
+    try:
+        import rerun_cli
+
+        exe = Path(rerun_cli.__file__).parent / "rerun"
+        if exe.exists():
+            return str(exe)
+    except ImportError:
+        pass
+    found = shutil.which("rerun")
+    if found is None:
+        raise TransportError("the rerun CLI is not installed (rerun-sdk ships it as rerun_cli/rerun)")
+    return found
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind((HOST, 0))
+        return s.getsockname()[1]
+
+
+def grpc_url_for(port: int) -> str:
+    """The URL a process passes to connect_grpc for a proxy on loopback port `port`."""
+    return f"rerun+http://{HOST}:{port}/proxy"
+
+
+def web_url_for(web_port: int, grpc_url: str) -> str:
+    """The web viewer page that opens `grpc_url`."""
+    return f"http://{HOST}:{web_port}/?url={quote(grpc_url, safe='')}"
+
+
+def answers(url_or_port: str | int, timeout: float = PROBE_TIMEOUT_S) -> bool:
+    """Whether something accepts TCP connections at the gRPC URL's host:port (or a loopback port)."""
+    if isinstance(url_or_port, int):
+        host, port = HOST, url_or_port
+    else:
+        parts = urlsplit(url_or_port)
+        host, port = parts.hostname or HOST, parts.port or 9876
+    try:
+        with socket.create_connection((host, port), timeout=timeout):
+            return True
+    except OSError:
+        return False
+
+
+def rerun_env(run_dir: Path) -> dict[str, str]:
+    """XDG folders under the run directory, so Rerun's analytics config is ours (and off)."""
+    home = Path(run_dir) / RERUN_HOME
+    return {"XDG_CONFIG_HOME": str(home / "config"), "XDG_DATA_HOME": str(home / "data")}
+
+
+def disable_analytics(env: dict[str, str], binary: str | None = None) -> None:
+    """Run `rerun analytics disable` with `env`'s XDG folders."""
+    for v in env.values():
+        Path(v).mkdir(parents=True, exist_ok=True)
+    subprocess.run([binary or rerun_binary(), "analytics", "disable"], env={**os.environ, **env},
+                   stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                   timeout=60, check=False)
+
+
+# -------------------------------------------------------------------------------- server side
+
+
+@dataclass
+class Viewer:
+    """A running `rerun` CLI server of a run."""
+
+    mode: str
+    grpc_url: str
+    url: str | None
+    """The web viewer page (web and view modes), on 127.0.0.1."""
+    rrd_path: Path | None
+    """The run's .rrd (save mode; view mode: the file served)."""
+    env: dict[str, str]
+    """Environment for processes that log (Rerun's analytics config under the run directory)."""
+    proc: subprocess.Popen | None = None
+    log_path: Path | None = None
+    _closed: bool = field(default=False, repr=False)
+
+    def alive(self) -> bool:
+        return self.proc is not None and self.proc.poll() is None
+
+    def wait(self) -> int:
+        """Block until the server exits (e.g. `flowfl view` until Ctrl-C); return its code."""
+        assert self.proc is not None
+        try:
+            return self.proc.wait()
+        except KeyboardInterrupt:
+            return 0
+
+    def close(self, timeout: float = 5.0) -> None:
+        """Stop the server; in save mode, then give the .rrd its footer (`rerun rrd optimize`).
+
+        Close it after the processes that log have flushed and disconnected.
+        """
+        if self._closed:
+            return
+        self._closed = True
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(timeout)
+        if self.mode == "save" and self.rrd_path is not None:
+            finalize_rrd(self.rrd_path, self.env)
+
+    def __enter__(self) -> Viewer:
+        return self
+
+    def __exit__(self, et: type[BaseException] | None, ev: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        self.close()
+
+
+def finalize_rrd(path: Path, env: dict[str, str] | None = None) -> bool:
+    """Rewrite a streamed .rrd with a footer (compacted) in place; False if it could not be."""
+    path = Path(path)
+    if not path.exists() or path.stat().st_size == 0:
+        return False
+    tmp = path.with_suffix(".rrd.part")
+    try:
+        res = subprocess.run([rerun_binary(), "rrd", "optimize", str(path), "-o", str(tmp)],
+                             env={**os.environ, **(env or {})}, stdin=subprocess.DEVNULL,
+                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, timeout=600, check=False)
+    except (OSError, subprocess.TimeoutExpired) as exc:
+        log.warning("could not finalize %s: %s", path, exc)
+        tmp.unlink(missing_ok=True)
+        return False
+    if res.returncode != 0 or not tmp.exists():
+        log.warning("rerun rrd optimize failed on %s: %s", path, res.stderr.decode(errors="replace")[-500:])
+        tmp.unlink(missing_ok=True)
+        return False
+    os.replace(tmp, path)
+    return True
+
+
+def _spawn(args: list[str], run_dir: Path, env: dict[str, str], name: str) -> tuple[subprocess.Popen, Path]:
+    logs = Path(run_dir) / "logs"
+    logs.mkdir(parents=True, exist_ok=True)
+    log_path = logs / f"{name}.log"
+    with open(log_path, "ab") as out:
+        proc = subprocess.Popen(args, env={**os.environ, **env}, stdin=subprocess.DEVNULL, stdout=out,
+                                stderr=subprocess.STDOUT, start_new_session=True)
+    return proc, log_path
+
+
+def _wait_ports(proc: subprocess.Popen, ports: list[int], log_path: Path, timeout: float) -> None:
+    deadline = time.monotonic() + timeout
+    pending = list(ports)
+    while pending:
+        if proc.poll() is not None:
+            tail = log_path.read_text(errors="replace")[-2000:] if log_path.exists() else ""
+            raise TransportError(f"the rerun server exited with code {proc.returncode}:\n{tail}")
+        if answers(pending[0], timeout=0.2):
+            pending.pop(0)
+            continue
+        if time.monotonic() > deadline:
+            proc.kill()
+            proc.wait()
+            raise TransportError(f"the rerun server did not answer on port(s) {pending} within {timeout:.0f} s")
+        time.sleep(0.05)
+
+
+def start_server(run_dir: str | os.PathLike[str], mode: str, grpc_port: int | None = None,
+                 web_port: int | None = None, timeout: float = START_TIMEOUT_S) -> Viewer:
+    """Start the run's Rerun server on loopback and return once its ports answer.
+
+    mode "web": gRPC proxy + web viewer (`Viewer.url`); mode "save": gRPC proxy writing
+    RUN_DIR/run.rrd (`Viewer.rrd_path`). Ports default to free ones.
+    """
+    if mode not in MODES:
+        raise ValueError(f"viewer mode {mode!r}: use one of {MODES}")
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    binary = rerun_binary()
+    env = rerun_env(run_dir)
+    disable_analytics(env, binary)
+    gport = grpc_port or free_port()
+    grpc_url = grpc_url_for(gport)
+    if mode == "web":
+        wport = web_port or free_port()
+        args = [binary, "--serve-web", "--bind", HOST, "--port", str(gport), "--web-viewer-port", str(wport),
+                "--hide-welcome-screen"]
+        proc, log_path = _spawn(args, run_dir, env, "viewer")
+        _wait_ports(proc, [gport, wport], log_path, timeout)
+        url, rrd = web_url_for(wport, grpc_url), None
+    else:
+        rrd = run_dir / RRD
+        args = [binary, "--serve-grpc", "--bind", HOST, "--port", str(gport), "--save", str(rrd)]
+        proc, log_path = _spawn(args, run_dir, env, "viewer")
+        _wait_ports(proc, [gport], log_path, timeout)
+        url = None
+    log.info("rerun %s server on %s%s", mode, grpc_url, f", web viewer {url}" if url else f", saving {rrd}")
+    return Viewer(mode=mode, grpc_url=grpc_url, url=url, rrd_path=rrd, env=env, proc=proc, log_path=log_path)
+
+
+def view(run_dir: str | os.PathLike[str], grpc_port: int | None = None, web_port: int | None = None,
+         timeout: float = START_TIMEOUT_S) -> Viewer:
+    """Serve a saved run (RUN_DIR/run.rrd, or an .rrd path) in the web viewer on loopback.
+
+    The caller prints `Viewer.url` and `wait()`s, or `close()`s.
+    """
+    target = Path(run_dir)
+    if target.is_dir():
+        rrds = [target / RRD] if (target / RRD).exists() else sorted(target.glob("*.rrd"))
+        home = target
+    else:
+        rrds, home = [target], target.parent
+    if not rrds or not all(p.exists() for p in rrds):
+        raise FileNotFoundError(f"no .rrd recording in {target}")
+    binary = rerun_binary()
+    env = rerun_env(home)
+    disable_analytics(env, binary)
+    gport, wport = grpc_port or free_port(), web_port or free_port()
+    grpc_url = grpc_url_for(gport)
+    args = [binary, "--serve-web", "--bind", HOST, "--port", str(gport), "--web-viewer-port", str(wport),
+            "--hide-welcome-screen", *map(str, rrds)]
+    proc, log_path = _spawn(args, home, env, "view")
+    _wait_ports(proc, [gport, wport], log_path, timeout)
+    url = web_url_for(wport, grpc_url)
+    log.info("serving %s at %s", ", ".join(map(str, rrds)), url)
+    return Viewer(mode="view", grpc_url=grpc_url, url=url, rrd_path=rrds[0], env=env, proc=proc,
+                  log_path=log_path)
+
+
+def new_recording_id() -> str:
+    """A fresh recording id for the launcher to hand to every process of a run."""
+    return str(uuid.uuid4())
+
+
+# ------------------------------------------------------------------------------- process side
+
+
+def open_recording(app_id: str, recording_id: str, grpc_url: str | None = None,
+                   save_path: str | os.PathLike[str] | None = None,
+                   blueprint: rrb.Blueprint | None = None) -> rr.RecordingStream:
+    """Return this process's stream on the run's recording, connected to what is there.
+
+    `grpc_url`: the run's server, used only if it answers now (else the stream is disabled and
+    every log is a no-op: never a 5 s block). `save_path`: also (or only) write this process's
+    own .rrd. Neither, or a server that does not answer and no file: a disabled stream.
+    `blueprint` is sent as the default layout (the world process sends it).
+    """
+    sinks: list[rr.GrpcSink | rr.FileSink] = []
+    if grpc_url is not None:
+        if answers(grpc_url):
+            sinks.append(rr.GrpcSink(grpc_url))
+        else:
+            log.warning("the viewer at %s does not answer: not logging to it", grpc_url)
+    if save_path is not None:
+        Path(save_path).parent.mkdir(parents=True, exist_ok=True)
+        sinks.append(rr.FileSink(str(save_path)))
+    rec = rr.RecordingStream(app_id, recording_id=recording_id, default_enabled=bool(sinks),
+                             send_properties=bool(sinks))
+    if len(sinks) == 1 and isinstance(sinks[0], rr.GrpcSink):
+        rec.connect_grpc(grpc_url, default_blueprint=blueprint)
+    elif len(sinks) == 1:
+        rec.save(str(save_path), default_blueprint=blueprint)
+    elif sinks:
+        rec.set_sinks(*sinks, default_blueprint=blueprint)
+    return rec
+
+
+def close_recording(rec: rr.RecordingStream, grpc_url: str | None = None, timeout: float = 2.0) -> None:
+    """Flush and close `rec` without ever waiting on a server that is gone.
+
+    With `grpc_url` given and the server not answering, the pending data is dropped at once
+    (a disconnect would block ~5 s for nothing).
+    """
+    if not rec.is_enabled():
+        return
+    if grpc_url is not None and not answers(grpc_url):
+        log.warning("the viewer at %s is gone: dropping what was not sent", grpc_url)
+        return
+    try:
+        rec.flush(timeout_sec=timeout)
+    except Exception as exc:  # rerun raises a bare exception on a flush timeout
+        log.warning("rerun flush: %s", exc)
+    rec.disconnect()
