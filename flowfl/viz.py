@@ -20,6 +20,7 @@ as prebuilt Arrow arrays, and in a hot loop the stream is wrapped in a `Batch`, 
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -212,7 +213,7 @@ class Batch:
     def _send(self, path: str, rows: _Rows) -> None:
         if not rows.steps:
             return
-        for names, steps, columns in rows.columns():
+        for _names, steps, columns in rows.columns():
             self.rec.send_columns(path, indexes=[rr.TimeColumn(STEP, sequence=steps)], columns=columns)
         rows.steps.clear()
 
@@ -342,6 +343,10 @@ def _log_styling(stream: rr.RecordingStream) -> None:
                                                        widths=[2.5]), static=True)
 
 
+#: Values logged only on change hold until the next one (drawn as steps, not ramps).
+_STEP_AFTER = rr.components.InterpolationMode.StepAfter
+
+
 def style_robot(rec: Stream, robot: RobotId) -> None:
     """Log robot `robot`'s series names (static; once per robot, done by `log_robot_step`)."""
     stream = _stream(rec)
@@ -349,9 +354,11 @@ def style_robot(rec: Stream, robot: RobotId) -> None:
         names=[f"{robot} samples", f"{robot} quota", f"{robot} ready seen", f"{robot} quorum"],
         colors=np.array([_rgba(66, 133, 244), _rgba(120, 120, 120), _rgba(251, 140, 0), _rgba(229, 57, 53)],
                         dtype=np.uint32),
-        widths=[1.5, 1.0, 1.5, 1.0]), static=True)
-    stream.log(entities.round(robot), rr.SeriesLines(names=[f"{robot} round"]), static=True)
-    stream.log(entities.state(robot), rr.SeriesLines(names=[f"{robot} state"]), static=True)
+        widths=[1.5, 1.0, 1.5, 1.0], interpolation_mode=_STEP_AFTER), static=True)
+    stream.log(entities.round(robot), rr.SeriesLines(names=[f"{robot} round"], interpolation_mode=_STEP_AFTER),
+               static=True)
+    stream.log(entities.state(robot), rr.SeriesLines(names=[f"{robot} state"], interpolation_mode=_STEP_AFTER),
+               static=True)
     stream.log(entities.val_loss(robot), rr.SeriesPoints(names=[f"{robot} val loss"], marker_sizes=[3.0]),
                static=True)
 
@@ -388,25 +395,33 @@ class Trails:
 
 
 def undirected(pairs: np.ndarray | Sequence[tuple[int, int]]) -> np.ndarray:
-    """Each unordered pair of the ordered pairs once, shape (M, 2), lower id first."""
+    """Each unordered pair of the ordered pairs once, shape (M, 2), lower id first, sorted."""
     p = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
     if not len(p):
         return p
-    p = np.sort(p, axis=1)
-    p = p[p[:, 0] != p[:, 1]]
-    return np.unique(p, axis=0)
+    lo, hi = np.minimum(p[:, 0], p[:, 1]), np.maximum(p[:, 0], p[:, 1])
+    keep = lo != hi
+    lo, hi = lo[keep], hi[keep]
+    n = int(hi.max()) + 1 if len(hi) else 1
+    code = np.unique(lo * n + hi)
+    return np.stack([code // n, code % n], axis=1)
 
 
 def state_colors(k: int, live: set[int] | frozenset[int], states: Mapping[int, str] | None) -> np.ndarray:
     """The colour of each robot 0..k-1 (uint32 RGBA)."""
-    out = np.full(k, UNKNOWN_COLOR, dtype=np.uint32)
     if states:
-        for r, s in states.items():
-            if 0 <= r < k:
-                out[r] = STATE_COLORS.get(s, UNKNOWN_COLOR)
-    dead = [r for r in range(k) if r not in live]
-    out[dead] = KILLED_COLOR
+        get = STATE_COLORS.get
+        out = np.fromiter((get(states.get(r, ""), UNKNOWN_COLOR) for r in range(k)), dtype=np.uint32, count=k)
+    else:
+        out = np.full(k, UNKNOWN_COLOR, dtype=np.uint32)
+    if len(live) < k:
+        out[[r for r in range(k) if r not in live]] = KILLED_COLOR
     return out
+
+
+@functools.lru_cache(maxsize=64)
+def _labels(ids: tuple[int, ...], fmt: str) -> pa.Array:
+    return pa.array([fmt.format(r) for r in ids], type=pa.string())
 
 
 def log_world_step(
@@ -431,11 +446,11 @@ def log_world_step(
     ids = np.flatnonzero(alive)
     colors = state_colors(k, live, states)[ids]
     _put(rec, entities.ROBOTS, rr.Points2D, times, positions=_positions(xy[ids]), colors=_colors(colors),
-         radii=[ROBOT_RADIUS], labels=pa.array([str(r) for r in ids], type=pa.string()))
+         radii=[ROBOT_RADIUS], labels=_labels(tuple(ids.tolist()), "{}"))
     dead = np.flatnonzero(~alive)
     _put(rec, entities.KILLED, rr.Points2D, times, positions=_positions(xy[dead]),
          colors=_colors([KILLED_COLOR]), radii=[ROBOT_RADIUS],
-         labels=pa.array([f"robot {r} (killed)" for r in dead], type=pa.string()))
+         labels=_labels(tuple(dead.tolist()), "robot {} (killed)"))
     links = undirected(pairs)
     if len(links):
         links = links[(links < k).all(axis=1)]
