@@ -101,6 +101,11 @@ class Robot:
         self.drops = Drops(log)
         self.last_step = -1
         self.last_command: bytes | None = None
+        self.view = None
+        if cfg.viewer.mode != "none" and cfg.viewer.grpc_url:
+            from agent.viewing import RobotView
+
+            self.view = RobotView(rid, cfg)
 
     def handle(self, view: View) -> bytes | None:
         """The encoded command answering `view`, or None if the view is dropped."""
@@ -130,8 +135,11 @@ class Robot:
         self.stats.packets_out += len(out)
         self.stats.bytes_out += sum(len(b) for b in out)
         records = tuple(self.learning.take_records()) if self.learning is not None else ()
+        if self.view is not None:
+            self.view.on_step(view.step, self.learning, records, samples)
+        state = self.learning.state.value if self.learning is not None else ""
         cmd = Command(view.step, self.rid, (float(wheels[0]), float(wheels[1])), tuple(out), tuple(samples),
-                      records)
+                      records, state)
         self.last_step = view.step
         self.last_command = codec.encode_command(cmd)
         self.stats.commands += 1
@@ -148,6 +156,8 @@ class Robot:
     def close(self) -> None:
         if self._pool is not None:
             self._pool.shutdown(wait=True)
+        if self.view is not None:
+            self.view.close()
 
 
 def make_train(rid: int, cfg: Config):

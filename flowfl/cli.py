@@ -96,6 +96,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--listen", metavar="ENDPOINT", help="router endpoint (overrides [zenoh] listen)"
     )
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--viewer", choices=("none", "web", "save"),
+                   help="web: live Rerun web viewer on 127.0.0.1; save: RUN_DIR/run.rrd (overrides [viewer] mode)")
+
+    p = sub.add_parser("view", help="open a saved run (RUN_DIR/run.rrd) in the Rerun web viewer")
+    p.add_argument("run_dir", type=Path)
 
     p = sub.add_parser("agent", help="run one robot process")
     p.add_argument("--id", type=int, required=True)
@@ -162,6 +167,7 @@ def _dispatch(args: argparse.Namespace) -> int:
             ("seed", "run.seed"),
             ("robots", "run.robots"),
             ("listen", "zenoh.listen"),
+            ("viewer", "viewer.mode"),
         ):
             value = getattr(args, name)
             if value is not None:
@@ -193,6 +199,21 @@ def _dispatch(args: argparse.Namespace) -> int:
         flog.setup("template", args.log_level)
         _exit_with(args.exit_with)
         return serve(args.connect, args.config, args.out, args.out / "logs")
+    if args.cmd == "view":
+        from flowfl import viewer
+
+        flog.setup("flowfl", args.log_level)
+        try:
+            v = viewer.view(args.run_dir)
+        except FileNotFoundError as exc:
+            log.error("%s: record a run with `flowfl up CONFIG --viewer save`", exc)
+            return 2
+        log.info("open %s (Ctrl-C to stop)", v.url)
+        try:
+            v.wait()
+        finally:
+            v.close()
+        return 0
     if args.cmd == "rounds":
         from flowfl import rounds, rundir
         from flowfl.barrier import quorum_for

@@ -208,13 +208,16 @@ def encode_command(c: Command) -> bytes:
             list(c.broadcast),
             [encode_sample(s) for s in c.samples],
             [encode_round(r) for r in c.rounds],
+            c.state,
         ]
     )
 
 
 def decode_command(data: bytes) -> Command:
     o = _unpack(data, TAG_COMMAND)
-    _list(o, "command", 7)
+    _list(o, "command", 8)
+    if not isinstance(o[7], str) or len(o[7]) > 16:
+        raise MessageError(f"command.state: expected a short string, got {o[7]!r:.40}")
     wheels = tuple(_float(x, "command.wheels") for x in _list(o[3], "command.wheels", 2))
     broadcast = tuple(_bytes(b, "command.broadcast[]") for b in _list(o[4], "command.broadcast"))
     samples = tuple(decode_sample(s) for s in _list(o[5], "command.samples"))
@@ -224,7 +227,7 @@ def decode_command(data: bytes) -> Command:
         raise MessageError(f"command from robot {robot} carries samples of another observer")
     if any(r.robot != robot for r in rounds):
         raise MessageError(f"command from robot {robot} carries round records of another robot")
-    return Command(_int(o[1], "command.step"), robot, wheels, broadcast, samples, rounds)  # type: ignore[arg-type]
+    return Command(_int(o[1], "command.step"), robot, wheels, broadcast, samples, rounds, o[7])  # type: ignore[arg-type]
 
 
 def encode_round(r: RoundRecord) -> list:

@@ -123,6 +123,27 @@ class LearningSection:
     """Seed of the common initial weights."""
 
 
+VIEWER_MODES = ("none", "web", "save")
+
+
+@dataclass(frozen=True)
+class ViewerSection:
+    mode: str = "none"
+    """none; web: live Rerun web viewer on 127.0.0.1; save: one .rrd in the run directory."""
+    grpc_url: str = ""
+    """Filled in by the launcher: the run's Rerun server every process logs into."""
+    recording_id: str = ""
+    """Filled in by the launcher: the recording id shared by all processes of the run."""
+    app_id: str = "flowfl"
+    """Rerun application id."""
+    world_every: int = 1
+    """The world logs the swarm every this many steps."""
+    forecasters: int = 3
+    """Robots 0..N-1 log the current model's forecasts of the neighbours they record."""
+    forecast_every: int = 5
+    """A forecasting robot logs one forecast for every this many samples it completes."""
+
+
 @dataclass(frozen=True)
 class ZenohSection:
     listen: str = "tcp/127.0.0.1:0"
@@ -140,6 +161,7 @@ class Config:
     arena: ArenaSection = field(default_factory=ArenaSection)
     robot: RobotSection = field(default_factory=RobotSection)
     learning: LearningSection = field(default_factory=LearningSection)
+    viewer: ViewerSection = field(default_factory=ViewerSection)
     zenoh: ZenohSection = field(default_factory=ZenohSection)
 
     def to_dict(self) -> dict[str, dict[str, Any]]:
@@ -274,6 +296,15 @@ def _validate(cfg: Config, source: str) -> None:
         raise bad("learning", "seed", "expected >= 0")
     if lc.mode != "none" and cfg.robot.sample_length < 80:
         raise bad("robot", "sample_length", "expected >= 80 when learning (32 observed + 48 predicted steps)")
+    v = cfg.viewer
+    if v.mode not in VIEWER_MODES:
+        raise bad("viewer", "mode", f"expected one of {', '.join(VIEWER_MODES)}")
+    if v.world_every < 1:
+        raise bad("viewer", "world_every", "expected >= 1")
+    if v.forecasters < 0:
+        raise bad("viewer", "forecasters", "expected >= 0")
+    if v.forecast_every < 1:
+        raise bad("viewer", "forecast_every", "expected >= 1")
     if not cfg.zenoh.listen.startswith(("tcp/", "udp/")):
         raise bad("zenoh", "listen", "expected an endpoint like tcp/127.0.0.1:7447")
     if cfg.zenoh.lease_ms < 100:

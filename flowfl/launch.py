@@ -127,12 +127,13 @@ class Launch:
         self.procs: dict[str, subprocess.Popen] = {}
         self.robot_pids: dict[int, int] = {}
         self.robot_exits: dict[int, int] = {}
-        self._template_lock = threading.Lock()
         self._spawned = threading.Event()
+        self.env: dict[str, str] = {}
+        self.viewer = None
 
     def _popen(self, name: str, args: list[str], **kw) -> subprocess.Popen:
         logf = open(self.logs / f"{name}.log", "ab")  # noqa: SIM115 - the child owns it
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        env = dict(os.environ, PYTHONUNBUFFERED="1", **self.env)
         proc = subprocess.Popen(
             args, stdout=kw.pop("stdout", logf), stderr=logf, start_new_session=True, env=env, **kw
         )
@@ -143,6 +144,8 @@ class Launch:
     def start(self) -> None:
         self.out.mkdir(parents=True, exist_ok=True)
         self.logs.mkdir(exist_ok=True)
+        if self.cfg.viewer.mode != "none":
+            self._start_viewer()
         run_toml = self.out / rundir.RUN_TOML
         rundir.write_run_toml(run_toml, self.cfg.to_dict())
         me = str(os.getpid())
@@ -179,6 +182,32 @@ class Launch:
         self._spawned.wait(timeout=120)
         self.write_processes()
 
+    def _start_viewer(self) -> None:
+        """Start the run's Rerun server; every process logs into one recording on it."""
+        from flowfl import viewer
+
+        self.viewer = viewer.start_server(self.out, self.cfg.viewer.mode)
+        self.env = dict(self.viewer.env)
+        self.cfg = self.cfg.replace("viewer", grpc_url=self.viewer.grpc_url,
+                                    recording_id=viewer.new_recording_id())
+        if self.viewer.url:
+            log.info("viewer: open %s", self.viewer.url)
+        else:
+            log.info("viewer: recording to %s (open it later with: flowfl view %s)",
+                     self.viewer.rrd_path, self.out)
+
+    def close_viewer(self, stop: threading.Event, keep: bool) -> None:
+        """Stop the viewer; with `keep` (web mode, a terminal) serve on until Ctrl-C first."""
+        if self.viewer is None:
+            return
+        if keep and self.viewer.url and not stop.is_set():
+            log.info("run over; the viewer stays up at %s until Ctrl-C", self.viewer.url)
+            while not stop.wait(0.5) and self.viewer.alive():
+                pass
+        self.viewer.close()
+        if self.viewer.rrd_path is not None and self.viewer.mode == "save":
+            log.info("recording saved: %s (open it with: flowfl view %s)", self.viewer.rrd_path, self.out)
+
     def _read_template(self, tpl: subprocess.Popen) -> None:
         for line in tpl.stdout:
             parts = line.split()
@@ -207,6 +236,10 @@ class Launch:
             **{name: p.pid for name, p in self.procs.items()},
             "robots": {str(k): v for k, v in sorted(self.robot_pids.items())},
         }
+        if self.viewer is not None:
+            data["viewer"] = self.viewer.proc.pid if self.viewer.proc else None
+            data["viewer_url"] = self.viewer.url
+            data["viewer_grpc"] = self.viewer.grpc_url
         (self.out / "processes.json").write_text(json.dumps(data, indent=1))
 
     def watch(self, stop: threading.Event, progress: Progress | None) -> int:
@@ -356,6 +389,7 @@ def up(
         world_code = launch.stop_all()
         if cfg.learning.mode != "none":
             write_final_model(out)
+        launch.close_viewer(stop, keep=sys.stdin.isatty())
         for s, h in old.items():
             signal.signal(s, h)
     if code == 0 and world_code == 0:

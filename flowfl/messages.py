@@ -145,3 +145,5 @@ class Command:
     samples: tuple[Sample, ...] = ()
     rounds: tuple[RoundRecord, ...] = ()
     """Rounds this robot finished accounting for at this step (the world writes rounds.csv)."""
+    state: str = ""
+    """The robot's learning-tier state after this step (IDLE, BARRIER, ...); "" without learning."""

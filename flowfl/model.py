@@ -337,3 +337,17 @@ class Trainer:
         if y.shape != expected:
             raise ValueError(f"Y must have shape {expected}, got {y.shape}")
         return x, torch.from_numpy(np.ascontiguousarray(y))
+
+
+class Predictor:
+    """Inference only, with its own model instance (usable beside a Trainer's thread)."""
+
+    def __init__(self, hidden: int = HIDDEN) -> None:
+        self.model = Forecaster(hidden=hidden)
+        self.model.eval()
+
+    def predict(self, weights_flat: np.ndarray, X: np.ndarray) -> np.ndarray:
+        """Predict (N, 48, 2) float32 positions from (N, 32, 2) observed positions."""
+        load_flat(self.model, weights_flat)
+        with torch.inference_mode():
+            return self.model(torch.as_tensor(np.asarray(X, dtype=np.float32))).numpy().copy()

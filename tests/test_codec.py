@@ -11,9 +11,12 @@ from hypothesis import strategies as st
 from flowfl import codec
 from flowfl.errors import MessageError
 from flowfl.messages import (
+    LEARNER,
+    OBSERVER,
     Command,
     Neighbour,
     Packet,
+    RoundRecord,
     Sample,
     Sensors,
     View,
@@ -42,7 +45,9 @@ def a_command(**kw) -> Command:
         robot=3,
         wheels=(0.05, -0.05),
         broadcast=(b"x", b"yz"),
-        samples=(Sample(3, 1, 0, xy), Sample(3, 7, 5, xy + 1)),
+        samples=(Sample(3, 1, 0, xy), Sample(3, 7, 5, xy + 1)), state="BARRIER",
+        rounds=(RoundRecord(1, 3, LEARNER, 10, 20, 25, 40, 12, 0.25, 1000, 2000),
+                RoundRecord(2, 3, OBSERVER, step_quorum_seen=90)),
     )
     base.update(kw)
     return Command(**base)
@@ -76,30 +81,38 @@ def test_view_is_not_a_command():
         codec.decode_command(codec.encode_view(a_view()))
 
 
+GOOD_CMD = ["cmd", 1, 2, [0.0, 0.0], [], [], [], ""]
+XY = np.zeros((1, 2)).tobytes()
+
+
 @pytest.mark.parametrize(
-    "obj",
+    "index, value, fragment",
     [
-        ["cmd", 1, 2, [0.0], [], []],  # one wheel
-        ["cmd", -1, 2, [0.0, 0.0], [], []],  # negative step
-        ["cmd", 1, 2, [float("nan"), 0.0], [], []],  # NaN wheel
-        ["cmd", 1, 2, [0.0, 0.0], ["notbytes"], []],
-        ["cmd", 1, 2, [0.0, 0.0], [], [[2, 1, 0, ["<f8", [100, 2], b"short"]]]],  # wrong byte count
-        ["cmd", 1, 2, [0.0, 0.0], [], [[2, 1, 0, ["<f8", [100, 3], b"\0" * 2400]]]],  # wrong shape
-        ["cmd", 1, 2, [0.0, 0.0], [], [[5, 1, 0, ["<f8", [1, 2], b"\0" * 16]]]],  # another observer
-        [
-            "cmd",
-            1,
-            2,
-            [0.0, 0.0],
-            [],
-            [[2, 1, 0, ["<f8", [1, 2], np.array([np.nan, 0]).tobytes()]]],
-        ],
-        ["cmd", True, 2, [0.0, 0.0], [], []],
-        {"cmd": 1},
-        [],
+        (3, [0.0], "command.wheels"),  # one wheel
+        (1, -1, "command.step"),
+        (1, True, "command.step"),
+        (3, [float("nan"), 0.0], "command.wheels"),
+        (4, ["notbytes"], "command.broadcast"),
+        (5, [[2, 1, 0, ["<f8", [100, 2], b"short"]]], "do not fill"),
+        (5, [[2, 1, 0, ["<f8", [100, 3], b"\0" * 2400]]], "does not match"),
+        (5, [[5, 1, 0, ["<f8", [1, 2], XY]]], "another observer"),
+        (5, [[2, 1, 0, ["<f8", [1, 2], np.array([np.nan, 0]).tobytes()]]], "NaN"),
+        (6, [[1, 3, "learner", 1, 2, 3, 4, 5, 0.1, 6, 7]], "another robot"),
+        (6, [[1, 2, "boss", 1, 2, 3, 4, 5, 0.1, 6, 7]], "round.role"),
+        (6, [[0, 2, "learner", 1, 2, 3, 4, 5, 0.1, 6, 7]], "round.round"),
+        (7, "X" * 100, "command.state"),
     ],
 )
-def test_bad_commands_raise_message_error(obj):
+def test_bad_commands_raise_message_error(index, value, fragment):
+    assert codec.decode_command(msgpack.packb(GOOD_CMD, use_bin_type=True)).robot == 2
+    obj = list(GOOD_CMD)
+    obj[index] = value
+    with pytest.raises(MessageError, match=fragment):
+        codec.decode_command(msgpack.packb(obj, use_bin_type=True))
+
+
+@pytest.mark.parametrize("obj", [{"cmd": 1}, [], GOOD_CMD[:7], GOOD_CMD + [1]])
+def test_wrong_command_shapes_raise_message_error(obj):
     with pytest.raises(MessageError):
         codec.decode_command(msgpack.packb(obj, use_bin_type=True))
 

@@ -124,6 +124,12 @@ class World:
         self.rounds_seen = 0  # highest learning round any robot reported complete
         self.late_commands = 0
         self.applied: dict[int, int] = {}  # robot -> step of the last command applied
+        self.states: dict[int, str] = {}  # robot -> learning-tier state it last reported
+        self.view = None
+        if cfg.viewer.mode != "none" and cfg.viewer.grpc_url:
+            from world.viewing import WorldView
+
+            self.view = WorldView(cfg, self.sim.geometry())
         self.missed = 0  # robot-steps that passed without the robot's answer (lockstep)
         self.t_start = 0.0
 
@@ -257,6 +263,8 @@ class World:
             for cmd in sorted(commands[i], key=lambda c: c.step):
                 self.applied[i] = cmd.step
                 self.wheels[i] = cmd.wheels
+                if cmd.state:
+                    self.states[i] = cmd.state
                 self.radio.send(step, i, cmd.broadcast, pairs)
                 for s in cmd.samples:
                     traj.write(s)
@@ -264,6 +272,8 @@ class World:
                 for r in cmd.rounds:
                     rounds.write(r)
                     self.rounds_seen = max(self.rounds_seen, r.round)
+                    if self.view is not None:
+                        self.view.on_round_record(r, self.members.live)
         dead = np.ones(self.k, dtype=bool)
         dead[list(self.members.live)] = False
         self.wheels[dead] = 0.0
@@ -307,6 +317,8 @@ class World:
                 self._apply(step, commands, pairs, traj, rounds)
                 posef.write(step, poses)
                 graph.write(step, pairs)
+                if self.view is not None:
+                    self.view.on_step(step, poses, pairs, self.members.live, self.states, self.sim)
                 self.sim.step(self.wheels)
                 self.steps_done = step + 1
                 now = self.clock()
@@ -335,6 +347,8 @@ class World:
             "radio": dataclasses.asdict(self.radio.stats()),
         }
         (self.out / "world.json").write_text(json.dumps(summary, indent=1, default=str))
+        if self.view is not None:
+            self.view.close()
         log.info("done: %d steps in %.1f s (%.1f steps/s), %d samples, dropped %s",
                  self.steps_done, wall, summary["steps_per_s"], self.samples_written, summary["dropped"] or "nothing")
 
