@@ -102,6 +102,7 @@ class Robot:
         self.last_step = -1
         self.last_command: bytes | None = None
         self.view = None
+        self._to_show = None
         if cfg.viewer.mode != "none" and cfg.viewer.grpc_url:
             from agent.viewing import RobotView
 
@@ -135,8 +136,8 @@ class Robot:
         self.stats.packets_out += len(out)
         self.stats.bytes_out += sum(len(b) for b in out)
         records = tuple(self.learning.take_records()) if self.learning is not None else ()
-        if self.view is not None:
-            self.view.on_step(view.step, self.learning, records, samples)
+        if self.view is not None:  # logged by `after_answer`, once the command is on its way
+            self._to_show = (view.step, records, samples)
         state = self.learning.state.value if self.learning is not None else ""
         cmd = Command(view.step, self.rid, (float(wheels[0]), float(wheels[1])), tuple(out), tuple(samples),
                       records, state)
@@ -144,6 +145,13 @@ class Robot:
         self.last_command = codec.encode_command(cmd)
         self.stats.commands += 1
         return self.last_command
+
+    def after_answer(self) -> None:
+        """Work that is not on the lockstep path: logging to the viewer."""
+        if self.view is not None and self._to_show is not None:
+            step, records, samples = self._to_show
+            self._to_show = None
+            self.view.on_step(step, self.learning, records, samples)
 
     def summary(self) -> dict:
         self.stats.heard_from = dict(sorted(self.beacon.heard.items()))
@@ -275,6 +283,7 @@ def main(rid: int, connect: str, run: str | None = None, out: Path | None = None
                 answer = robot.handle(view)
                 if answer is not None:
                     pub.put(answer)
+                    robot.after_answer()
             summary = robot.summary()
             robot.close()
     except TransportError as exc:

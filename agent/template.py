@@ -24,7 +24,8 @@ from pathlib import Path
 
 #: Imported before any fork so that every robot shares them.
 PRELOAD = ("numpy", "msgpack", "zenoh", "pymunk", "torch", "torch.nn", "torch.optim", "torch._dynamo",
-           "agent.main", "agent.controllers", "flowfl.recorder")
+           "rerun", "rerun.blueprint", "flowfl.viz", "flowfl.viewer", "flowfl.model", "flowfl.learning",
+           "agent.main", "agent.controllers", "agent.viewing", "flowfl.recorder")
 
 
 def preload(modules=PRELOAD) -> None:

@@ -119,6 +119,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lease-ms", type=int, default=1000)
     _add_exit_with(p)
 
+    p = sub.add_parser("viewer-feed", help=argparse.SUPPRESS)
+    p.add_argument("--config", type=Path, required=True)
+    _add_zenoh(p)
+    _add_exit_with(p)
+
     p = sub.add_parser("template", help=argparse.SUPPRESS)
     p.add_argument("--config", type=Path, required=True)
     _add_zenoh(p)
@@ -193,6 +198,12 @@ def _dispatch(args: argparse.Namespace) -> int:
         flog.setup("router", args.log_level)
         _exit_with(args.exit_with)
         return router_main(args.listen, args.lease_ms)
+    if args.cmd == "viewer-feed":
+        from world.viewing import main as feed_main
+
+        flog.setup("viewer-feed", args.log_level)
+        _exit_with(args.exit_with)
+        return feed_main(config.load(args.config), args.connect)
     if args.cmd == "template":
         from agent.template import serve
 

@@ -19,6 +19,7 @@ from flowfl.messages import (
     N_PROXIMITY,
     OBSERVER,
     Command,
+    Frame,
     Neighbour,
     Packet,
     RoundRecord,
@@ -347,3 +348,35 @@ def decode_update(data: bytes) -> tuple[int, float, np.ndarray]:
     if isinstance(loss, bool) or not isinstance(loss, (int, float)):
         raise MessageError(f"update.val_loss: expected a number, got {loss!r}")
     return n, float(loss), decode_array(o[3], "update.weights", "<f4", (None,))
+
+
+# ---------------------------------------------------------------- Viewer frame (world -> viewer feed)
+
+TAG_FRAME = "frame"
+
+
+def encode_frame(f: Frame) -> bytes:
+    return _pack([TAG_FRAME, f.step, encode_array(np.asarray(f.poses, np.float64)),
+                  encode_array(np.asarray(f.pairs, np.int32).reshape(-1, 2)), list(f.live), list(f.states),
+                  [encode_round(r) for r in f.rounds], f.geometry])
+
+
+def decode_frame(data: bytes) -> Frame:
+    o = _unpack(data, TAG_FRAME)
+    _list(o, "frame", 8)
+    poses = decode_array(o[2], "frame.poses", "<f8", (None, 3))
+    pairs = decode_array(o[3], "frame.pairs", "<i4", (None, 2))
+    k = len(poses)
+    live = tuple(_int(x, "frame.live") for x in _list(o[4], "frame.live"))
+    states = _list(o[5], "frame.states", k)
+    if not all(isinstance(x, str) for x in states):
+        raise MessageError("frame.states: expected strings")
+    if len(pairs) and (pairs.min() < 0 or pairs.max() >= k):
+        raise MessageError("frame.pairs: robot id out of range")
+    if not np.isfinite(poses).all():
+        raise MessageError("frame.poses: NaN or infinite values")
+    geometry = o[7]
+    if geometry is not None and not isinstance(geometry, dict):
+        raise MessageError("frame.geometry: expected a map")
+    return Frame(_int(o[1], "frame.step"), poses, pairs, live, tuple(states),
+                 tuple(decode_round(r) for r in _list(o[6], "frame.rounds")), geometry)

@@ -8,6 +8,7 @@ for put/liveliness and its own `down` for subscribe):
     flowfl/R/robot/N/alive    liveliness token of robot N's process
     flowfl/R/world/alive      liveliness token of the world process
     flowfl/R/world/status     world progress (step, sim time, speed, live robots), ~2 Hz
+    flowfl/R/world/frame      what the viewer shows of a step (poses, links, states, rounds); DROP
     flowfl/R/config           queryable: the resolved run configuration (TOML text)
 """
 
@@ -62,6 +63,10 @@ def world_alive(run: str) -> str:
 
 def world_status(run: str) -> str:
     return f"{ROOT}/{run}/world/status"
+
+
+def world_frame(run: str) -> str:
+    return f"{ROOT}/{run}/world/frame"
 
 
 def config(run: str) -> str:

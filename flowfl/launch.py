@@ -163,6 +163,9 @@ class Launch:
         )
         wait_for_port(self.endpoint, 15.0, router)
         common = ("--config", str(run_toml), "--connect", self.endpoint, "--out", str(self.out), "--exit-with", me)
+        if self.viewer is not None:
+            self._popen("viewer-feed", _cli("viewer-feed", "--config", str(run_toml), "--connect", self.endpoint,
+                                            "--exit-with", me))
         self._popen("world", _cli("world", *common))
         if self.agents:
             tpl = self._popen(
@@ -296,6 +299,9 @@ class Launch:
             except OSError:
                 pass
             _wait(tpl, 5.0)
+        feed = self.procs.get("viewer-feed")
+        if feed:
+            _wait(feed, 30.0)  # it ends when the world's token is gone, after flushing
         router = self.procs.get("router")
         if router and router.poll() is None:
             router.send_signal(signal.SIGTERM)

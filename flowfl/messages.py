@@ -147,3 +147,21 @@ class Command:
     """Rounds this robot finished accounting for at this step (the world writes rounds.csv)."""
     state: str = ""
     """The robot's learning-tier state after this step (IDLE, BARRIER, ...); "" without learning."""
+
+
+@dataclass(frozen=True, eq=False)
+class Frame:
+    """World -> viewer feed: what the viewer shows of one step (lossy: frames may be dropped)."""
+
+    step: Step
+    poses: np.ndarray
+    """(K, 3) ground-truth poses."""
+    pairs: np.ndarray
+    """(M, 2) ordered pairs in communication range."""
+    live: tuple[RobotId, ...]
+    states: tuple[str, ...]
+    """Learning-tier state per robot ("" unknown)."""
+    rounds: tuple[RoundRecord, ...] = ()
+    """Round records the world received since the previous frame."""
+    geometry: dict | None = None
+    """The arena (`Sim.geometry()`), sent now and then (lights and food move)."""

@@ -30,7 +30,7 @@ class Publisher(Protocol):
 class Bus(Protocol):
     """What a flowfl process needs from the network."""
 
-    def publisher(self, key: str) -> Publisher: ...
+    def publisher(self, key: str, drop: bool = False) -> Publisher: ...
     def put(self, key: str, payload: bytes) -> None: ...
     def subscribe(self, keyexpr: str, handler: Handler) -> None: ...
     def declare_alive(self, key: str) -> None: ...
@@ -105,10 +105,10 @@ class ZenohBus:
         self._lock = threading.Lock()
         self._closed = False
 
-    def publisher(self, key: str):
-        pub = self._session.declare_publisher(
-            key, congestion_control=self._z.CongestionControl.BLOCK
-        )
+    def publisher(self, key: str, drop: bool = False):
+        """A publisher on `key`: BLOCK (what must arrive), or DROP (what may be skipped: viewer frames)."""
+        cc = self._z.CongestionControl.DROP if drop else self._z.CongestionControl.BLOCK
+        pub = self._session.declare_publisher(key, congestion_control=cc)
         self._entities.append(pub)
         return pub
 
@@ -192,7 +192,7 @@ class MemoryBus:
     def _match(pattern: str, key: str) -> bool:
         return fnmatch.fnmatchcase(key, pattern.replace("**", "*"))
 
-    def publisher(self, key: str):
+    def publisher(self, key: str, drop: bool = False):
         bus = self
 
         class _Pub:

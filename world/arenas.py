@@ -372,3 +372,8 @@ def _place_food(rng: np.random.Generator, region: Rect, n: int) -> tuple[tuple[f
             x, y = draw_food(rng, region)
         items.append((x, y))
     return tuple(items)
+
+
+def default_size(behavior: str) -> float:
+    """The side of a behaviour's arena when the config does not set one, m."""
+    return _DEFAULTS[behavior][0]

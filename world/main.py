@@ -27,7 +27,7 @@ from flowfl import codec, keys, rundir
 from flowfl.config import Config
 from flowfl.errors import MessageError
 from flowfl.log import Drops
-from flowfl.messages import Command
+from flowfl.messages import Command, Frame
 from flowfl.radio import Radio, in_range_pairs
 from flowfl.transport import Bus
 from world.sim import ArenaParams, Sim
@@ -38,6 +38,9 @@ log = logging.getLogger("flowfl.world")
 #: that was still propagating through the router when the view was first sent).
 RESEND_AFTER_S = 0.5
 STATUS_PERIOD_S = 0.5
+#: Steps between two copies of the arena in the viewer frames (lights and food move; a viewer
+#: feed that starts late still gets the arena).
+FRAME_GEOMETRY_EVERY = 10
 
 
 @dataclass
@@ -125,11 +128,8 @@ class World:
         self.late_commands = 0
         self.applied: dict[int, int] = {}  # robot -> step of the last command applied
         self.states: dict[int, str] = {}  # robot -> learning-tier state it last reported
-        self.view = None
-        if cfg.viewer.mode != "none" and cfg.viewer.grpc_url:
-            from world.viewing import WorldView
-
-            self.view = WorldView(cfg, self.sim.geometry())
+        self.showing = cfg.viewer.mode != "none"
+        self._frame_rounds: list = []  # round records not yet sent to the viewer feed
         self.missed = 0  # robot-steps that passed without the robot's answer (lockstep)
         self.t_start = 0.0
 
@@ -149,6 +149,7 @@ class World:
         b.serve(keys.config(run), lambda _key: toml)
         self.pubs = [b.publisher(keys.down(run, i)) for i in range(self.k)]
         self.status_pub = b.publisher(keys.world_status(run))
+        self.frame_pub = b.publisher(keys.world_frame(run), drop=True)
         b.declare_alive(keys.world_alive(run))
 
     # ---------------------------------------------------------------- inputs
@@ -272,11 +273,22 @@ class World:
                 for r in cmd.rounds:
                     rounds.write(r)
                     self.rounds_seen = max(self.rounds_seen, r.round)
-                    if self.view is not None:
-                        self.view.on_round_record(r, self.members.live)
+                    if self.showing:
+                        self._frame_rounds.append(r)
         dead = np.ones(self.k, dtype=bool)
         dead[list(self.members.live)] = False
         self.wheels[dead] = 0.0
+
+    def _publish_frame(self, step: int, poses: np.ndarray, pairs: np.ndarray) -> None:
+        """Hand the viewer feed what it shows of this step (lossy; Rerun work is the feed's)."""
+        v = self.cfg.viewer
+        if step % v.world_every and not self._frame_rounds:
+            return
+        geometry = self.sim.geometry() if step % FRAME_GEOMETRY_EVERY == 0 else None
+        frame = Frame(step, poses, pairs, tuple(sorted(self.members.live)),
+                      tuple(self.states.get(i, "") for i in range(self.k)), tuple(self._frame_rounds), geometry)
+        self._frame_rounds.clear()
+        self.frame_pub.put(codec.encode_frame(frame))
 
     def _publish_status(self, now: float, final: bool = False) -> None:
         wall = max(now - self.t_start, 1e-9) if self.t_start else 0.0
@@ -317,8 +329,8 @@ class World:
                 self._apply(step, commands, pairs, traj, rounds)
                 posef.write(step, poses)
                 graph.write(step, pairs)
-                if self.view is not None:
-                    self.view.on_step(step, poses, pairs, self.members.live, self.states, self.sim)
+                if self.showing:
+                    self._publish_frame(step, poses, pairs)
                 self.sim.step(self.wheels)
                 self.steps_done = step + 1
                 now = self.clock()
@@ -347,8 +359,7 @@ class World:
             "radio": dataclasses.asdict(self.radio.stats()),
         }
         (self.out / "world.json").write_text(json.dumps(summary, indent=1, default=str))
-        if self.view is not None:
-            self.view.close()
+
         log.info("done: %d steps in %.1f s (%.1f steps/s), %d samples, dropped %s",
                  self.steps_done, wall, summary["steps_per_s"], self.samples_written, summary["dropped"] or "nothing")
 

@@ -1,53 +1,58 @@
-"""What the world process shows in the Rerun viewer: the arena, the swarm, the radio links,
-each robot's learning-tier state (from its commands), killed robots, and the federated loss.
+"""The viewer feed: a process of its own that turns the world's frames into the Rerun recording.
 
-A thin shell over `flowfl.viz`; the world loop calls it once per step.
+The world publishes one small `Frame` per step on `flowfl/<run>/world/frame` (DROP congestion
+control: a slow viewer never holds the world back) and does no Rerun work itself; this process
+logs the arena, the swarm, the radio links, each robot's learning-tier state, killed robots
+and the federated loss per round, through `flowfl.viz`. `flowfl up --viewer ...` starts it.
 """
 
 from __future__ import annotations
 
 import logging
+import queue
+import signal
+import threading
 from collections import defaultdict
 
-import numpy as np
-
-from flowfl import viewer, viz
+from flowfl import codec, keys, viewer, viz
 from flowfl.config import Config
+from flowfl.errors import MessageError, TransportError
 from flowfl.fedavg import federated_loss
-from flowfl.messages import LEARNER, RoundRecord
+from flowfl.log import Drops
+from flowfl.messages import LEARNER, Frame, RoundRecord
 
-log = logging.getLogger("flowfl.world.viewing")
-
-#: Steps between two updates of the moving items (lights, food).
-ITEMS_EVERY = 10
+log = logging.getLogger("flowfl.viewer.feed")
 
 
-class WorldView:
-    """The world's stream on the run's shared recording."""
+class WorldFeed:
+    """Logs frames into the run's recording (no I/O besides the stream it is given)."""
 
-    def __init__(self, cfg: Config, geometry: dict) -> None:
-        v = cfg.viewer
+    def __init__(self, cfg: Config, rec) -> None:
         self.cfg = cfg
         self.k = cfg.run.robots
-        self.url = v.grpc_url
-        self.rec = viewer.open_recording(v.app_id, v.recording_id, v.grpc_url,
-                                         blueprint=viz.blueprint(geometry.get("size"), self.k))
-        self.out = viz.Batch(self.rec, viz.BATCH_STEPS)
+        self.out = viz.Batch(rec, viz.BATCH_STEPS)
         self.trails = viz.Trails(self.k)
-        self.moving = cfg.run.behavior != "avoidance"
-        viz.log_arena(self.out, geometry)
+        self._arena_logged = False
         self._losses: dict[int, list[tuple[float, int]]] = defaultdict(list)
         self._reported: dict[int, set[int]] = defaultdict(set)
         self._logged: set[int] = set()
+        self.frames = 0
 
-    def on_step(self, step: int, poses: np.ndarray, pairs: np.ndarray, live: set[int],
-                states: dict[int, str], sim) -> None:
-        if step % self.cfg.viewer.world_every == 0:
-            viz.log_world_step(self.out, step, poses, pairs, live, states or None, self.trails)
-        if self.moving and step % ITEMS_EVERY == 0:
-            viz.log_items(self.out, step, sim.geometry())
+    def on_frame(self, f: Frame) -> None:
+        self.frames += 1
+        if f.geometry is not None:
+            if not self._arena_logged:
+                viz.log_arena(self.out, f.geometry, f.step)
+                self._arena_logged = True
+            else:
+                viz.log_items(self.out, f.step, f.geometry)
+        if len(f.poses) == self.k:
+            states = {r: s for r, s in enumerate(f.states) if s}
+            viz.log_world_step(self.out, f.step, f.poses, f.pairs, set(f.live), states or None, self.trails)
+        for r in f.rounds:
+            self._round(r, frozenset(f.live))
 
-    def on_round_record(self, r: RoundRecord, live: set[int]) -> None:
+    def _round(self, r: RoundRecord, live: frozenset[int]) -> None:
         """Log a round's federated loss once every live robot has accounted for the round."""
         if r.role == LEARNER and r.val_loss == r.val_loss:
             self._losses[r.round].append((r.val_loss, r.n_samples))
@@ -56,6 +61,56 @@ class WorldView:
             self._logged.add(r.round)
             viz.log_federated_loss(self.out, r.round, federated_loss(self._losses[r.round]), step=r.step_done)
 
-    def close(self) -> None:
+    def flush(self) -> None:
         self.out.flush()
-        viewer.close_recording(self.rec, self.url)
+
+
+def main(cfg: Config, connect: str) -> int:
+    """Feed the world's frames of `cfg`'s run into its recording until the world is gone."""
+    from flowfl.transport import ZenohBus
+
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    v = cfg.viewer
+    from world.arenas import default_size
+
+    size = cfg.arena.size or default_size(cfg.run.behavior)
+    rec = viewer.open_recording(v.app_id, v.recording_id, v.grpc_url, blueprint=viz.blueprint(size, cfg.run.robots))
+    feed = WorldFeed(cfg, rec)
+    drops = Drops(log)
+    frames: queue.Queue = queue.Queue(maxsize=10_000)
+    world_seen = threading.Event()
+    world_gone = threading.Event()
+
+    def on_frame(_key: str, payload: bytes) -> None:
+        try:
+            frames.put_nowait(payload)
+        except queue.Full:
+            drops.drop("frame (viewer behind)")
+
+    def on_world(_key: str, alive: bool) -> None:
+        (world_seen if alive else world_gone).set()
+
+    try:
+        with ZenohBus(connect=connect) as bus:
+            bus.subscribe(keys.world_frame(cfg.run.name), on_frame)
+            bus.watch_alive(keys.world_alive(cfg.run.name), on_world)
+            while not stop.is_set():
+                try:
+                    payload = frames.get(timeout=0.5)
+                except queue.Empty:
+                    if world_seen.is_set() and world_gone.is_set():
+                        break
+                    continue
+                try:
+                    feed.on_frame(codec.decode_frame(payload))
+                except MessageError as exc:
+                    drops.drop("malformed frame", str(exc))
+    except TransportError as exc:
+        log.error("%s", exc)
+        return 2
+    feed.flush()
+    viewer.close_recording(rec, v.grpc_url)
+    log.info("viewer feed done: %d frames, dropped %s", feed.frames, drops.as_dict() or "nothing")
+    return 0
