@@ -103,7 +103,7 @@ class Robot:
         self.last_command: bytes | None = None
         self.view = None
         self._to_show = None
-        if cfg.viewer.mode != "none" and cfg.viewer.grpc_url:
+        if cfg.viewer.mode != "none" and cfg.viewer.grpc_url and self.learning is not None:
             from agent.viewing import RobotView
 
             self.view = RobotView(rid, cfg)

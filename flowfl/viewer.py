@@ -52,6 +52,8 @@ RERUN_HOME = "rerun"
 MODES = ("web", "save")
 #: How long `start_server` waits for the CLI's ports to answer.
 START_TIMEOUT_S = 30.0
+#: How often a process's Rerun stream sends what it batched, s.
+FLUSH_TICK_S = 0.5
 #: TCP connect timeout of the probe that guards connect_grpc / disconnect.
 PROBE_TIMEOUT_S = 0.25
 
@@ -313,8 +315,11 @@ def open_recording(app_id: str, recording_id: str, grpc_url: str | None = None,
     if save_path is not None:
         Path(save_path).parent.mkdir(parents=True, exist_ok=True)
         sinks.append(rr.FileSink(str(save_path)))
+    # A flush tick of 0.5 s instead of a few ms: sixty idle robot streams waking up constantly cost
+    # whole CPU seconds per minute, and the viewer lags by more than that anyway.
+    batcher = rr.ChunkBatcherConfig(flush_tick=FLUSH_TICK_S)
     rec = rr.RecordingStream(app_id, recording_id=recording_id, default_enabled=bool(sinks),
-                             send_properties=bool(sinks))
+                             send_properties=bool(sinks), batcher_config=batcher)
     if len(sinks) == 1 and isinstance(sinks[0], rr.GrpcSink):
         rec.connect_grpc(grpc_url, default_blueprint=blueprint)
     elif len(sinks) == 1:

@@ -52,7 +52,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 CLK_TCK = os.sysconf("SC_CLK_TCK")
-KIND_ORDER = ("router", "world", "template", "launcher")
+KIND_ORDER = ("router", "world", "template", "launcher", "viewer-feed", "viewer")
 #: Memory is sampled from this fraction of the steps on (the robots have been running a while).
 MEM_FROM_FRACTION = 0.10
 UP_LINE = re.compile(r"^(\d\d):(\d\d):(\d\d)\.(\d{3}) world INFO (\d+) of (\d+) robots up\s*$")
@@ -317,8 +317,8 @@ def run_one(args: argparse.Namespace, k: int, passthrough: list[str], scratch: P
                         res.t_pids = min(now - t0, processes_json.stat().st_mtime - wall0)
                     except OSError:
                         res.t_pids = now - t0
-                    for kind in ("router", "world", "template"):
-                        if kind in pj:
+                    for kind in ("router", "world", "template", "viewer-feed", "viewer"):
+                        if isinstance(pj.get(kind), int):
                             procs[pj[kind]] = Proc(kind, pj[kind])
                     for rid, pid in pj.get("robots", {}).items():
                         procs[pid] = Proc("robot", pid, int(rid))
