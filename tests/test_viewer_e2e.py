@@ -56,3 +56,34 @@ def test_a_saved_run_holds_the_swarm_the_barrier_panel_and_the_losses(run_factor
     # Forecasts of observed neighbours: observed, predicted and true steps.
     forecasts = [p for p in rows if p.startswith(entities.PREDICTIONS + "/")]
     assert any(p.endswith("/predicted") for p in forecasts) and any(p.endswith("/truth") for p in forecasts)
+
+
+def test_flowfl_view_serves_a_saved_run(run_factory):
+    import re
+    import signal
+    import subprocess
+    import time
+    import urllib.request
+
+    from conftest import ROOT, flowfl
+
+    run = run_factory(CONFIG.replace("steps = 1500", "steps = 200"), "viewme", "--viewer", "save")
+    run.check(300)
+    proc = subprocess.Popen(flowfl("view", str(run.out)), cwd=ROOT, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+    try:
+        url = None
+        t_end = time.monotonic() + 60
+        while url is None and time.monotonic() < t_end:
+            line = proc.stderr.readline()
+            m = re.search(r"open (http://127\.0\.0\.1:\d+/\S*)", line)
+            url = m.group(1) if m else None
+        assert url, "flowfl view printed no viewer address"
+        with urllib.request.urlopen(url.split("?")[0], timeout=10) as page:
+            assert page.status == 200 and b"rerun" in page.read().lower()
+    finally:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(20)
+        except subprocess.TimeoutExpired:
+            proc.kill()
