@@ -103,15 +103,23 @@ robots = 6
 steps = 100000
 seed = 2
 
+[clock]
+mode = "realtime"
+speed = 3.0
+
 [learning]
 mode = "flowfl"
-quota = 6
+quota = 3
 q_f = 0.5
 """
 
 
 def test_the_web_viewer_shows_a_live_run(run_factory, browser_profile: Path) -> None:
-    """`flowfl up --viewer web`: open the printed viewer during the run, screenshot, check it."""
+    """`flowfl up --viewer web`: open the printed viewer during the run, screenshot, check it.
+
+    The run goes in realtime at 3x (30 steps/s): software WebGL on 2 cores cannot also keep up
+    with a lockstep swarm at full speed, and a screenshot then waits for a frame that never comes.
+    """
     from playwright.sync_api import sync_playwright
 
     run = run_factory(SMOKE, "browser", "--viewer", "web")
@@ -133,7 +141,7 @@ def test_the_web_viewer_shows_a_live_run(run_factory, browser_profile: Path) -> 
             time.sleep(SETTLE_S)
             title = page.title()
             n_canvas = page.evaluate("document.querySelectorAll('canvas').length")
-            png = page.screenshot(path=str(shot), timeout=120_000)
+            png = page.screenshot(path=str(shot), timeout=120_000, animations="disabled", caret="hide")
             stats = pixel_stats(ctx, png, [viz.STATE_COLORS[s] for s in STATES])
         finally:
             ctx.close()
