@@ -88,12 +88,18 @@ class InlineJob:
     """A job run at once (tests, replays)."""
 
     def __init__(self, fn: Callable[[], tuple[np.ndarray, float]]) -> None:
-        self._result = fn()
+        self._error: Exception | None = None
+        try:
+            self._result = fn()
+        except Exception as exc:  # raised from result(), like a future's
+            self._error = exc
 
     def done(self) -> bool:
         return True
 
     def result(self) -> tuple[np.ndarray, float]:
+        if self._error is not None:
+            raise self._error
         return self._result
 
 
@@ -257,10 +263,14 @@ class FlowFLTier:
         if self.state is State.LEARNING:
             assert self._job is not None
             if (self.lockstep and step >= self._due) or (not self.lockstep and self._job.done()):
-                weights, val_loss = self._job.result()  # lockstep: waits here if training is slower
-                self._job = None
                 r = self.round
                 info = self._info(r)
+                try:
+                    weights, val_loss = self._job.result()  # lockstep: waits here if training is slower
+                except Exception as exc:  # a failed epoch must not take the robot down
+                    log.error("round %d: local training failed (%s): sharing an empty update", r, exc)
+                    weights, val_loss, info.n_samples = self.global_weights, float("nan"), 0
+                self._job = None
                 info.val_loss, info.step_shared = float(val_loss), step
                 self.vs.put(weights_key(r, self.robot), codec.encode_update(info.n_samples, val_loss, weights))
                 self._transition(State.SHARING, step, f"val_loss {val_loss:.5f}")

@@ -170,3 +170,17 @@ def test_malformed_radio_payloads_are_counted_not_raised():
     sw.inbox[0] = [Packet(1, b"\x00garbage"), Packet(1, codec.encode_beacon(1, 1))]
     sw.run(1)
     assert sw.tiers[0].counters.malformed == 2
+
+
+def test_a_failed_epoch_shares_an_empty_update_and_the_round_goes_on():
+    def broken(base, samples, seed):
+        raise ValueError("boom")
+
+    sw = Swarm(3, full(3), quota=2, q_f=1.0)
+    sw.tiers[1].train = broken
+    sw.run(60)
+    assert all(t.completed >= 2 for t in sw.tiers)
+    # Robot 1's empty updates (0 samples) are rejected by the others, never averaged.
+    assert sw.tiers[0].counters.rejected_updates >= 1
+    ups = sw.tiers[0].updates(1)
+    assert ups[1][1] == 0
