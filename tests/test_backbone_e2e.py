@@ -237,6 +237,10 @@ def test_garbage_on_every_key_is_dropped_and_counted(run_factory):
             assert time.monotonic() < t_end
             time.sleep(0.2)
     try:
+        from flowfl.messages import Command
+
+        # A well-formed command from a robot id the run does not have, on that robot's key.
+        bus.put(keys.up("garbage", 99), codec.encode_command(Command(step=1, robot=99)))
         junk = [b"", b"\xc1\xc1", b"\x93\x01\x02\x03", codec.encode_beacon(1, 1), codec.encode_status({"a": 1})]
         for _ in range(3):
             for j in junk:
@@ -251,6 +255,7 @@ def test_garbage_on_every_key_is_dropped_and_counted(run_factory):
     robot = json.loads((run.out / "agents" / "robot-1.json").read_text())
     assert world["steps"] == 3000
     assert world["dropped"].get("malformed command", 0) >= 10
+    assert world["dropped"].get("robot id out of range", 0) == 1
     assert robot["dropped"].get("malformed view", 0) >= 10
     assert robot["views"] == 3000
 

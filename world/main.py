@@ -161,6 +161,9 @@ class World:
         except ValueError:
             self.drops.drop("bad key", key)
             return
+        if not 0 <= rid < self.k:
+            self.drops.drop("robot id out of range", key)
+            return
         if kind == "alive":
             self.members.update(rid, value, self.step)
             if not value:
