@@ -347,3 +347,41 @@ def _alive(pid: int) -> bool:
             return f.read().rsplit(")", 1)[1].split()[0] != "Z"
     except OSError:
         return False
+
+
+class BeaconTap(Tap):
+    """Records, per delivered beacon, (receiver step, sender, step it was broadcast)."""
+
+    def __init__(self, endpoint: str, run: str) -> None:
+        self.beacons: list[tuple[int, int, int, int]] = []
+        super().__init__(endpoint, run)
+
+    def on_view(self, key: str, payload: bytes) -> None:
+        try:
+            v = codec.decode_view(payload)
+        except MessageError:
+            return
+        with self.lock:
+            for p in v.inbox:
+                sender, sent = codec.decode_beacon(p.payload)
+                self.beacons.append((v.step, v.robot, sender, sent))
+
+
+def test_radio_loss_and_delay_are_applied_by_the_world(run_factory):
+    placement = "[[0.0, 0.0, 0.0], [0.5, 0.0, 1.5], [0.0, 0.5, 3.0]]"
+    extra = ("loss = 0.5\ndelay_steps = 3\n"
+             f"\n[arena]\nsize = 20.0\nboxes = 0\ncylinders = 0\nplacement = {placement}\n")
+    port = free_port()
+    run = run_factory(cfg_text("lossy", 3, 400, extra=extra), "lossy", "--listen", f"tcp/127.0.0.1:{port}")
+    tap = BeaconTap(f"tcp/127.0.0.1:{port}", "lossy")
+    try:
+        run.check()
+    finally:
+        tap.close()
+    radio = json.loads((run.out / "world.json").read_text())["radio"]["total"]
+    assert radio["sent"] > 1000
+    assert 0.4 < radio["lost"] / radio["sent"] < 0.6, radio
+    assert tap.beacons
+    for step, receiver, sender, sent in tap.beacons:
+        assert step == sent + 1 + 3, f"beacon of {sender} sent at {sent} reached {receiver} at {step}"
+        assert sender != receiver
