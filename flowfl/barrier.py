@@ -177,10 +177,21 @@ class Barrier:
                 found.setdefault(parsed[0], set()).add(parsed[1])
         return {r: frozenset(found[r]) for r in sorted(found)}
 
+    def known_rounds(self) -> list[int]:
+        """The rounds the local replica holds barrier keys for, ascending (cheap: no entry read)."""
+        out = []
+        for parent in self.stigmergy.parents(f"{BARRIER}/"):
+            parsed = parse_barrier_key(parent + "0")
+            if parsed is not None:
+                out.append(parsed[0])
+        return sorted(out)
+
     def current_round(self, quorum: int) -> int:
         """Return the highest round whose quorum the local replica holds, or NO_ROUND."""
-        reached = [r for r, robots in self.rounds().items() if len(robots) >= quorum]
-        return max(reached, default=NO_ROUND)
+        for r in reversed(self.known_rounds()):
+            if len(self.ready(r)) >= quorum:
+                return r
+        return NO_ROUND
 
     def next_round(self, quorum: int) -> int:
         """Return the round a robot that reaches its quota now marks itself ready for."""

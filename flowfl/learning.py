@@ -293,8 +293,8 @@ class FlowFLTier:
                     if self.vs.peek(weights_key(q, j)) is None:
                         self.vs.get(weights_key(q, j))
         ready = self.barrier.ready(r)
-        rounds = self.barrier.rounds()
-        if rounds and max(rounds) > r:
+        rounds = self.barrier.known_rounds()
+        if rounds and rounds[-1] > r:
             for j in range(self.k):
                 if j not in ready:
                     self.vs.get(barrier_key(r, j))

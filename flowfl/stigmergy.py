@@ -191,7 +191,12 @@ class Stigmergy:
         self.robot = robot
         self._on_conflict = on_conflict
         self._on_conflict_lost = on_conflict_lost
-        self._entries: dict[str, Entry] = dict(entries or {})
+        self._entries: dict[str, Entry] = {}
+        # Keys grouped by their parent ("barrier/3/" for "barrier/3/7"): prefix reads in
+        # O(keys under it), not O(all keys) — a replica holds thousands after a long run.
+        self._by_parent: dict[str, set[str]] = {}
+        for key, entry in (entries or {}).items():
+            self._store(key, entry)
         self._queue: dict[str, Message] = {}
         self._puts = self._gets = self._received = self._sent = 0
         self._conflicts = self._rejects = 0
@@ -204,7 +209,7 @@ class Stigmergy:
             raise TypeError("stigmergy keys are str and values bytes")
         local = self._entries.get(key)
         entry = Entry(value, 1 if local is None else local.timestamp + 1, self.robot)
-        self._entries[key] = entry
+        self._store(key, entry)
         self._puts += 1
         self._queue_put(key, entry)
         return entry
@@ -256,7 +261,7 @@ class Stigmergy:
             self._queue_put(key, local)
             return False
         assert winner is not None
-        self._entries[key] = winner
+        self._store(key, winner)
         self._queue_put(key, winner)
         if conflict and local is not None and local.writer == self.robot and self._on_conflict_lost:
             self._on_conflict_lost(key, local, winner)
@@ -277,7 +282,20 @@ class Stigmergy:
 
     def items(self, prefix: str = "") -> dict[str, Entry]:
         """Return the local entries whose key starts with `prefix`, ordered by key."""
-        return {k: self._entries[k] for k in sorted(self._entries) if k.startswith(prefix)}
+        if not prefix or prefix.endswith("/"):
+            keys = [k for parent in self.parents(prefix) for k in self._by_parent[parent]]
+        else:
+            keys = [k for k in self._entries if k.startswith(prefix)]
+        return {k: self._entries[k] for k in sorted(keys)}
+
+    def parents(self, prefix: str = "") -> list[str]:
+        """The parents ("a/b/" of "a/b/c") of local keys that start with `prefix`, sorted."""
+        return sorted(p for p in self._by_parent if p.startswith(prefix))
+
+    def _store(self, key: str, entry: Entry) -> None:
+        if key not in self._entries:
+            self._by_parent.setdefault(_parent(key), set()).add(key)
+        self._entries[key] = entry
 
     def forget(self, predicate: Callable[[str], bool]) -> int:
         """Drop the local entries (and queued messages) whose key satisfies `predicate`.
@@ -288,6 +306,11 @@ class Stigmergy:
         dropped = [k for k in self._entries if predicate(k)]
         for key in dropped:
             del self._entries[key]
+            parent = _parent(key)
+            siblings = self._by_parent[parent]
+            siblings.discard(key)
+            if not siblings:
+                del self._by_parent[parent]
         for key in [k for k in self._queue if predicate(k)]:
             del self._queue[key]
         return len(dropped)
@@ -320,3 +343,9 @@ class Stigmergy:
         if hook is None:
             return higher_writer
         return lambda local, remote: hook(key, local, remote)
+
+
+def _parent(key: str) -> str:
+    """"a/b/c" -> "a/b/"; a key without "/" has the parent ""."""
+    cut = key.rfind("/")
+    return key[: cut + 1]

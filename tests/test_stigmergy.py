@@ -384,3 +384,18 @@ def test_put_rejects_wrong_types():
         s.put("k", "not bytes")  # type: ignore[arg-type]
     with pytest.raises(TypeError):
         s.put(3, b"v")  # type: ignore[arg-type]
+
+
+@given(st.lists(st.text(alphabet="ab/1", min_size=1, max_size=6), max_size=30),
+       st.text(alphabet="ab/1", max_size=4), st.text(alphabet="ab/1", max_size=3))
+@settings(max_examples=200, deadline=None)
+def test_prefix_reads_equal_a_scan_of_every_key(keys_, prefix, forgotten):
+    from flowfl.stigmergy import Stigmergy as S
+
+    vs = S(1)
+    for k in keys_:
+        vs.put(k, b"v")
+    vs.forget(lambda k: bool(forgotten) and k.startswith(forgotten))
+    alive = sorted({k for k in keys_ if not (forgotten and k.startswith(forgotten))})
+    assert list(vs.items(prefix)) == [k for k in alive if k.startswith(prefix)]
+    assert list(vs.snapshot()) == alive
