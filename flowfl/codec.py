@@ -131,10 +131,41 @@ def encode_view_parts(step: int, robot: int, pose, neighbours_flat: list, sensor
             list(pose),
             neighbours_flat,
             [list(s.proximity), s.light[0], s.light[1], s.on_nest, s.carrying, s.zone],
-            [[p.sender, p.payload] for p in inbox],
+            _encode_inbox(inbox),
             stop,
         ]
     )
+
+
+def _encode_inbox(inbox) -> list:
+    """Packets grouped by identical payload: [[positions], [senders], payload] per payload.
+
+    In a flood every neighbour re-broadcasts the same stigmergy entry at the same step, so a
+    robot's inbox holds the same 12 KB of weights from dozens of senders; each payload goes on
+    the wire once, and the decoder gives back every packet, in order.
+    """
+    groups: dict[bytes, tuple[list[int], list[int]]] = {}
+    for i, p in enumerate(inbox):
+        pos, senders = groups.setdefault(p.payload, ([], []))
+        pos.append(i)
+        senders.append(p.sender)
+    return [[pos, senders, payload] for payload, (pos, senders) in groups.items()]
+
+
+def _decode_inbox(v: Any) -> tuple[Packet, ...]:
+    slots: dict[int, Packet] = {}
+    total = 0
+    for g in _list(v, "view.inbox"):
+        pos, senders, payload = _list(g, "view.inbox[]", 3)
+        pos, senders, payload = _list(pos, "inbox.positions"), _list(senders, "inbox.senders"), _bytes(payload, "inbox.payload")
+        if len(pos) != len(senders):
+            raise MessageError("view.inbox: positions and senders differ in length")
+        total += len(pos)
+        for i, s in zip(pos, senders, strict=True):
+            slots[_int(i, "inbox.position")] = Packet(_int(s, "packet.sender"), payload)
+    if total != len(slots) or sorted(slots) != list(range(total)):
+        raise MessageError("view.inbox: positions are not 0..n-1 exactly once")
+    return tuple(slots[i] for i in range(len(slots)))
 
 
 def decode_view(data: bytes) -> View:
@@ -170,10 +201,7 @@ def decode_view(data: bytes) -> View:
         so[4],
         _int(so[5], "zone", -1),
     )
-    inbox = tuple(
-        Packet(_int(p[0], "packet.sender"), _bytes(p[1], "packet.payload"))
-        for p in (_list(x, "view.inbox[]", 2) for x in _list(o[6], "view.inbox"))
-    )
+    inbox = _decode_inbox(o[6])
     if not isinstance(o[7], bool):
         raise MessageError("view.stop must be a boolean")
     return View(step, robot, pose, neighbours, sensors, inbox, o[7])  # type: ignore[arg-type]

@@ -160,3 +160,20 @@ def test_update_round_trip_and_bad_updates():
         codec.decode_vs(msgpack.packb(["vs", "p", "k", b"v", 0, 1], use_bin_type=True))  # put at ts 0
     with pytest.raises(MessageError):
         codec.decode_vs(msgpack.packb(["vs", "x", "k", b"v", 1, 1], use_bin_type=True))
+
+
+def test_identical_payloads_travel_once_and_come_back_in_order():
+    big = b"w" * 12_000
+    inbox = tuple(Packet(s, big if s % 3 else b"small") for s in range(30))
+    v = a_view(inbox=inbox)
+    data = codec.encode_view(v)
+    assert len(data) < 2 * 12_000  # not 20 copies of the 12 KB payload
+    back = codec.decode_view(data)
+    assert back.inbox == inbox
+
+
+def test_inbox_positions_must_be_a_permutation():
+    raw = msgpack.unpackb(codec.encode_view(a_view()), raw=False)
+    raw[6] = [[[0, 0], [1, 2], b"x"]]
+    with pytest.raises(MessageError, match="positions"):
+        codec.decode_view(msgpack.packb(raw, use_bin_type=True))
