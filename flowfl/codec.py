@@ -308,12 +308,16 @@ def decode_beacon(data: bytes) -> tuple[int, int]:
 
 
 def payload_tag(data: bytes) -> str | None:
-    """The type tag of a radio payload, or None if it is not a flowfl message."""
+    """The type tag of a radio payload, or None if it is not a flowfl message (reads the tag only)."""
     try:
-        obj = msgpack.unpackb(data, raw=False, strict_map_key=False)
+        u = msgpack.Unpacker(raw=False, max_buffer_size=len(data) + 1)
+        u.feed(data)
+        if u.read_array_header() < 1:
+            return None
+        tag = u.unpack()
     except Exception:
         return None
-    return obj[0] if isinstance(obj, list) and obj and isinstance(obj[0], str) else None
+    return tag if isinstance(tag, str) else None
 
 
 # ---------------------------------------------------------------- Virtual stigmergy (radio payloads)

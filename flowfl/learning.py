@@ -184,8 +184,12 @@ class FlowFLTier:
 
     def on_step(self, view: View, inbox: list[Packet], new_samples: list[Sample]) -> list[bytes]:
         step = view.step
+        seen: set[bytes] = set()
         for p in inbox:
             self.counters.bytes_received += len(p.payload)
+            if p.payload in seen:
+                continue  # the same entry from another neighbour: receiving it again is a no-op
+            seen.add(p.payload)
             try:
                 msg = codec.decode_vs(p.payload)
             except MessageError as exc:
