@@ -126,8 +126,12 @@ class Robot:
         self.stats.packets_in += len(view.inbox)
         self.stats.bytes_in += sum(len(p.payload) for p in view.inbox)
         by_tag: dict[str | None, list[Packet]] = {}
+        tags: dict[bytes, str | None] = {}  # a flooded payload arrives from many neighbours
         for p in view.inbox:
-            by_tag.setdefault(codec.payload_tag(p.payload), []).append(p)
+            tag = tags.get(p.payload, "")
+            if tag == "":
+                tag = tags[p.payload] = codec.payload_tag(p.payload)
+            by_tag.setdefault(tag, []).append(p)
         out: list[bytes] = []
         for tag, tier in self.tiers:
             out.extend(tier.on_step(view, by_tag.pop(tag, []), samples))

@@ -309,6 +309,14 @@ def decode_beacon(data: bytes) -> tuple[int, int]:
 
 def payload_tag(data: bytes) -> str | None:
     """The type tag of a radio payload, or None if it is not a flowfl message (reads the tag only)."""
+    # Fast path for what flowfl itself sends: a fixarray whose first item is a short fixstr.
+    if len(data) >= 2 and 0x91 <= data[0] <= 0x9F and 0xA1 <= data[1] <= 0xBF:
+        n = data[1] & 0x1F
+        if len(data) >= 2 + n:
+            try:
+                return data[2 : 2 + n].decode()
+            except UnicodeDecodeError:
+                return None
     try:
         u = msgpack.Unpacker(raw=False, max_buffer_size=len(data) + 1)
         u.feed(data)

@@ -98,6 +98,41 @@ def neighbour_views(poses: np.ndarray, pairs: np.ndarray, noise: np.ndarray) -> 
     return out
 
 
+class Background:
+    """Runs a writer's `write` on a thread of its own: formatting thousands of trajectory rows
+    per step would otherwise sit on the lockstep path while the world could wait for robots."""
+
+    def __init__(self, writer) -> None:
+        self.writer = writer
+        self._q: queue.Queue = queue.Queue()
+        self._thread = threading.Thread(target=self._run, name=f"writer-{writer.path.name}", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while (item := self._q.get()) is not None:
+            if item is FLUSH:
+                self.writer.flush()
+            else:
+                self.writer.write(item)
+
+    def write(self, item) -> None:
+        self._q.put(item)
+
+    def flush(self) -> None:
+        self._q.put(FLUSH)
+
+    def __enter__(self) -> Background:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._q.put(None)
+        self._thread.join()
+        self.writer.close()
+
+
+FLUSH = object()
+
+
 class World:
     """One run's world, driven step by step; the process shell in `main` owns the I/O."""
 
@@ -310,7 +345,7 @@ class World:
         lockstep = cfg.clock.mode == "lockstep"
         tick = 0.1 / cfg.clock.speed
         next_status = 0.0
-        with rundir.TrajectoryWriter(self.out / rundir.TRAJECTORIES) as traj, \
+        with Background(rundir.TrajectoryWriter(self.out / rundir.TRAJECTORIES)) as traj, \
                 rundir.CommGraphWriter(self.out / rundir.COMM_GRAPH) as graph, \
                 rundir.PoseWriter(self.out / rundir.POSES) as posef, \
                 rundir.RoundsWriter(self.out / rundir.ROUNDS) as rounds:
