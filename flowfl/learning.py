@@ -351,6 +351,11 @@ class FlowFLTier:
         self._records.append(RoundRecord(
             r, self.robot, i.role, i.step_ready, i.step_quorum_seen, i.step_shared, i.step_done,
             i.n_samples, i.val_loss, c.bytes_sent - c.reported_sent, c.bytes_received - c.reported_received))
+        rec = self._records[-1]
+        log.info("round %d done as %s: ready %d, quorum seen %d, shared %d, done %d, %d samples, "
+                 "val_loss %s, stigmergy bytes sent %d received %d", r, rec.role, rec.step_ready,
+                 rec.step_quorum_seen, rec.step_shared, rec.step_done, rec.n_samples,
+                 f"{rec.val_loss:.5f}" if rec.val_loss == rec.val_loss else "-", rec.bytes_sent, rec.bytes_received)
         c.reported_sent, c.reported_received = c.bytes_sent, c.bytes_received
 
     def take_records(self) -> list[RoundRecord]:
