@@ -212,28 +212,24 @@ class CommGraphWriter(_Writer):
         self._file.write(f"{step} " + f"\n{step} ".join(names) + "\n")
 
 
-def _load_ints(path: PathArg, columns: int) -> np.ndarray:
-    """Load a file of integer rows fast, or raise `RunDirError` at the first malformed line."""
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", UserWarning)  # "Empty input file"
-            data = np.loadtxt(path, dtype=np.int64, ndmin=2, comments=None)
-    except ValueError:
-        _diagnose(path, columns, int)
-        raise RunDirError("malformed file", path) from None
-    return _check_shape(path, data, columns)
-
-
-def _load_floats(path: PathArg, columns: int) -> np.ndarray:
+def _load(path: PathArg, columns: int, kind: type = float) -> np.ndarray:
     """Load a file of numeric rows fast, or raise `RunDirError` at the first malformed line."""
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", UserWarning)  # "Empty input file"
-            data = np.loadtxt(path, dtype=np.float64, ndmin=2, comments=None)
+            data = np.loadtxt(path, dtype=np.int64 if kind is int else np.float64, ndmin=2, comments=None)
     except ValueError:
-        _diagnose(path, columns, float)
+        _diagnose(path, columns, kind)
         raise RunDirError("malformed file", path) from None
     return _check_shape(path, data, columns)
+
+
+def _load_ints(path: PathArg, columns: int) -> np.ndarray:
+    return _load(path, columns, int)
+
+
+def _load_floats(path: PathArg, columns: int) -> np.ndarray:
+    return _load(path, columns, float)
 
 
 def _check_shape(path: PathArg, data: np.ndarray, columns: int) -> np.ndarray:
