@@ -23,7 +23,7 @@ from typing import Protocol
 
 import numpy as np
 
-from flowfl.messages import (
+from flowfl.wire.messages import (
     N_PROXIMITY,
     ZONE_FLOCKING,
     ZONE_FORAGING,

@@ -24,12 +24,12 @@ from pathlib import Path
 from typing import Protocol
 
 from agent.controllers import make_controller
-from flowfl import codec, keys
 from flowfl.config import Config
+from flowfl.core.recorder import Recorder
 from flowfl.errors import MessageError
 from flowfl.log import Drops
-from flowfl.messages import Command, Packet, Sample, View
-from flowfl.recorder import Recorder
+from flowfl.wire import codec, keys
+from flowfl.wire.messages import Command, Packet, Sample, View
 
 log = logging.getLogger("flowfl.agent")
 
@@ -174,7 +174,7 @@ class Robot:
 
 def make_train(rid: int, cfg: Config):
     """The learner's local epoch: 80/20 split, one epoch of RMSProp from `base`, validation MSE."""
-    from flowfl import model
+    from flowfl.core import model
 
     lc = cfg.learning
     trainer = model.Trainer(hidden=lc.hidden, lr=lc.lr, batch_size=lc.batch_size,
@@ -193,8 +193,8 @@ def make_train(rid: int, cfg: Config):
 
 def make_learning_tier(rid: int, cfg: Config, submit):
     """The learning tier of the configured mode; `submit` runs a training job off the loop."""
-    from flowfl import model
-    from flowfl.learning import FlowFLTier
+    from flowfl.core import model
+    from flowfl.core.learning import FlowFLTier
 
     lc = cfg.learning
     return FlowFLTier(rid, cfg.run.robots, lc, make_train(rid, cfg), submit,
@@ -232,7 +232,7 @@ def main(rid: int, connect: str, run: str | None = None, out: Path | None = None
          cfg: Config | None = None) -> int:
     """Run robot `rid` against the router at `connect` until the world says stop."""
     from flowfl.errors import FlowflError, TransportError
-    from flowfl.transport import ZenohBus
+    from flowfl.wire.transport import ZenohBus
 
     stop = threading.Event()
 

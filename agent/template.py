@@ -24,8 +24,8 @@ from pathlib import Path
 
 #: Imported before any fork so that every robot shares them.
 PRELOAD = ("numpy", "msgpack", "zenoh", "pymunk", "torch", "torch.nn", "torch.optim", "torch._dynamo",
-           "rerun", "rerun.blueprint", "flowfl.viz", "flowfl.viewer", "flowfl.model", "flowfl.learning",
-           "agent.main", "agent.controllers", "agent.viewing", "flowfl.recorder")
+           "rerun", "rerun.blueprint", "flowfl.viewer.viz", "flowfl.viewer.serve", "flowfl.core.model", "flowfl.core.learning",
+           "agent.main", "agent.controllers", "agent.viewing", "flowfl.core.recorder")
 
 
 def preload(modules=PRELOAD) -> None:

@@ -10,9 +10,10 @@ import logging
 
 import numpy as np
 
-from flowfl import viewer, viz
 from flowfl.config import Config
-from flowfl.messages import LEARNER, RoundRecord, Sample
+from flowfl.viewer import serve as viewer
+from flowfl.viewer import viz
+from flowfl.wire.messages import LEARNER, RoundRecord, Sample
 
 log = logging.getLogger("flowfl.agent.viewing")
 
@@ -46,7 +47,7 @@ class RobotView:
 
     def _forecast(self, step: int, s: Sample, weights: np.ndarray) -> None:
         """The current model's 48-step forecast from the first 32 steps of a finished sample."""
-        from flowfl import model
+        from flowfl.core import model
 
         if self._predictor is None:
             self._predictor = model.Predictor(self.cfg.learning.hidden)

@@ -163,7 +163,7 @@ def _dispatch(args: argparse.Namespace) -> int:
     from flowfl import config
 
     if args.cmd == "up":
-        from flowfl import launch
+        from flowfl.procs import launch
 
         flog.setup("flowfl", args.log_level)
         overrides = list(args.set)
@@ -193,7 +193,7 @@ def _dispatch(args: argparse.Namespace) -> int:
         _exit_with(args.exit_with)
         return world_main(config.load(args.config), args.out, args.connect)
     if args.cmd == "router":
-        from flowfl.router import main as router_main
+        from flowfl.procs.router import main as router_main
 
         flog.setup("router", args.log_level)
         _exit_with(args.exit_with)
@@ -211,7 +211,7 @@ def _dispatch(args: argparse.Namespace) -> int:
         _exit_with(args.exit_with)
         return serve(args.connect, args.config, args.out, args.out / "logs")
     if args.cmd == "view":
-        from flowfl import viewer
+        from flowfl.viewer import serve as viewer
 
         flog.setup("flowfl", args.log_level)
         try:
@@ -226,8 +226,9 @@ def _dispatch(args: argparse.Namespace) -> int:
             v.close()
         return 0
     if args.cmd == "rounds":
-        from flowfl import rounds, rundir
-        from flowfl.barrier import quorum_for
+        from flowfl import rundir
+        from flowfl.core import rounds
+        from flowfl.core.barrier import quorum_for
 
         cfg = config.load(args.run_dir / rundir.RUN_TOML)
         summaries = rounds.summarize(rundir.read_rounds(args.run_dir / rundir.ROUNDS),
@@ -238,7 +239,8 @@ def _dispatch(args: argparse.Namespace) -> int:
         sys.stdout.write(rounds.format_rounds(summaries, diam) + "\n")
         return 0
     if args.cmd == "dataset":
-        from flowfl import dataset, rundir
+        from flowfl import rundir
+        from flowfl.core import dataset
 
         cfg = config.load(args.run_dir / rundir.RUN_TOML)
         samples = rundir.read_trajectories(args.run_dir / rundir.TRAJECTORIES)

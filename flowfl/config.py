@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from flowfl.errors import ConfigError
-from flowfl.keys import check_run_name
+from flowfl.wire.keys import check_run_name
 
 BEHAVIORS = ("avoidance", "flocking", "foraging", "mixed")
 CLOCK_MODES = ("lockstep", "realtime")

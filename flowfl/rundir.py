@@ -33,7 +33,7 @@ from typing import IO, Any, Self
 import numpy as np
 
 from flowfl.errors import RunDirError
-from flowfl.messages import RoundRecord, Sample, Step
+from flowfl.wire.messages import RoundRecord, Sample, Step
 
 TRAJECTORIES = "trajectories.dat"
 COMM_GRAPH = "comm_graph.dat"

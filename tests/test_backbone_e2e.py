@@ -13,8 +13,9 @@ import numpy as np
 import pytest
 from conftest import ROOT, flowfl, free_port
 
-from flowfl import codec, keys, rundir
+from flowfl import rundir
 from flowfl.errors import MessageError
+from flowfl.wire import codec, keys
 
 pytestmark = pytest.mark.e2e
 
@@ -115,7 +116,7 @@ class Tap:
     """A passive Zenoh client that records every view the world sends (who got which packets)."""
 
     def __init__(self, endpoint: str, run: str) -> None:
-        from flowfl.transport import ZenohBus
+        from flowfl.wire.transport import ZenohBus
 
         self.views: dict[tuple[int, int], list[int]] = {}
         self.lock = threading.Lock()
@@ -174,7 +175,7 @@ def test_radio_reaches_exactly_the_robots_in_range(run_factory, tmp_path):
 
 def wait_for_step(endpoint: str, run: str, step: int, timeout: float = 90) -> int:
     """Block until the world's status says it reached `step`; return the step seen."""
-    from flowfl.transport import ZenohBus
+    from flowfl.wire.transport import ZenohBus
 
     seen = []
     t_end = time.monotonic() + timeout
@@ -222,7 +223,7 @@ def test_sigkill_of_a_robot_does_not_stop_the_world(run_factory):
 
 
 def test_garbage_on_every_key_is_dropped_and_counted(run_factory):
-    from flowfl.transport import ZenohBus
+    from flowfl.wire.transport import ZenohBus
 
     port = free_port()
     ep = f"tcp/127.0.0.1:{port}"
@@ -237,7 +238,7 @@ def test_garbage_on_every_key_is_dropped_and_counted(run_factory):
             assert time.monotonic() < t_end
             time.sleep(0.2)
     try:
-        from flowfl.messages import Command
+        from flowfl.wire.messages import Command
 
         # A well-formed command from a robot id the run does not have, on that robot's key.
         bus.put(keys.up("garbage", 99), codec.encode_command(Command(step=1, robot=99)))

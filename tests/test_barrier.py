@@ -8,7 +8,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from flowfl.barrier import (
+from flowfl.core.barrier import (
     NO_ROUND,
     READY,
     Barrier,
@@ -21,7 +21,7 @@ from flowfl.barrier import (
     weights_key,
     weights_prefix,
 )
-from flowfl.stigmergy import Put, Stigmergy
+from flowfl.core.stigmergy import Put, Stigmergy
 
 FAST = settings(max_examples=150, deadline=None)
 

@@ -8,9 +8,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from flowfl import codec
+from flowfl.core.stigmergy import Put, Query
 from flowfl.errors import MessageError
-from flowfl.messages import (
+from flowfl.wire import codec
+from flowfl.wire.messages import (
     LEARNER,
     OBSERVER,
     Command,
@@ -21,7 +22,6 @@ from flowfl.messages import (
     Sensors,
     View,
 )
-from flowfl.stigmergy import Put, Query
 
 
 def a_view(**kw) -> View:

@@ -17,7 +17,7 @@ from agent.controllers import (
     Steering,
     make_controller,
 )
-from flowfl.messages import (
+from flowfl.wire.messages import (
     ZONE_AVOIDANCE,
     ZONE_FLOCKING,
     ZONE_FORAGING,

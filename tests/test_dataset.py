@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from flowfl.dataset import DatasetStats, dataset_stats, format_table, format_tables
-from flowfl.messages import Sample
+from flowfl.core.dataset import DatasetStats, dataset_stats, format_table, format_tables
+from flowfl.wire.messages import Sample
 
 
 def sample(observer: int, start: int, length: int = 100) -> Sample:

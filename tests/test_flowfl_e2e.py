@@ -7,10 +7,11 @@ import json
 import numpy as np
 import pytest
 
-from flowfl import rounds, rundir
-from flowfl.barrier import quorum_for
-from flowfl.learning import digest
-from flowfl.messages import LEARNER
+from flowfl import rundir
+from flowfl.core import rounds
+from flowfl.core.barrier import quorum_for
+from flowfl.core.learning import digest
+from flowfl.wire.messages import LEARNER
 
 pytestmark = pytest.mark.e2e
 

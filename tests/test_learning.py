@@ -5,11 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from flowfl import codec
-from flowfl.barrier import weights_key
 from flowfl.config import LearningSection
-from flowfl.learning import FlowFLTier, InlineJob, State
-from flowfl.messages import LEARNER, Neighbour, Packet, Sample, View
+from flowfl.core.barrier import weights_key
+from flowfl.core.learning import FlowFLTier, InlineJob, State
+from flowfl.wire import codec
+from flowfl.wire.messages import LEARNER, Neighbour, Packet, Sample, View
 
 SIZE = 6
 
@@ -88,7 +88,7 @@ def test_rounds_complete_and_every_replica_agrees():
 
 
 def codec_digest(w):
-    from flowfl.learning import digest
+    from flowfl.core.learning import digest
 
     return digest(w)
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from flowfl.metrics import ade, fde, stopping_round, windowed_average
+from flowfl.core.metrics import ade, fde, stopping_round, windowed_average
 
 
 def _pair() -> tuple[np.ndarray, np.ndarray]:

@@ -11,8 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from flowfl.messages import Sample
-from flowfl.model import (
+from flowfl.core.model import (
     Forecaster,
     Trainer,
     WeightSpec,
@@ -23,6 +22,7 @@ from flowfl.model import (
     weight_spec,
     windows,
 )
+from flowfl.wire.messages import Sample
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -116,9 +116,9 @@ def test_initial_weights_are_seeded() -> None:
 
 _CHILD = """
 import hashlib, numpy as np
-from flowfl.model import Trainer, initial_weights
+from flowfl.core.model import Trainer, initial_weights
 from tests.test_model import _line_samples
-from flowfl.model import windows
+from flowfl.core.model import windows
 w = initial_weights(11)
 X, Y = windows(_line_samples(20, seed=5))
 new, loss = Trainer(16, 1e-3, 8, seed=3).train_epoch(w, X, Y, epoch_seed=2)

@@ -8,8 +8,8 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from flowfl.messages import Neighbour
-from flowfl.recorder import Recorder, RecorderStats
+from flowfl.core.recorder import Recorder, RecorderStats
+from flowfl.wire.messages import Neighbour
 
 
 def local(pose: tuple[float, float, float], point: tuple[float, float]) -> tuple[float, float]:

@@ -8,9 +8,8 @@ import tomllib
 import numpy as np
 import pytest
 
+from flowfl.core.radio import in_range_pairs
 from flowfl.errors import FlowflError, RunDirError
-from flowfl.messages import Sample
-from flowfl.radio import in_range_pairs
 from flowfl.rundir import (
     COMM_GRAPH,
     POSES,
@@ -27,6 +26,7 @@ from flowfl.rundir import (
     read_trajectories,
     write_run_toml,
 )
+from flowfl.wire.messages import Sample
 
 
 def six_decimals(a: np.ndarray) -> np.ndarray:

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from agent.controllers import make_controller
-from flowfl.messages import (
+from flowfl.wire.messages import (
     NO_ZONE,
     ZONE_AVOIDANCE,
     ZONE_FLOCKING,

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import pytest
 
-from flowfl import viz
+from flowfl.viewer import viz
 
 CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from flowfl import viewer
-from flowfl.viz import ROUND, STEP, entities
+from flowfl.viewer import serve as viewer
+from flowfl.viewer.viz import ROUND, STEP, entities
 
 pytestmark = pytest.mark.e2e
 

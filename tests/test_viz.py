@@ -18,8 +18,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from flowfl import viewer, viz
-from flowfl.viz import entities
+from flowfl.viewer import serve as viewer
+from flowfl.viewer import viz
+from flowfl.viewer.viz import entities
 
 ROOT = Path(__file__).resolve().parents[1]
 APP = "flowfl_test_viz"
@@ -27,7 +28,7 @@ APP = "flowfl_test_viz"
 WORLD = textwrap.dedent("""
     import sys
     import numpy as np
-    from flowfl import viewer, viz
+    from flowfl.viewer import serve as viewer, viz
     from world.sim import Sim
 
     url, rid = sys.argv[1], sys.argv[2]
@@ -53,8 +54,8 @@ WORLD = textwrap.dedent("""
 ROBOT = textwrap.dedent("""
     import sys
     import numpy as np
-    from flowfl import viewer, viz
-    from flowfl.learning import LearningStats
+    from flowfl.viewer import serve as viewer, viz
+    from flowfl.core.learning import LearningStats
 
     url, rid = sys.argv[1], sys.argv[2]
     rec = viewer.open_recording("{app}", rid, url)

@@ -202,9 +202,9 @@ class StatusWatch:
 
     def _main(self) -> None:
         try:
-            from flowfl import codec, keys
             from flowfl.errors import FlowflError, MessageError
-            from flowfl.transport import ZenohBus
+            from flowfl.wire import codec, keys
+            from flowfl.wire.transport import ZenohBus
         except ImportError as exc:
             self.error = f"no status watch: {exc}"
             return

@@ -19,8 +19,9 @@ import time
 
 import numpy as np
 
-from flowfl import viewer, viz
-from flowfl.learning import LearningStats
+from flowfl.core.learning import LearningStats
+from flowfl.viewer import serve as viewer
+from flowfl.viewer import viz
 
 STATES = ["IDLE", "BARRIER", "LEARNING", "SHARING"]
 

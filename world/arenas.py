@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from flowfl.messages import NO_ZONE, ZONE_AVOIDANCE, ZONE_FLOCKING, ZONE_FORAGING
+from flowfl.wire.messages import NO_ZONE, ZONE_AVOIDANCE, ZONE_FLOCKING, ZONE_FORAGING
 
 BEHAVIORS = ("avoidance", "flocking", "foraging", "mixed")
 

@@ -23,13 +23,14 @@ from pathlib import Path
 
 import numpy as np
 
-from flowfl import codec, keys, rundir
+from flowfl import rundir
 from flowfl.config import Config
+from flowfl.core.radio import Radio, in_range_pairs
 from flowfl.errors import MessageError
 from flowfl.log import Drops
-from flowfl.messages import Command, Frame
-from flowfl.radio import Radio, in_range_pairs
-from flowfl.transport import Bus
+from flowfl.wire import codec, keys
+from flowfl.wire.messages import Command, Frame
+from flowfl.wire.transport import Bus
 from world.sim import ArenaParams, Sim
 
 log = logging.getLogger("flowfl.world")
@@ -405,7 +406,7 @@ class World:
 def main(cfg: Config, out: Path, connect: str) -> int:
     """Run the world of `cfg` against the router at `connect`, writing into `out`."""
     from flowfl.errors import TransportError
-    from flowfl.transport import ZenohBus
+    from flowfl.wire.transport import ZenohBus
 
     stop = threading.Event()
 

@@ -35,7 +35,7 @@ import numpy as np
 import pymunk
 import pymunk.batch as pbatch
 
-from flowfl.messages import N_PROXIMITY, NO_ZONE, Neighbour, Sensors
+from flowfl.wire.messages import N_PROXIMITY, NO_ZONE, Neighbour, Sensors
 from world.arenas import (
     FOOD_RADIUS,
     ROBOT_RADIUS,

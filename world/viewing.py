@@ -14,12 +14,14 @@ import signal
 import threading
 from collections import defaultdict
 
-from flowfl import codec, keys, viewer, viz
 from flowfl.config import Config
+from flowfl.core.fedavg import federated_loss
 from flowfl.errors import MessageError, TransportError
-from flowfl.fedavg import federated_loss
 from flowfl.log import Drops
-from flowfl.messages import LEARNER, Frame, RoundRecord
+from flowfl.viewer import serve as viewer
+from flowfl.viewer import viz
+from flowfl.wire import codec, keys
+from flowfl.wire.messages import LEARNER, Frame, RoundRecord
 
 log = logging.getLogger("flowfl.viewer.feed")
 
@@ -67,7 +69,7 @@ class WorldFeed:
 
 def main(cfg: Config, connect: str) -> int:
     """Feed the world's frames of `cfg`'s run into its recording until the world is gone."""
-    from flowfl.transport import ZenohBus
+    from flowfl.wire.transport import ZenohBus
 
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())

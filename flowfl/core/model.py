@@ -30,7 +30,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from flowfl.messages import Sample
+from flowfl.wire.messages import Sample
 
 #: Observed steps fed to the LSTM (3.2 s at 10 steps per second).
 OBSERVED = 32

@@ -15,8 +15,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from flowfl.fedavg import federated_loss
-from flowfl.messages import LEARNER, RoundRecord
+from flowfl.core.fedavg import federated_loss
+from flowfl.wire.messages import LEARNER, RoundRecord
 
 
 @dataclass(frozen=True)
@@ -59,7 +59,7 @@ def summarize(records: Iterable[RoundRecord], quorum: int) -> list[RoundSummary]
 
 def hop_diameter_at(graph: Mapping[int, np.ndarray], step: int, nodes: Iterable[int]) -> int:
     """Hop diameter of the communication graph at `step` (largest finite shortest path)."""
-    from flowfl.radio import hop_diameter
+    from flowfl.core.radio import hop_diameter
 
     return hop_diameter(graph.get(step, np.empty((0, 2), dtype=np.int64)), nodes)
 

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import re
 
-from flowfl.messages import RobotId
+from flowfl.wire.messages import RobotId
 
 ROOT = "flowfl"
 _RUN_NAME = re.compile(r"^[A-Za-z0-9_-]{1,64}$")

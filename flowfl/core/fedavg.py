@@ -18,7 +18,7 @@ from types import MappingProxyType
 
 import numpy as np
 
-from flowfl.messages import RobotId
+from flowfl.wire.messages import RobotId
 
 #: The dtype of flat weight vectors on the wire and in the models.
 WEIGHT_DTYPE = np.dtype(np.float32)

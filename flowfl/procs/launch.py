@@ -26,9 +26,10 @@ import time
 from datetime import datetime
 from pathlib import Path
 
-from flowfl import codec, keys, rundir
+from flowfl import rundir
 from flowfl.config import Config
 from flowfl.errors import FlowflError, MessageError, TransportError
+from flowfl.wire import codec, keys
 
 log = logging.getLogger("flowfl.launch")
 
@@ -187,7 +188,7 @@ class Launch:
 
     def _start_viewer(self) -> None:
         """Start the run's Rerun server; every process logs into one recording on it."""
-        from flowfl import viewer
+        from flowfl.viewer import serve as viewer
 
         self.viewer = viewer.start_server(self.out, self.cfg.viewer.mode)
         self.env = dict(self.viewer.env)
@@ -247,7 +248,7 @@ class Launch:
 
     def watch(self, stop: threading.Event, progress: Progress | None) -> int:
         """Follow the world's status until it exits (or `stop`); return its exit code."""
-        from flowfl.transport import ZenohBus
+        from flowfl.wire.transport import ZenohBus
 
         world = self.procs["world"]
 

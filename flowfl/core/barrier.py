@@ -20,8 +20,8 @@ from __future__ import annotations
 
 from decimal import ROUND_HALF_UP, Decimal
 
-from flowfl.messages import RobotId
-from flowfl.stigmergy import Stigmergy
+from flowfl.core.stigmergy import Stigmergy
+from flowfl.wire.messages import RobotId
 
 __all__ = [
     "BARRIER",

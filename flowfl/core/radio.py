@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from flowfl.messages import Packet, RobotId, Step
+from flowfl.wire.messages import Packet, RobotId, Step
 
 #: Link predicate: True when the link sender -> receiver is cut (a partition).
 Blocked = Callable[[RobotId, RobotId], bool]

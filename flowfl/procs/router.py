@@ -7,7 +7,7 @@ import signal
 import threading
 
 from flowfl.errors import TransportError
-from flowfl.transport import ZenohBus
+from flowfl.wire.transport import ZenohBus
 
 log = logging.getLogger("flowfl.router")
 

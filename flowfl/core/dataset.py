@@ -27,7 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from flowfl.messages import Sample
+from flowfl.wire.messages import Sample
 
 #: Steps in 10 minutes at 10 control steps per second.
 STEPS_PER_10_MIN = 6000

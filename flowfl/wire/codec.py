@@ -14,7 +14,7 @@ import msgpack
 import numpy as np
 
 from flowfl.errors import MessageError
-from flowfl.messages import (
+from flowfl.wire.messages import (
     LEARNER,
     N_PROXIMITY,
     OBSERVER,
@@ -336,7 +336,7 @@ _VS_KINDS = {"p": "put", "q": "query"}
 
 def encode_vs(msg) -> bytes:
     """A stigmergy Put or Query as one radio payload."""
-    from flowfl.stigmergy import Put, Query
+    from flowfl.core.stigmergy import Put, Query
 
     if isinstance(msg, Put):
         return _pack([TAG_VS, "p", msg.key, msg.value, msg.timestamp, msg.writer])
@@ -347,7 +347,7 @@ def encode_vs(msg) -> bytes:
 
 def decode_vs(data: bytes):
     """Decode a stigmergy payload into a Put or Query (the replica validates the rest)."""
-    from flowfl.stigmergy import Put, Query
+    from flowfl.core.stigmergy import Put, Query
 
     o = _unpack(data, TAG_VS)
     _list(o, "vs", 6)

@@ -32,7 +32,7 @@ from __future__ import annotations
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 
-from flowfl.messages import RobotId
+from flowfl.wire.messages import RobotId
 
 __all__ = [
     "ConflictHook",

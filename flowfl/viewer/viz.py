@@ -32,8 +32,8 @@ import rerun as rr
 import rerun.blueprint as rrb
 from rerun.components import ColorBatch, LineStrip2DBatch, Position2DBatch
 
-from flowfl.learning import LearningStats, State
-from flowfl.messages import RobotId
+from flowfl.core.learning import LearningStats, State
+from flowfl.wire.messages import RobotId
 
 STEP = "step"
 ROUND = "round"

@@ -2,15 +2,14 @@
 
 `ZenohBus` is the real one (a Zenoh client or router session, set up the way PLATFORM.md says
 works here: explicit tcp endpoints, no multicast scouting, no shared memory, BLOCK congestion
-control for everything, every session closed). `MemoryBus` is an in-process stand-in for unit
-tests of pure logic; features are always also tested over `ZenohBus` with real processes.
+control for everything, every session closed).
+Features are tested over `ZenohBus` with real processes.
 
 Handlers run on the transport's threads: keep them short (decode into a queue).
 """
 
 from __future__ import annotations
 
-import fnmatch
 import json
 import threading
 from collections.abc import Callable
@@ -164,79 +163,6 @@ class ZenohBus:
         self._session.close()
 
     def __enter__(self) -> ZenohBus:
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
-
-
-class MemoryBus:
-    """In-process bus for unit tests: synchronous delivery, `*` / `**` key patterns."""
-
-    class _Hub:
-        def __init__(self) -> None:
-            self.subs: list[tuple[str, Handler]] = []
-            self.alive: set[str] = set()
-            self.alive_watchers: list[tuple[str, AliveHandler]] = []
-            self.queryables: dict[str, QueryHandler] = {}
-
-    def __init__(self, hub: MemoryBus._Hub | None = None) -> None:
-        self.hub = hub or MemoryBus._Hub()
-        self._tokens: list[str] = []
-
-    def connect(self) -> MemoryBus:
-        """Another bus on the same hub (another 'process')."""
-        return MemoryBus(self.hub)
-
-    @staticmethod
-    def _match(pattern: str, key: str) -> bool:
-        return fnmatch.fnmatchcase(key, pattern.replace("**", "*"))
-
-    def publisher(self, key: str, drop: bool = False):
-        bus = self
-
-        class _Pub:
-            def put(self, payload: bytes) -> None:
-                bus.put(key, payload)
-
-        return _Pub()
-
-    def put(self, key: str, payload: bytes) -> None:
-        for pattern, handler in list(self.hub.subs):
-            if self._match(pattern, key):
-                handler(key, bytes(payload))
-
-    def subscribe(self, keyexpr: str, handler: Handler) -> None:
-        self.hub.subs.append((keyexpr, handler))
-
-    def declare_alive(self, key: str) -> None:
-        self.hub.alive.add(key)
-        self._tokens.append(key)
-        for pattern, handler in list(self.hub.alive_watchers):
-            if self._match(pattern, key):
-                handler(key, True)
-
-    def watch_alive(self, keyexpr: str, handler: AliveHandler) -> None:
-        self.hub.alive_watchers.append((keyexpr, handler))
-        for key in sorted(self.hub.alive):
-            if self._match(keyexpr, key):
-                handler(key, True)
-
-    def serve(self, key: str, handler: QueryHandler) -> None:
-        self.hub.queryables[key] = handler
-
-    def query(self, keyexpr: str, timeout_s: float) -> list[tuple[str, bytes]]:
-        return [(k, h(k)) for k, h in list(self.hub.queryables.items()) if self._match(keyexpr, k)]
-
-    def close(self) -> None:
-        for key in self._tokens:
-            self.hub.alive.discard(key)
-            for pattern, handler in list(self.hub.alive_watchers):
-                if self._match(pattern, key):
-                    handler(key, False)
-        self._tokens.clear()
-
-    def __enter__(self) -> MemoryBus:
         return self
 
     def __exit__(self, *exc) -> None:

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from flowfl.messages import Neighbour, RobotId, Sample, Step
+from flowfl.wire.messages import Neighbour, RobotId, Sample, Step
 
 #: Points per sample in the paper's datasets (10 s at 10 steps per second).
 SAMPLE_LENGTH = 100

@@ -39,8 +39,8 @@ from typing import Protocol
 
 import numpy as np
 
-from flowfl import codec
-from flowfl.barrier import (
+from flowfl.config import LearningSection
+from flowfl.core.barrier import (
     Barrier,
     barrier_key,
     barrier_prefix,
@@ -49,11 +49,11 @@ from flowfl.barrier import (
     weights_key,
     weights_prefix,
 )
-from flowfl.config import LearningSection
+from flowfl.core.fedavg import aggregate
+from flowfl.core.stigmergy import Stigmergy
 from flowfl.errors import MessageError
-from flowfl.fedavg import aggregate
-from flowfl.messages import LEARNER, OBSERVER, Packet, RobotId, RoundRecord, Sample, Step, View
-from flowfl.stigmergy import Stigmergy
+from flowfl.wire import codec
+from flowfl.wire.messages import LEARNER, OBSERVER, Packet, RobotId, RoundRecord, Sample, Step, View
 
 log = logging.getLogger("flowfl.learning")
 
