@@ -12,7 +12,6 @@ delivered each step and return what to broadcast.
 
 from __future__ import annotations
 
-import json
 import logging
 import queue
 import signal
@@ -95,8 +94,6 @@ class Robot:
             # Training runs beside the control loop: torch releases the GIL in its kernels.
             self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"learner-{rid}")
             self.learning = make_learning_tier(rid, cfg, self._pool.submit)
-        if self.learning is not None:
-            self.tiers.append((codec.TAG_VS, self.learning))
         self.stats = AgentStats()
         self.drops = Drops(log)
         self.last_step = -1
@@ -135,6 +132,11 @@ class Robot:
         out: list[bytes] = []
         for tag, tier in self.tiers:
             out.extend(tier.on_step(view, by_tag.pop(tag, []), samples))
+        uplink: tuple[bytes, ...] = ()
+        if self.learning is not None:  # stigmergy packets (Flow-FL); FL reads the view's downlink
+            sent = self.learning.on_step(view, by_tag.pop(codec.TAG_VS, []), samples)
+            out.extend(sent.radio)
+            uplink = sent.uplink
         for tag, packets in by_tag.items():
             self.drops.drop("radio payload nobody reads", f"tag {tag!r}, {len(packets)} packets")
         self.stats.packets_out += len(out)
@@ -144,7 +146,7 @@ class Robot:
             self._to_show = (view.step, records, samples)
         state = self.learning.state.value if self.learning is not None else ""
         cmd = Command(view.step, self.rid, (float(wheels[0]), float(wheels[1])), tuple(out), tuple(samples),
-                      records, state)
+                      records, state, uplink=uplink)
         self.last_step = view.step
         self.last_command = codec.encode_command(cmd)
         self.stats.commands += 1
@@ -194,11 +196,10 @@ def make_train(rid: int, cfg: Config):
 def make_learning_tier(rid: int, cfg: Config, submit):
     """The learning tier of the configured mode; `submit` runs a training job off the loop."""
     from flowfl.core import model
-    from flowfl.core.learning import FlowFLTier
+    from flowfl.core.learning import make_tier
 
     lc = cfg.learning
-    return FlowFLTier(rid, cfg.run.robots, lc, make_train(rid, cfg), submit,
-                      model.initial_weights(lc.seed, lc.hidden), lockstep=cfg.clock.mode == "lockstep")
+    return make_tier(rid, cfg, make_train(rid, cfg), submit, model.initial_weights(lc.seed, lc.hidden))
 
 
 def fetch_config(bus, run: str | None, timeout_s: float = 30.0) -> Config:
@@ -297,14 +298,17 @@ def main(rid: int, connect: str, run: str | None = None, out: Path | None = None
         log.error("robot %d: %s", rid, exc)
         return 2
     if out is not None:
-        d = out / "agents"
-        d.mkdir(parents=True, exist_ok=True)
-        (d / f"robot-{rid}.json").write_text(json.dumps(summary, indent=1))
-        if robot.learning is not None:
-            import numpy as np
+        from flowfl import rundir
 
+        (out / rundir.AGENTS).mkdir(parents=True, exist_ok=True)
+        rundir.write_agent(out / rundir.agent_json(rid), rundir.AgentSummary.of(summary))
+        if robot.learning is not None:
             final_round, weights = robot.learning.final_model()
-            np.savez(d / f"robot-{rid}-model.npz", weights=weights, round=final_round, hidden=cfg.learning.hidden)
+            try:
+                rundir.write_model(out / rundir.agent_model(rid), rundir.ModelFile(
+                    weights, final_round, cfg.learning.hidden, getattr(cfg.learning, "model", "paper")))
+            except FlowflError as exc:  # NaN weights: no model file, the swarm's vote goes without it
+                log.error("robot %d: final model not written: %s", rid, exc)
     log.info("robot %d done: %d views, %d samples, dropped %s", rid, summary["views"], summary["samples"],
              summary["dropped"] or "nothing")
     return 0

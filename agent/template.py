@@ -24,7 +24,7 @@ from pathlib import Path
 
 #: Imported before any fork so that every robot shares them.
 PRELOAD = ("numpy", "msgpack", "zenoh", "pymunk", "torch", "torch.nn", "torch.optim", "torch._dynamo",
-           "rerun", "rerun.blueprint", "flowfl.viewer.viz", "flowfl.viewer.serve", "flowfl.core.model", "flowfl.core.learning",
+           "rerun", "rerun.blueprint", "flowfl.viewer.viz", "flowfl.viewer.serve", "flowfl.core.model", "flowfl.core.learning", "flowfl.core.scheduling", "flowfl.core.vs_board",
            "agent.main", "agent.controllers", "agent.viewing", "flowfl.core.recorder")
 
 

@@ -8,6 +8,7 @@ has the default shown. An unknown section or field, or a value of the wrong type
 from __future__ import annotations
 
 import dataclasses
+import math
 import tomllib
 import typing
 from dataclasses import dataclass, field
@@ -69,6 +70,10 @@ class SensingSection:
     """Range-and-bearing sensing range, m."""
     noise: float = 0.01
     """Standard deviation of the Gaussian noise on each neighbour coordinate, m."""
+    line_of_sight: bool = False
+    """Boxes and cylinders between two robots cut both sensing and radio (ARGoS's range-and-bearing)."""
+    robots_block: bool = False
+    """With line_of_sight, a robot between two others cuts their sensing and radio too."""
 
 
 @dataclass(frozen=True)
@@ -83,6 +88,10 @@ class ArenaSection:
     """Number of food items (foraging, mixed); -1 keeps the default (30)."""
     placement: tuple = ()
     """Explicit start poses [[x, y, theta], ...], one per robot; empty = the behaviour's placement."""
+    box_placement: tuple = ()
+    """Explicit 0.3 m boxes [[x, y, angle], ...] in any arena, replacing the random ones; empty = random."""
+    cylinder_placement: tuple = ()
+    """Explicit 0.15 m-radius cylinders [[x, y], ...] in any arena, replacing the random ones; empty = random."""
 
 
 @dataclass(frozen=True)
@@ -93,13 +102,14 @@ class RobotSection:
     """Steps in one training sample (a neighbour trajectory)."""
 
 
-LEARNING_MODES = ("none", "flowfl")
+LEARNING_MODES = ("none", "flowfl", "fl")
 
 
 @dataclass(frozen=True)
 class LearningSection:
     mode: str = "none"
-    """none: robots only move and record; flowfl: serverless Flow-FL through the virtual stigmergy."""
+    """none: robots only move and record; flowfl: serverless Flow-FL through the virtual stigmergy;
+    fl: FL with a server process, reached over an infrastructure link (no range filter)."""
     quota: int = 20
     """Samples a robot collects before it marks itself ready for the next round."""
     q_f: float = 0.2
@@ -121,6 +131,11 @@ class LearningSection:
     """A robot waiting for a learner's weights gives up after this many steps and moves on."""
     seed: int = 7
     """Seed of the common initial weights."""
+    server_latency_steps: int = 1
+    """mode fl: steps a payload takes on the infrastructure link, each way (robot -> server, server -> robot)."""
+    train_fraction: float = 0.8
+    """Samples that start in the first this fraction of the run are trained on; the rest are the
+    test set (paper Section V-A: the first 4,000 s of 5,000). 1.0 trains on everything."""
 
 
 VIEWER_MODES = ("none", "web", "save")
@@ -267,6 +282,15 @@ def _validate(cfg: Config, source: str) -> None:
                 or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in p)
             ):
                 raise bad("arena", "placement", "expected [x, y, theta] numbers for each robot")
+    for name, width, what in (("box_placement", 3, "[x, y, angle]"), ("cylinder_placement", 2, "[x, y]")):
+        for p in getattr(a, name):
+            if (
+                not isinstance(p, tuple)
+                or len(p) != width
+                or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in p)
+                or not all(math.isfinite(x) for x in p)
+            ):
+                raise bad("arena", name, f"expected {what} finite numbers for each obstacle")
     if cfg.robot.max_speed < 0:
         raise bad("robot", "max_speed", "expected >= 0")
     if cfg.robot.sample_length < 2:
@@ -292,8 +316,12 @@ def _validate(cfg: Config, source: str) -> None:
         raise bad("learning", "epoch_steps", "expected >= 1")
     if lc.share_timeout_steps < 1:
         raise bad("learning", "share_timeout_steps", "expected >= 1")
+    if not 0.0 < lc.train_fraction <= 1.0:
+        raise bad("learning", "train_fraction", "expected a fraction in (0, 1]")
     if lc.seed < 0:
         raise bad("learning", "seed", "expected >= 0")
+    if lc.server_latency_steps < 1:
+        raise bad("learning", "server_latency_steps", "expected >= 1")
     if lc.mode != "none" and cfg.robot.sample_length < 80:
         raise bad("robot", "sample_length", "expected >= 80 when learning (32 observed + 48 predicted steps)")
     v = cfg.viewer

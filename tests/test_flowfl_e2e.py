@@ -10,7 +10,7 @@ import pytest
 from flowfl import rundir
 from flowfl.core import rounds
 from flowfl.core.barrier import quorum_for
-from flowfl.core.learning import digest
+from flowfl.core.scheduling import digest
 from flowfl.wire.messages import LEARNER
 
 pytestmark = pytest.mark.e2e

@@ -7,7 +7,8 @@ import pytest
 
 from flowfl.config import LearningSection
 from flowfl.core.barrier import weights_key
-from flowfl.core.learning import FlowFLTier, InlineJob, State
+from flowfl.core.scheduling import InlineJob, RoundScheduler, State
+from flowfl.core.vs_board import StigmergyBoard
 from flowfl.wire import codec
 from flowfl.wire.messages import LEARNER, Neighbour, Packet, Sample, View
 
@@ -35,7 +36,8 @@ class Swarm:
                 return (base + (rid + 1)).astype(np.float32), 1.0 / seed
             return fake
 
-        self.tiers = [FlowFLTier(i, k, cfg, train or make_train(i), InlineJob, np.zeros(SIZE, np.float32))
+        self.tiers = [RoundScheduler(i, cfg, StigmergyBoard(i, k, q_f, SIZE), train or make_train(i), InlineJob,
+                                     np.zeros(SIZE, np.float32))
                       for i in range(k)]
         self.inbox: list[list[Packet]] = [[] for _ in range(k)]
         self.records = []
@@ -52,7 +54,7 @@ class Swarm:
                 out = tier.on_step(View(t, i, (0.0, 0.0, 0.0), nbs), self.inbox[i], new)
                 for (a, j) in pairs:
                     if a == i:
-                        nxt[j].extend(Packet(i, b) for b in out)
+                        nxt[j].extend(Packet(i, b) for b in out.radio)
                 self.records.extend(tier.take_records())
             self.inbox = nxt
             self.step += 1
@@ -75,11 +77,11 @@ def test_rounds_complete_and_every_replica_agrees():
     assert min(completed) >= 5
     last = min(completed)
     for r in range(1, last + 1):
-        readies = {t.barrier.ready(r) for t in sw.tiers}
+        readies = {t.board.barrier.ready(r) for t in sw.tiers}
         assert len(readies) == 1, f"round {r}: replicas disagree on the ready list"
         (ready,) = readies
         assert len(ready) >= sw.tiers[0].quorum
-        digests = {codec_digest(t.aggregate_round(r)) for t in sw.tiers}
+        digests = {codec_digest(t.board.aggregate_round(r)) for t in sw.tiers}
         assert len(digests) == 1, f"round {r}: replicas aggregate different weights"
     # Every learner of a round wrote a learner record, with the steps in order.
     for rec in sw.records:
@@ -88,7 +90,7 @@ def test_rounds_complete_and_every_replica_agrees():
 
 
 def codec_digest(w):
-    from flowfl.core.learning import digest
+    from flowfl.core.scheduling import digest
 
     return digest(w)
 
@@ -145,11 +147,11 @@ def test_bad_updates_are_rejected_and_counted_never_averaged(bad):
     else:
         n = -4
     # The rogue overwrites its round-1 weights with a newer (higher timestamp) bad entry.
-    rogue.vs.put(weights_key(1, 2), codec.encode_update(n, 0.1, w))
+    rogue.board.vs.put(weights_key(1, 2), codec.encode_update(n, 0.1, w))
     sw.run(5)
     victim = sw.tiers[0]
-    agg = victim.aggregate_round(1)
-    assert victim.counters.rejected_updates >= 1
+    agg = victim.board.aggregate_round(1)
+    assert victim.board.rejected_updates >= 1
     assert agg is not None and np.isfinite(agg).all() and agg.shape == (SIZE,)
 
 
@@ -169,7 +171,7 @@ def test_malformed_radio_payloads_are_counted_not_raised():
     sw = Swarm(2, full(2), quota=2, q_f=1.0)
     sw.inbox[0] = [Packet(1, b"\x00garbage"), Packet(1, codec.encode_beacon(1, 1))]
     sw.run(1)
-    assert sw.tiers[0].counters.malformed == 2
+    assert sw.tiers[0].board.malformed == 2
 
 
 def test_a_failed_epoch_shares_an_empty_update_and_the_round_goes_on():
@@ -181,6 +183,6 @@ def test_a_failed_epoch_shares_an_empty_update_and_the_round_goes_on():
     sw.run(60)
     assert all(t.completed >= 2 for t in sw.tiers)
     # Robot 1's empty updates (0 samples) are rejected by the others, never averaged.
-    assert sw.tiers[0].counters.rejected_updates >= 1
-    ups = sw.tiers[0].updates(1)
-    assert ups[1][1] == 0
+    assert sw.tiers[0].board.rejected_updates >= 1
+    ups = sw.tiers[0].board.updates(1)
+    assert ups[1].n_samples == 0

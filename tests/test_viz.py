@@ -55,7 +55,7 @@ ROBOT = textwrap.dedent("""
     import sys
     import numpy as np
     from flowfl.viewer import serve as viewer, viz
-    from flowfl.core.learning import LearningStats
+    from flowfl.core.scheduling import LearningStats
 
     url, rid = sys.argv[1], sys.argv[2]
     rec = viewer.open_recording("{app}", rid, url)

@@ -12,7 +12,6 @@ the physics. Robots are noticed dead through their liveliness tokens; a dead rob
 from __future__ import annotations
 
 import dataclasses
-import json
 import logging
 import queue
 import signal
@@ -389,18 +388,17 @@ class World:
         now = self.clock()
         self._publish_status(now, final=True)
         wall = now - self.t_start
-        summary = {
-            "steps": self.steps_done, "wall_s": wall,
-            "steps_per_s": self.steps_done / wall if wall > 0 else 0.0,
-            "samples": self.samples_written, "rounds": self.rounds_seen, "live_at_end": sorted(self.members.live),
-            "membership": self.members.events, "late_commands": self.late_commands,
-            "missed_answers": self.missed, "dropped": self.drops.as_dict(),
-            "radio": dataclasses.asdict(self.radio.stats()),
-        }
-        (self.out / "world.json").write_text(json.dumps(summary, indent=1, default=str))
+        summary = rundir.WorldSummary(
+            steps=self.steps_done, wall_s=wall, steps_per_s=self.steps_done / wall if wall > 0 else 0.0,
+            samples=self.samples_written, rounds=self.rounds_seen, live_at_end=tuple(sorted(self.members.live)),
+            membership=tuple(tuple(e) for e in self.members.events), late_commands=self.late_commands,
+            missed_answers=self.missed, dropped=self.drops.as_dict(),
+            radio=dataclasses.asdict(self.radio.stats()),
+        )
+        rundir.write_world(self.out / rundir.WORLD_JSON, summary)
 
         log.info("done: %d steps in %.1f s (%.1f steps/s), %d samples, dropped %s",
-                 self.steps_done, wall, summary["steps_per_s"], self.samples_written, summary["dropped"] or "nothing")
+                 self.steps_done, wall, summary.steps_per_s, self.samples_written, summary.dropped or "nothing")
 
 
 def main(cfg: Config, out: Path, connect: str) -> int:

@@ -32,7 +32,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 from rerun.components import ColorBatch, LineStrip2DBatch, Position2DBatch
 
-from flowfl.core.learning import LearningStats, State
+from flowfl.core.scheduling import LearningStats, State
 from flowfl.wire.messages import RobotId
 
 STEP = "step"

@@ -1,0 +1,364 @@
+"""Data-driven round scheduling (paper Section IV-A, Fig. 3), shared by Flow-FL and FL.
+
+The learning tier of one robot: IDLE -> BARRIER -> LEARNING -> SHARING -> IDLE. Where the
+round's shared state lives is a `Board`: the virtual stigmergy replica of the robot
+(`flowfl.core.vs_board`, serverless Flow-FL) or the server at the far end of an infrastructure
+link (`flowfl.core.server_board`, FL). The scheduler itself is pure logic, driven one control
+step at a time with the step's packets and the samples the recorder completed. Training is
+handed to an injected `submit` (a thread in the robot process, inline in tests and replay), so
+the control loop never waits for it except where lockstep accounting says it must.
+
+- IDLE: collect samples (only those that start before the run's test period, see
+  `flowfl.core.timesplit`). With `quota` of them, mark ready for the board's next round
+  -> BARRIER.
+- BARRIER: wait until the board says this robot's round has started (Flow-FL: the replica holds
+  quorum = round(q_F * K) ready robots; FL: the server picked this robot) and the previous round
+  is complete here -> LEARNING; the robot is a learner of that round.
+- LEARNING: start from the round's base model (Flow-FL: FedAvg of the previous round's updates
+  in the replica, round 1 from the common seeded weights; FL: the global model the server sent),
+  train one local epoch on the samples held (`flowfl.core.training`), forget them. In lockstep
+  mode the epoch is accounted `epoch_steps` control steps, so that a seeded run repeats exactly;
+  in realtime mode the update is shared as soon as training is done -> SHARING.
+- SHARING: put the update (weights, sample count, validation loss) on the board; wait until the
+  round is complete here (or `share_timeout_steps` passed) -> IDLE.
+
+A robot that is not a learner of a round still follows it: it records when it saw the round
+start and when it completed (one `RoundRecord` per round and robot, as rounds.csv holds).
+"""
+
+from __future__ import annotations
+
+import enum
+import hashlib
+import logging
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from flowfl.config import LearningSection
+from flowfl.wire.messages import LEARNER, OBSERVER, Packet, RobotId, RoundRecord, Sample, Step, View
+
+log = logging.getLogger("flowfl.learning")
+
+
+class State(enum.Enum):
+    IDLE = "IDLE"
+    BARRIER = "BARRIER"
+    LEARNING = "LEARNING"
+    SHARING = "SHARING"
+
+
+#: (base weights, samples, epoch seed) -> (trained weights, validation loss)
+Train = Callable[[np.ndarray, list[Sample], int], tuple[np.ndarray, float]]
+
+
+class Job(Protocol):
+    def done(self) -> bool: ...
+    def result(self) -> tuple[np.ndarray, float]: ...
+
+
+Submit = Callable[[Callable[[], tuple[np.ndarray, float]]], Job]
+
+
+class InlineJob:
+    """A job run at once (tests, replays)."""
+
+    def __init__(self, fn: Callable[[], tuple[np.ndarray, float]]) -> None:
+        self._error: Exception | None = None
+        try:
+            self._result = fn()
+        except Exception as exc:  # raised from result(), like a future's
+            self._error = exc
+
+    def done(self) -> bool:
+        return True
+
+    def result(self) -> tuple[np.ndarray, float]:
+        if self._error is not None:
+            raise self._error
+        return self._result
+
+
+def digest(weights: np.ndarray) -> str:
+    """Short content hash of a weight vector (to compare models across replicas)."""
+    return hashlib.sha256(np.ascontiguousarray(weights, dtype=np.float32).tobytes()).hexdigest()[:16]
+
+
+@dataclass(frozen=True)
+class Update:
+    """A learner's contribution to a round: its new weights, sample count n_k and validation loss."""
+
+    weights: np.ndarray
+    n_samples: int
+    val_loss: float
+
+
+@dataclass(frozen=True)
+class Outgoing:
+    """What a board sends this step: radio broadcasts (range-limited) and uplink payloads (server)."""
+
+    radio: tuple[bytes, ...] = ()
+    uplink: tuple[bytes, ...] = ()
+
+
+class Board(Protocol):
+    """Where the rounds' shared state lives, as one robot knows it.
+
+    The four operations of the paper's shared memory ("mark ready", "ready robots of round r",
+    "put my update", "updates of round r"), plus what the scheduler asks of them: has round r
+    started, which round does a robot that marked ready learn in, what does it start from, and
+    is round r complete.
+    """
+
+    quorum: int
+
+    def receive(self, step: Step, view: View, inbox: list[Packet], completed: int) -> None:
+        """Take in what this step brought (radio or downlink packets)."""
+
+    def outgoing(self, step: Step, completed: int) -> Outgoing:
+        """What to send at the end of this step."""
+
+    def next_round(self) -> int:
+        """The round a robot that reaches its quota now marks itself ready for."""
+
+    def mark_ready(self, r: int, n_samples: int) -> None:
+        """Mark this robot ready for round r."""
+
+    def ready(self, r: int) -> frozenset[RobotId]:
+        """The robots known here to be ready for (Flow-FL) or learners of (FL) round r."""
+
+    def started(self, r: int) -> bool:
+        """Whether round r has started, as known here (its quorum reached)."""
+
+    def learning_round(self, marked: int) -> int | None:
+        """The round this robot, ready since it marked `marked`, learns in, once it started."""
+
+    def base_model(self, r: int) -> np.ndarray | None:
+        """The weights the learners of round r start from (None: keep the last global model)."""
+
+    def put_update(self, r: int, update: Update) -> None:
+        """Share this robot's update of round r."""
+
+    def updates(self, r: int) -> dict[RobotId, Update]:
+        """The valid updates of round r known here."""
+
+    def complete(self, r: int) -> bool:
+        """Whether every learner's update of round r is in, as known here."""
+
+    def aggregate_round(self, r: int) -> np.ndarray | None:
+        """The aggregate of round r known here (None if there is none)."""
+
+    def rejected(self) -> int:
+        """How many updates this board refused."""
+
+    def summary(self, completed: int) -> dict:
+        """What a test or report compares across robots."""
+
+
+@dataclass
+class _Round:
+    """What this robot knows of one round."""
+
+    role: str = OBSERVER
+    step_ready: Step = -1
+    step_quorum_seen: Step = -1
+    step_shared: Step = -1
+    step_done: Step = -1
+    n_samples: int = 0
+    val_loss: float = float("nan")
+
+
+@dataclass(frozen=True)
+class LearningStats:
+    """A snapshot for logs and the viewer."""
+
+    state: str
+    round: int
+    """The round this robot is in (BARRIER..SHARING) or will mark ready for next (IDLE)."""
+    completed: int
+    samples: int
+    quota: int
+    quorum: int
+    ready_seen: int
+    """Size of the ready list of `round` as known here."""
+    rejected_updates: int
+    bytes_sent: int
+    bytes_received: int
+
+
+class RoundScheduler:
+    """One robot's learning tier: Fig. 3's state machine over a `Board`."""
+
+    def __init__(self, robot: RobotId, cfg: LearningSection, board: Board, train: Train, submit: Submit,
+                 initial_weights: np.ndarray, lockstep: bool = True, test_start: Step | None = None) -> None:
+        self.robot = robot
+        self.cfg = cfg
+        self.board = board
+        self.quorum = board.quorum
+        self.train = train
+        self.submit = submit
+        self.lockstep = lockstep
+        self.test_start = test_start
+        """Samples that start at or after this step are test samples: never trained on."""
+        self.initial = np.asarray(initial_weights, dtype=np.float32)
+        self.state = State.IDLE
+        self.round = 1  # the round being worked on, or the next one to mark ready for
+        self.completed = 0
+        self.samples: list[Sample] = []
+        self.withheld = 0
+        """Test-period samples seen and not kept."""
+        self.rounds: dict[int, _Round] = {}
+        self.global_weights = self.initial  # the newest base model this robot started from
+        self._job: Job | None = None
+        self._due: Step = -1
+        self._records: list[RoundRecord] = []
+        self.bytes_sent = 0
+        self.bytes_received = 0
+        self._reported_sent = 0
+        self._reported_received = 0
+
+    # ---------------------------------------------------------------- per step
+
+    def on_step(self, view: View, inbox: list[Packet], new_samples: list[Sample]) -> Outgoing:
+        step = view.step
+        self.bytes_received += sum(len(p.payload) for p in inbox)
+        self.board.receive(step, view, inbox, self.completed)
+        if self.test_start is None:
+            self.samples.extend(new_samples)
+        else:
+            for s in new_samples:
+                if s.start < self.test_start:
+                    self.samples.append(s)
+                else:
+                    self.withheld += 1
+        self._advance_completed(step)
+        self._advance_state(step)
+        out = self.board.outgoing(step, self.completed)
+        self.bytes_sent += sum(len(b) for b in out.radio) + sum(len(b) for b in out.uplink)
+        return out
+
+    def _info(self, r: int) -> _Round:
+        return self.rounds.setdefault(r, _Round())
+
+    def _advance_completed(self, step: Step) -> None:
+        """Mark rounds complete in order: started and every learner's update in (or timed out)."""
+        while True:
+            r = self.completed + 1
+            if not self.board.started(r):
+                return
+            info = self._info(r)
+            if info.step_quorum_seen < 0:
+                info.step_quorum_seen = step
+                log.info("round %d: quorum seen at step %d (%d ready)", r, step, len(self.board.ready(r)))
+            timed_out = step - info.step_quorum_seen >= self.cfg.share_timeout_steps
+            done = self.board.complete(r)
+            if not done and not timed_out:
+                return
+            if not done:
+                held = set(self.board.updates(r))
+                log.warning("round %d: gave up waiting for the updates of %s", r,
+                            sorted(self.board.ready(r) - held))
+            self.completed = r
+            info.step_done = step
+            if info.role == OBSERVER:
+                self._emit(r)
+
+    def _advance_state(self, step: Step) -> None:
+        if self.state is State.IDLE:
+            if len(self.samples) >= self.cfg.quota:
+                self.round = self.board.next_round()
+                self.board.mark_ready(self.round, len(self.samples))
+                info = self._info(self.round)
+                info.role, info.step_ready = LEARNER, step
+                self._transition(State.BARRIER, step, f"{len(self.samples)} samples")
+        if self.state is State.BARRIER:
+            r = self.board.learning_round(self.round)
+            if r is not None and r != self.round:  # the board put this robot in a later round
+                moved = self.rounds.pop(self.round)
+                old = self._info(r)
+                old.role, old.step_ready = LEARNER, moved.step_ready
+                self.round = r
+            if r is not None:
+                info = self._info(r)
+                if info.step_quorum_seen < 0:
+                    info.step_quorum_seen = step
+            # Learning also waits for the previous round to be complete here, so that the
+            # base model is the aggregate over all of its learners' updates.
+            if r is not None and self.completed >= r - 1:
+                info = self._info(r)
+                base = self.board.base_model(r) if r > 1 else None
+                if base is None and r > 1:
+                    log.warning("round %d: no valid weights to start from, keeping the last global model", r)
+                if base is None:
+                    base = self.global_weights if r > 1 else self.initial
+                self.global_weights = base
+                batch, self.samples = self.samples, []
+                info.n_samples = len(batch)
+                seed = r
+                self._job = self.submit(lambda: self.train(base, batch, seed))
+                self._due = step + self.cfg.epoch_steps
+                self._transition(State.LEARNING, step, f"{len(batch)} samples, quorum {self.quorum}")
+        if self.state is State.LEARNING:
+            assert self._job is not None
+            if (self.lockstep and step >= self._due) or (not self.lockstep and self._job.done()):
+                r = self.round
+                info = self._info(r)
+                try:
+                    weights, val_loss = self._job.result()  # lockstep: waits here if training is slower
+                except Exception as exc:  # a failed epoch must not take the robot down
+                    log.error("round %d: local training failed (%s): sharing an empty update", r, exc)
+                    weights, val_loss, info.n_samples = self.global_weights, float("nan"), 0
+                self._job = None
+                info.val_loss, info.step_shared = float(val_loss), step
+                self.board.put_update(r, Update(np.asarray(weights, np.float32), info.n_samples, float(val_loss)))
+                self._transition(State.SHARING, step, f"val_loss {val_loss:.5f}")
+        if self.state is State.SHARING and self.completed >= self.round:
+            self._emit(self.round)
+            self._transition(State.IDLE, step, f"round {self.round} complete")
+            self.round = self.completed + 1
+
+    def _transition(self, to: State, step: Step, why: str) -> None:
+        log.info("round %d: %s -> %s at step %d (%s)", self.round, self.state.value, to.value, step, why)
+        self.state = to
+
+    # ---------------------------------------------------------------- outputs
+
+    def _emit(self, r: int) -> None:
+        i = self._info(r)
+        sent = self.bytes_sent - self._reported_sent
+        received = self.bytes_received - self._reported_received
+        self._records.append(RoundRecord(
+            r, self.robot, i.role, i.step_ready, i.step_quorum_seen, i.step_shared, i.step_done,
+            i.n_samples, i.val_loss, sent, received))
+        rec = self._records[-1]
+        log.info("round %d done as %s: ready %d, quorum seen %d, shared %d, done %d, %d samples, "
+                 "val_loss %s, bytes sent %d received %d", r, rec.role, rec.step_ready,
+                 rec.step_quorum_seen, rec.step_shared, rec.step_done, rec.n_samples,
+                 f"{rec.val_loss:.5f}" if rec.val_loss == rec.val_loss else "-", rec.bytes_sent, rec.bytes_received)
+        self._reported_sent, self._reported_received = self.bytes_sent, self.bytes_received
+
+    def take_records(self) -> list[RoundRecord]:
+        out, self._records = self._records, []
+        return out
+
+    def final_model(self) -> tuple[int, np.ndarray]:
+        """(round, weights) of the newest complete round known here; (0, initial) before any."""
+        for r in range(self.completed, 0, -1):
+            w = self.board.aggregate_round(r)
+            if w is not None:
+                return r, w
+        return 0, self.initial
+
+    def stats(self) -> LearningStats:
+        return LearningStats(self.state.value, self.round, self.completed, len(self.samples), self.cfg.quota,
+                             self.quorum, len(self.board.ready(self.round)), self.board.rejected(),
+                             self.bytes_sent, self.bytes_received)
+
+    def summary(self) -> dict:
+        """Everything a test or report compares across robots, from this robot's final state."""
+        final_round, final = self.final_model()
+        return {"state": self.state.value, "completed": self.completed, "quorum": self.quorum,
+                "final_round": final_round, "final_digest": digest(final), "withheld_test_samples": self.withheld,
+                **self.board.summary(self.completed)}
