@@ -13,19 +13,33 @@ Files (paper Section IV-A, "Data format", for the first two):
 - `rounds.csv`: one row per robot per learning round it took part in or saw (`RoundRecord`):
   `round,robot_id,role,step_ready,step_quorum_seen,step_shared,step_done,n_samples,val_loss,
   bytes_sent,bytes_received`; -1 for a step that did not happen, empty val_loss for none.
-- `final_model.npz`: the swarm's final model (`weights` float32, `round`, `hidden`).
+- `world.json` (`WorldSummary`): the world's account, written when the run ends (steps done,
+  speed, membership changes, dropped input, radio counters).
+- `agents/robot-N.json` (`AgentSummary`) and `agents/robot-N-model.npz` (`ModelFile`): each
+  robot's account and its replica's final model, written when its process ends.
+- `processes.json` (`Processes`): pids and the router endpoint, written by the launcher.
+- `final_model.npz` (`ModelFile`): the swarm's final model, the newest round's aggregate that
+  most robots agree on (`vote_final_model`). A model file holds `weights` (flat float32),
+  `round`, `hidden` and `model` (the forecaster kind, "paper" when absent).
+- `centralized.json` (`CentralizedSummary`) and `centralized_model.npz`: the centralized
+  baseline's per-epoch losses and model, when it was trained.
+- `eval.json` and `predictions.npz` (`Predictions`): what `flowfl evaluate` measured.
 
-Readers raise `RunDirError` naming the file and the line for a malformed line.
+`RunDir(path)` opens a directory and says in one line what is missing. Readers raise
+`RunDirError` naming the file (and the line, for text files) and what is wrong.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import math
 import os
 import re
 import tomllib
 import warnings
 from collections.abc import Iterator, Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
 from typing import IO, Any, Self
@@ -448,3 +462,571 @@ def read_rounds(path: PathArg) -> list[RoundRecord]:
                 raise RunDirError(f"malformed row ({exc})", path, n) from None
             out.append(RoundRecord(ints[0], ints[1], cells[2], *ints[2:7], loss, ints[7], ints[8]))
     return out
+
+
+# ---------------------------------------------------------------------------------------------
+# JSON records: world.json, agents/robot-N.json, processes.json, centralized.json
+
+WORLD_JSON = "world.json"
+AGENTS = "agents"
+PROCESSES_JSON = "processes.json"
+CENTRALIZED_JSON = "centralized.json"
+CENTRALIZED_MODEL = "centralized_model.npz"
+EVAL_JSON = "eval.json"
+PREDICTIONS = "predictions.npz"
+
+
+def agent_json(rid: int) -> str:
+    """Path of robot `rid`'s summary inside the run directory."""
+    return f"{AGENTS}/robot-{rid}.json"
+
+
+def agent_model(rid: int) -> str:
+    """Path of robot `rid`'s final model inside the run directory."""
+    return f"{AGENTS}/robot-{rid}-model.npz"
+
+
+def _write_json(path: PathArg, data: Any) -> None:
+    """Write `data` as indented JSON, atomically (write aside, then rename)."""
+    tmp = Path(f"{os.fspath(path)}.tmp")
+    tmp.write_text(json.dumps(data, indent=1, default=str), encoding="utf-8")
+    os.replace(tmp, path)
+
+
+def _read_json_object(path: PathArg) -> dict[str, Any]:
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise RunDirError("no such file", path) from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise RunDirError(f"cannot read: {exc}", path) from None
+    try:
+        data = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise RunDirError(f"not valid JSON ({exc.msg} at line {exc.lineno})", path) from None
+    if not isinstance(data, dict):
+        raise RunDirError(f"expected a JSON object, got {type(data).__name__}", path)
+    return data
+
+
+def _field(path: PathArg, data: Mapping[str, Any], name: str, kind: type | tuple[type, ...]) -> Any:
+    """Return `data[name]`, or raise RunDirError if it is missing or not of `kind`."""
+    if name not in data:
+        raise RunDirError(f"missing field {name!r}", path)
+    v = data[name]
+    if isinstance(v, bool) and bool not in (kind if isinstance(kind, tuple) else (kind,)):
+        raise RunDirError(f"field {name!r} is {v!r}, expected {_kind_name(kind)}", path)
+    if not isinstance(v, kind):
+        raise RunDirError(f"field {name!r} is {v!r}, expected {_kind_name(kind)}", path)
+    return v
+
+
+def _kind_name(kind: type | tuple[type, ...]) -> str:
+    kinds = kind if isinstance(kind, tuple) else (kind,)
+    return " or ".join(k.__name__ for k in kinds)
+
+
+@dataclass(frozen=True)
+class WorldSummary:
+    """`world.json`: what the world process did, written once when the run ends."""
+
+    steps: int
+    """Control steps simulated (fewer than run.toml's if the run was stopped early)."""
+    wall_s: float
+    steps_per_s: float
+    samples: int
+    """Samples written to trajectories.dat."""
+    rounds: int
+    """Learning rounds the world saw reported."""
+    live_at_end: tuple[int, ...]
+    membership: tuple[tuple[int, int, str], ...] = ()
+    """(step, robot, "up" | "down") events."""
+    late_commands: int = 0
+    missed_answers: int = 0
+    dropped: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+    radio: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+
+
+def write_world(path: PathArg, w: WorldSummary) -> None:
+    """Write a `world.json`."""
+    data = dataclasses.asdict(w)
+    data["live_at_end"] = list(w.live_at_end)
+    data["membership"] = [list(e) for e in w.membership]
+    _write_json(path, data)
+
+
+def read_world(path: PathArg) -> WorldSummary:
+    """Read a `world.json`; RunDirError names a missing or mistyped field."""
+    d = _read_json_object(path)
+    number = (int, float)
+    steps = _field(path, d, "steps", int)
+    if steps < 0:
+        raise RunDirError(f"field 'steps' is {steps}, expected >= 0", path)
+    try:
+        membership = tuple((int(s), int(r), str(e)) for s, r, e in d.get("membership", []))
+        live = tuple(int(r) for r in _field(path, d, "live_at_end", list))
+    except (TypeError, ValueError):
+        raise RunDirError("field 'membership' or 'live_at_end' is malformed", path) from None
+    return WorldSummary(
+        steps=steps, wall_s=float(_field(path, d, "wall_s", number)),
+        steps_per_s=float(_field(path, d, "steps_per_s", number)),
+        samples=_field(path, d, "samples", int), rounds=_field(path, d, "rounds", int),
+        live_at_end=live, membership=membership,
+        late_commands=int(d.get("late_commands", 0)), missed_answers=int(d.get("missed_answers", 0)),
+        dropped=dict(d.get("dropped") or {}), radio=dict(d.get("radio") or {}),
+    )
+
+
+@dataclass(frozen=True)
+class AgentSummary:
+    """`agents/robot-N.json`: one robot's account of the run, written when its process ends."""
+
+    robot: int
+    last_step: int
+    views: int
+    samples: int
+    dropped: Mapping[str, Any]
+    learning: Mapping[str, Any] | None = None
+    """The learning tier's final state (`final_round`, `final_digest`, `rounds`, ...); None without."""
+    extra: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+    """Every other counter of the robot (packets heard per sender, recorder stats, ...)."""
+
+    @property
+    def final_round(self) -> int | None:
+        """The newest round this robot's replica completed (None without learning)."""
+        return None if self.learning is None else int(self.learning["final_round"])
+
+    @property
+    def final_digest(self) -> str | None:
+        """Digest of the weights of `final_round` (None without learning)."""
+        return None if self.learning is None else str(self.learning["final_digest"])
+
+    @classmethod
+    def of(cls, summary: Mapping[str, Any]) -> AgentSummary:
+        """Build from a robot's flat summary dict (the keys of `AgentSummary`, anything else extra)."""
+        known = {"robot", "last_step", "views", "samples", "dropped", "learning"}
+        return cls(int(summary["robot"]), int(summary["last_step"]), int(summary["views"]),
+                   int(summary["samples"]), dict(summary.get("dropped") or {}), summary.get("learning"),
+                   {k: v for k, v in summary.items() if k not in known})
+
+
+def write_agent(path: PathArg, a: AgentSummary) -> None:
+    """Write a robot's `agents/robot-N.json` (flat: the extra counters beside the fields)."""
+    data: dict[str, Any] = {"robot": a.robot, "last_step": a.last_step, "views": a.views,
+                            "samples": a.samples, **a.extra, "dropped": dict(a.dropped)}
+    if a.learning is not None:
+        data["learning"] = a.learning
+    _write_json(path, data)
+
+
+def read_agent(path: PathArg) -> AgentSummary:
+    """Read a robot's summary; RunDirError names a missing or mistyped field."""
+    d = _read_json_object(path)
+    learning = d.get("learning")
+    if learning is not None:
+        if not isinstance(learning, dict):
+            raise RunDirError("field 'learning' is not an object", path)
+        _field(path, learning, "final_round", int)
+        _field(path, learning, "final_digest", str)
+    return AgentSummary(
+        robot=_field(path, d, "robot", int), last_step=_field(path, d, "last_step", int),
+        views=_field(path, d, "views", int), samples=_field(path, d, "samples", int),
+        dropped=dict(_field(path, d, "dropped", dict)), learning=learning,
+        extra={k: v for k, v in d.items()
+               if k not in ("robot", "last_step", "views", "samples", "dropped", "learning")},
+    )
+
+
+@dataclass(frozen=True)
+class Processes:
+    """`processes.json`: the pids of a run's processes and its router endpoint (fault injection)."""
+
+    endpoint: str
+    launcher: int
+    pids: Mapping[str, int]
+    """Process name (router, world, template, ...) -> pid."""
+    robots: Mapping[int, int]
+    """Robot id -> pid."""
+    viewer: int | None = None
+    viewer_url: str | None = None
+    viewer_grpc: str | None = None
+
+
+def write_processes(path: PathArg, p: Processes) -> None:
+    """Write a `processes.json` (flat: one key per process, robots as a table by id)."""
+    data: dict[str, Any] = {"endpoint": p.endpoint, "launcher": p.launcher, **p.pids,
+                            "robots": {str(k): v for k, v in sorted(p.robots.items())}}
+    if (p.viewer, p.viewer_url, p.viewer_grpc) != (None, None, None):
+        data.update(viewer=p.viewer, viewer_url=p.viewer_url, viewer_grpc=p.viewer_grpc)
+    _write_json(path, data)
+
+
+def read_processes(path: PathArg) -> Processes:
+    """Read a `processes.json`."""
+    d = _read_json_object(path)
+    robots = _field(path, d, "robots", dict)
+    try:
+        table = {int(k): int(v) for k, v in robots.items()}
+    except (TypeError, ValueError):
+        raise RunDirError("field 'robots' is not a table of robot id -> pid", path) from None
+    viewer_keys = ("viewer", "viewer_url", "viewer_grpc")
+    pids = {k: v for k, v in d.items()
+            if k not in ("endpoint", "launcher", "robots", *viewer_keys) and isinstance(v, int)}
+    return Processes(_field(path, d, "endpoint", str), _field(path, d, "launcher", int), pids, table,
+                     d.get("viewer"), d.get("viewer_url"), d.get("viewer_grpc"))
+
+
+@dataclass(frozen=True)
+class CentralizedSummary:
+    """`centralized.json`: the centralized baseline's training account (one entry per epoch)."""
+
+    epochs: int
+    val_loss: tuple[float, ...]
+    """Validation MSE after each epoch (NaN for none)."""
+    train_loss: tuple[float, ...] = ()
+    n_train: int = 0
+    n_val: int = 0
+
+
+def write_centralized(path: PathArg, c: CentralizedSummary) -> None:
+    """Write a `centralized.json` (NaN losses as null)."""
+    def nums(xs: tuple[float, ...]) -> list[float | None]:
+        return [None if not math.isfinite(x) else float(x) for x in xs]
+
+    _write_json(path, {"epochs": c.epochs, "val_loss": nums(c.val_loss), "train_loss": nums(c.train_loss),
+                       "n_train": c.n_train, "n_val": c.n_val})
+
+
+def read_centralized(path: PathArg) -> CentralizedSummary:
+    """Read a `centralized.json`."""
+    d = _read_json_object(path)
+
+    def nums(name: str, required: bool) -> tuple[float, ...]:
+        xs = _field(path, d, name, list) if required else d.get(name, [])
+        try:
+            return tuple(math.nan if x is None else float(x) for x in xs)
+        except (TypeError, ValueError):
+            raise RunDirError(f"field {name!r} is not a list of numbers", path) from None
+
+    return CentralizedSummary(_field(path, d, "epochs", int), nums("val_loss", True), nums("train_loss", False),
+                              int(d.get("n_train", 0)), int(d.get("n_val", 0)))
+
+
+# ---------------------------------------------------------------------------------------------
+# Model files: agents/robot-N-model.npz, final_model.npz, centralized_model.npz
+
+#: Forecaster kinds a model file may hold (the `model` field; "paper" when absent).
+MODEL_KINDS = ("paper", "delta")
+
+
+@dataclass(frozen=True)
+class ModelFile:
+    """A forecaster's flat weights and how to rebuild it (`flowfl.core.model`)."""
+
+    weights: np.ndarray
+    """Flat float32 weight vector, in the order of the model's `WeightSpec`."""
+    round: int
+    """Learning round (or centralized epoch) the weights are the result of; 0 = initial."""
+    hidden: int
+    """LSTM hidden size."""
+    model: str = "paper"
+    """Forecaster kind, one of MODEL_KINDS."""
+
+
+def _weight_count(kind: str, hidden: int) -> int:
+    """Number of flat weights of a forecaster of this kind and hidden size."""
+    from flowfl.core import model
+
+    return model.weight_spec(hidden).size
+
+
+def _check_model(path: PathArg, m: ModelFile) -> None:
+    if m.model not in MODEL_KINDS:
+        raise RunDirError(f"model kind {m.model!r} is not one of {', '.join(MODEL_KINDS)}", path)
+    if m.hidden < 1:
+        raise RunDirError(f"hidden is {m.hidden}, expected >= 1", path)
+    if m.round < 0:
+        raise RunDirError(f"round is {m.round}, expected >= 0", path)
+    w = m.weights
+    if w.ndim != 1 or not np.issubdtype(w.dtype, np.floating):
+        raise RunDirError(f"weights have shape {w.shape} and dtype {w.dtype}, expected a flat float vector", path)
+    need = _weight_count(m.model, m.hidden)
+    if w.size != need:
+        raise RunDirError(f"weights have {w.size} values, a {m.model!r} model with hidden {m.hidden} has {need}",
+                          path)
+    bad = int(np.count_nonzero(~np.isfinite(w)))
+    if bad:
+        raise RunDirError(f"{bad} of {w.size} weights are NaN or infinite", path)
+
+
+def write_model(path: PathArg, m: ModelFile) -> None:
+    """Write a model file (checked as `read_model` checks it), atomically."""
+    _check_model(path, m)
+    tmp = Path(f"{os.fspath(path)}.tmp.npz")
+    np.savez(tmp, weights=np.asarray(m.weights, dtype=np.float32), round=np.int64(m.round),
+             hidden=np.int64(m.hidden), model=np.str_(m.model))
+    os.replace(tmp, path)
+
+
+def read_model(path: PathArg) -> ModelFile:
+    """Read a model file; refuse a missing field, NaN/inf weights or a wrong shape for its kind."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            fields = {k: z[k] for k in z.files}
+    except FileNotFoundError:
+        raise RunDirError("no such file", path) from None
+    except (OSError, ValueError, EOFError) as exc:
+        raise RunDirError(f"not an npz model file ({exc})", path) from None
+    for name in ("weights", "round", "hidden"):
+        if name not in fields:
+            raise RunDirError(f"missing field {name!r} (fields: {', '.join(sorted(fields)) or 'none'})", path)
+    scalars = {}
+    for name in ("round", "hidden"):
+        v = fields[name]
+        if v.shape != () or not np.issubdtype(v.dtype, np.integer):
+            raise RunDirError(f"field {name!r} is not an integer scalar (shape {v.shape}, dtype {v.dtype})", path)
+        scalars[name] = int(v)
+    kind = "paper"
+    if "model" in fields:
+        v = fields["model"]
+        if v.shape != () or v.dtype.kind not in "US":
+            raise RunDirError(f"field 'model' is not a string (shape {v.shape}, dtype {v.dtype})", path)
+        kind = str(v.item().decode() if isinstance(v.item(), bytes) else v.item())
+    m = ModelFile(np.asarray(fields["weights"]), scalars["round"], scalars["hidden"], kind)
+    _check_model(path, m)
+    return dataclasses.replace(m, weights=m.weights.astype(np.float32, copy=False))
+
+
+@dataclass(frozen=True)
+class FinalModelVote:
+    """Which robots' final models agree: the vote behind `final_model.npz`."""
+
+    model: ModelFile
+    source: Path
+    """The robot model file the final model was copied from."""
+    agreed: int
+    """Robots whose newest round and digest are the chosen ones."""
+    voters: int
+    """Robots with a learning summary and a readable model file."""
+    refused: tuple[str, ...] = ()
+    """One line per robot model file that was refused (NaN, wrong shape, unreadable)."""
+
+
+def vote_final_model(run_dir: PathArg) -> FinalModelVote | None:
+    """Choose the swarm's final model: the newest round's aggregate that most robots agree on.
+
+    A robot votes for (its newest complete round, the digest of that round's weights); the
+    newest round wins, ties on the round go to the digest with the most votes. None if no robot
+    left a learning summary with a model file.
+    """
+    root = Path(run_dir)
+    votes: dict[tuple[int, str], int] = {}
+    files: dict[tuple[int, str], tuple[Path, ModelFile]] = {}
+    refused = []
+    for summary in sorted((root / AGENTS).glob("robot-*.json")):
+        if summary.name.endswith("-model.json"):
+            continue
+        try:
+            agent = read_agent(summary)
+        except RunDirError as exc:
+            refused.append(str(exc))
+            continue
+        if agent.learning is None:
+            continue
+        path = summary.with_name(summary.stem + "-model.npz")
+        if not path.exists():
+            continue
+        key = (agent.final_round or 0, agent.final_digest or "")
+        if key not in files:
+            try:
+                files[key] = (path, read_model(path))
+            except RunDirError as exc:
+                refused.append(str(exc))
+                continue
+        votes[key] = votes.get(key, 0) + 1
+    if not votes:
+        return None
+    key = max(votes, key=lambda k: (k[0], votes[k]))
+    path, m = files[key]
+    return FinalModelVote(dataclasses.replace(m, round=key[0]), path, votes[key], sum(votes.values()),
+                          tuple(refused))
+
+
+def write_final_model(run_dir: PathArg) -> FinalModelVote | None:
+    """Vote (`vote_final_model`) and write the winner to `final_model.npz`; None if no robot voted."""
+    vote = vote_final_model(run_dir)
+    if vote is not None:
+        write_model(Path(run_dir) / FINAL_MODEL, vote.model)
+    return vote
+
+
+# ---------------------------------------------------------------------------------------------
+# Evaluation output: eval.json, predictions.npz
+
+
+def write_eval(path: PathArg, report: Mapping[str, Any]) -> None:
+    """Write an `eval.json` (NaN and infinities as null)."""
+    def clean(v: Any) -> Any:
+        if isinstance(v, float | np.floating):
+            return float(v) if math.isfinite(v) else None
+        if isinstance(v, np.integer):
+            return int(v)
+        if isinstance(v, Mapping):
+            return {str(k): clean(x) for k, x in v.items()}
+        if isinstance(v, list | tuple | np.ndarray):
+            return [clean(x) for x in v]
+        return v
+
+    _write_json(path, clean(report))
+
+
+def read_eval(path: PathArg) -> dict[str, Any]:
+    """Read an `eval.json` back."""
+    d = _read_json_object(path)
+    _field(path, d, "predictors", dict)
+    return d
+
+
+@dataclass(frozen=True)
+class Predictions:
+    """`predictions.npz`: every test sample's observed and true positions and each predictor's forecast."""
+
+    observed: np.ndarray
+    """(N, 32, 2) observed positions, observer's frame at the sample's start, metres."""
+    true: np.ndarray
+    """(N, 48, 2) true future positions."""
+    predicted: Mapping[str, np.ndarray]
+    """Predictor name -> (N, 48, 2) predicted positions."""
+    observer: np.ndarray
+    """(N,) robot that recorded each sample."""
+    neighbour: np.ndarray
+    """(N,) robot that was observed."""
+    start: np.ndarray
+    """(N,) step of each sample's first point."""
+
+
+_PRED = "pred_"
+
+
+def write_predictions(path: PathArg, p: Predictions) -> None:
+    """Write a `predictions.npz` (one `pred_<name>` array per predictor, `predictors` lists the names)."""
+    n = p.observed.shape[0]
+    for name, a in (("true", p.true), *((_PRED + k, v) for k, v in p.predicted.items())):
+        if a.shape[0] != n:
+            raise ValueError(f"{name} has {a.shape[0]} samples, observed has {n}")
+    tmp = Path(f"{os.fspath(path)}.tmp.npz")
+    np.savez_compressed(
+        tmp, observed=p.observed.astype(np.float32), true=p.true.astype(np.float32),
+        observer=p.observer.astype(np.int64), neighbour=p.neighbour.astype(np.int64),
+        start=p.start.astype(np.int64), predictors=np.array(list(p.predicted), dtype=np.str_),
+        **{_PRED + k: v.astype(np.float32) for k, v in p.predicted.items()})
+    os.replace(tmp, path)
+
+
+def read_predictions(path: PathArg) -> Predictions:
+    """Read a `predictions.npz` back."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            f = {k: z[k] for k in z.files}
+    except (OSError, ValueError, EOFError) as exc:
+        raise RunDirError(f"not an npz file ({exc})", path) from None
+    for name in ("observed", "true", "observer", "neighbour", "start", "predictors"):
+        if name not in f:
+            raise RunDirError(f"missing field {name!r}", path)
+    names = [str(x) for x in f["predictors"].tolist()]
+    missing = [n for n in names if _PRED + n not in f]
+    if missing:
+        raise RunDirError(f"missing predictions of {', '.join(missing)}", path)
+    return Predictions(f["observed"], f["true"], {n: f[_PRED + n] for n in names}, f["observer"],
+                       f["neighbour"], f["start"])
+
+
+# ---------------------------------------------------------------------------------------------
+# The run directory as a whole
+
+_MISSING = {
+    TRAJECTORIES: "the run recorded nothing",
+    WORLD_JSON: "the run did not finish (the world writes it when the run ends)",
+    ROUNDS: "the run did not learn",
+    COMM_GRAPH: "the run recorded no communication graph",
+    POSES: "the run recorded no poses",
+}
+
+
+class RunDir:
+    """A run directory: its files by name, each read through this module's readers.
+
+    Opening one checks only that it is a directory with a `run.toml`; each accessor says in one
+    line (`RunDirError`) what is missing, e.g. "X has no trajectories.dat: the run recorded nothing".
+    """
+
+    def __init__(self, path: PathArg) -> None:
+        self.path = Path(path)
+        if not self.path.exists():
+            raise RunDirError(f"not a flowfl run directory: {self.path} does not exist")
+        if not self.path.is_dir():
+            raise RunDirError(f"not a flowfl run directory: {self.path} is not a directory")
+        if not (self.path / RUN_TOML).is_file():
+            raise RunDirError(f"not a flowfl run directory: no {RUN_TOML} in {self.path}")
+
+    def __repr__(self) -> str:
+        return f"RunDir({os.fspath(self.path)!r})"
+
+    def file(self, name: str) -> Path:
+        """Path of file `name` in the run directory (it may not exist)."""
+        return self.path / name
+
+    def has(self, name: str) -> bool:
+        """Whether the run directory holds file `name`."""
+        return (self.path / name).exists()
+
+    def require(self, name: str) -> Path:
+        """Path of file `name`, or RunDirError saying that it is missing and what that means."""
+        p = self.path / name
+        if not p.exists():
+            why = _MISSING.get(name)
+            raise RunDirError(f"{self.path} has no {name}" + (f": {why}" if why else ""))
+        return p
+
+    def config(self) -> Any:
+        """The run's resolved configuration (`flowfl.config.Config`)."""
+        from flowfl import config
+
+        return config.load(self.require(RUN_TOML))
+
+    def world(self) -> WorldSummary:
+        """The world's summary (`world.json`)."""
+        return read_world(self.require(WORLD_JSON))
+
+    def steps(self) -> int:
+        """Control steps the run simulated (from `world.json`)."""
+        return self.world().steps
+
+    def samples(self) -> list[Sample]:
+        """Every recorded sample (`trajectories.dat`)."""
+        return read_trajectories(self.require(TRAJECTORIES))
+
+    def rounds(self) -> list[RoundRecord]:
+        """Every round record (`rounds.csv`)."""
+        return read_rounds(self.require(ROUNDS))
+
+    def comm_graph(self) -> dict[Step, np.ndarray]:
+        """The communication graph (`comm_graph.dat`)."""
+        return read_comm_graph(self.require(COMM_GRAPH))
+
+    def agents(self) -> list[AgentSummary]:
+        """The robots' summaries (`agents/robot-N.json`), by robot id."""
+        paths = [p for p in (self.path / AGENTS).glob("robot-*.json") if p.stem.split("-")[-1].isdigit()]
+        return sorted((read_agent(p) for p in paths), key=lambda a: a.robot)
+
+    def final_model(self) -> ModelFile | None:
+        """The swarm's final model (`final_model.npz`), None if the run left none."""
+        return read_model(self.path / FINAL_MODEL) if self.has(FINAL_MODEL) else None
+
+    def models(self) -> dict[str, ModelFile]:
+        """Every model file at the top of the run directory (`*_model.npz`), by file stem."""
+        return {p.stem: read_model(p) for p in sorted(self.path.glob("*_model.npz"))}
+
+    def centralized(self) -> CentralizedSummary | None:
+        """The centralized baseline's account (`centralized.json`), None if there is none."""
+        return read_centralized(self.path / CENTRALIZED_JSON) if self.has(CENTRALIZED_JSON) else None

@@ -14,7 +14,6 @@ endpoint, for fault injection), and `logs/` (one log per process).
 
 from __future__ import annotations
 
-import json
 import logging
 import os
 import signal
@@ -234,17 +233,11 @@ class Launch:
         self._spawned.set()
 
     def write_processes(self) -> None:
-        data = {
-            "endpoint": self.endpoint,
-            "launcher": os.getpid(),
-            **{name: p.pid for name, p in self.procs.items()},
-            "robots": {str(k): v for k, v in sorted(self.robot_pids.items())},
-        }
-        if self.viewer is not None:
-            data["viewer"] = self.viewer.proc.pid if self.viewer.proc else None
-            data["viewer_url"] = self.viewer.url
-            data["viewer_grpc"] = self.viewer.grpc_url
-        (self.out / "processes.json").write_text(json.dumps(data, indent=1))
+        v = self.viewer
+        rundir.write_processes(self.out / rundir.PROCESSES_JSON, rundir.Processes(
+            self.endpoint, os.getpid(), {name: p.pid for name, p in self.procs.items()}, dict(self.robot_pids),
+            viewer=v.proc.pid if v is not None and v.proc else None,
+            viewer_url=v.url if v is not None else None, viewer_grpc=v.grpc_url if v is not None else None))
 
     def watch(self, stop: threading.Event, progress: Progress | None) -> int:
         """Follow the world's status until it exits (or `stop`); return its exit code."""
@@ -343,30 +336,15 @@ def _wait(proc: subprocess.Popen, timeout_s: float = STOP_GRACE_S) -> int | None
 
 def write_final_model(out: Path) -> Path | None:
     """Write the run's final model: the newest round's aggregate that most robots agree on."""
-    import collections
-
-    import numpy as np
-
-    votes: collections.Counter = collections.Counter()
-    files: dict[tuple[int, str], Path] = {}
-    for summary in sorted((out / "agents").glob("robot-*.json")):
-        try:
-            info = json.loads(summary.read_text()).get("learning")
-        except (OSError, json.JSONDecodeError):
-            continue
-        model = summary.with_name(summary.stem + "-model.npz")
-        if not info or not model.exists():
-            continue
-        key = (int(info["final_round"]), str(info["final_digest"]))
-        votes[key] += 1
-        files.setdefault(key, model)
-    if not votes:
+    vote = rundir.write_final_model(out)
+    if vote is None:
+        log.warning("no final model: no robot left a learning summary with a model file")
         return None
-    (round_, digest), n = max(votes.items(), key=lambda kv: (kv[0][0], kv[1]))
-    with np.load(files[(round_, digest)]) as z:
-        dest = out / rundir.FINAL_MODEL
-        np.savez(dest, weights=z["weights"], round=round_, hidden=z["hidden"])
-    log.info("final model: round %d, agreed by %d of %d robots -> %s", round_, n, sum(votes.values()), dest)
+    for line in vote.refused:
+        log.warning("final model vote: %s", line)
+    dest = out / rundir.FINAL_MODEL
+    log.info("final model: round %d, agreed by %d of %d robots -> %s", vote.model.round, vote.agreed,
+             vote.voters, dest)
     return dest
 
 
