@@ -14,12 +14,19 @@ from flowfl.wire import codec
 from flowfl.wire.messages import (
     LEARNER,
     OBSERVER,
+    Addressed,
     Command,
+    FlDone,
+    FlReady,
+    FlStart,
+    FlUpdate,
     Neighbour,
     Packet,
     RoundRecord,
     Sample,
     Sensors,
+    ServerCommand,
+    ServerView,
     View,
 )
 
@@ -81,7 +88,7 @@ def test_view_is_not_a_command():
         codec.decode_command(codec.encode_view(a_view()))
 
 
-GOOD_CMD = ["cmd", 1, 2, [0.0, 0.0], [], [], [], ""]
+GOOD_CMD = ["cmd", 1, 2, [0.0, 0.0], [], [], [], "", []]
 XY = np.zeros((1, 2)).tobytes()
 
 
@@ -101,6 +108,8 @@ XY = np.zeros((1, 2)).tobytes()
         (6, [[1, 2, "boss", 1, 2, 3, 4, 5, 0.1, 6, 7]], "round.role"),
         (6, [[0, 2, "learner", 1, 2, 3, 4, 5, 0.1, 6, 7]], "round.round"),
         (7, "X" * 100, "command.state"),
+        (8, ["notbytes"], "command.uplink"),
+        (8, None, "command.uplink"),
     ],
 )
 def test_bad_commands_raise_message_error(index, value, fragment):
@@ -111,7 +120,7 @@ def test_bad_commands_raise_message_error(index, value, fragment):
         codec.decode_command(msgpack.packb(obj, use_bin_type=True))
 
 
-@pytest.mark.parametrize("obj", [{"cmd": 1}, [], GOOD_CMD[:7], GOOD_CMD + [1]])
+@pytest.mark.parametrize("obj", [{"cmd": 1}, [], GOOD_CMD[:8], GOOD_CMD + [1]])
 def test_wrong_command_shapes_raise_message_error(obj):
     with pytest.raises(MessageError):
         codec.decode_command(msgpack.packb(obj, use_bin_type=True))
@@ -125,6 +134,9 @@ def test_garbage_never_raises_anything_but_message_error(data):
         codec.decode_command,
         codec.decode_status,
         codec.decode_beacon,
+        codec.decode_server_view,
+        codec.decode_server_command,
+        codec.decode_fl,
     ):
         try:
             decode(data)
@@ -177,3 +189,97 @@ def test_inbox_positions_must_be_a_permutation():
     raw[6] = [[[0, 0], [1, 2], b"x"]]
     with pytest.raises(MessageError, match="positions"):
         codec.decode_view(msgpack.packb(raw, use_bin_type=True))
+
+
+# ---------------------------------------------------------------- FL with a server (mode fl)
+
+
+def test_uplink_and_downlink_round_trip():
+    c = a_command(uplink=(b"ready", b"\x00" * 50))
+    assert codec.decode_command(codec.encode_command(c)) == c
+    v = a_view(downlink=(b"start", b"done"))
+    back = codec.decode_view(codec.encode_view(v))
+    assert back == v and back.downlink == (b"start", b"done")
+
+
+def test_server_view_and_command_round_trip():
+    big = b"w" * 12_000
+    sv = ServerView(40, (Packet(3, b"r"), Packet(1, big), Packet(0, b"r")), False)
+    assert codec.decode_server_view(codec.encode_server_view(sv)) == sv
+    assert codec.decode_server_view(codec.encode_server_view(ServerView(7, (), True))) == ServerView(7, (), True)
+    # START to 5 learners carries the same weights: they travel once, and every robot keeps its order.
+    sc = ServerCommand(41, (Addressed(2, b"done"), Addressed(2, big), Addressed(4, b"done"), Addressed(4, big),
+                            Addressed(0, b"done"), Addressed(1, big)), completed=3)
+    data = codec.encode_server_command(sc)
+    assert len(data) < 2 * 12_000
+    assert codec.decode_server_command(data) == sc
+
+
+def test_fl_messages_round_trip():
+    w = np.linspace(-1, 1, 2912, dtype=np.float32)
+    for m in (FlReady(3, 2, 20), FlUpdate(3, 2, 20, 0.125, w), FlUpdate(1, 1, 0, float("nan"), w),
+              FlUpdate(1, 1, -4, 0.5, w[:10]), FlStart(4, (3, 0, 5), w), FlDone(4, (3, 0, 5))):
+        back = codec.decode_fl(codec.encode_fl(m))
+        assert back == m and type(back) is type(m)
+    assert codec.decode_fl(codec.encode_fl(FlStart(1, (2,), w))).weights.dtype == np.float32
+    assert codec.payload_tag(codec.encode_fl(FlDone(1, (0,)))) == codec.TAG_FL
+
+
+@pytest.mark.parametrize(
+    "obj, fragment",
+    [
+        (["fl", "x", 1], "unknown kind"),
+        (["fl"], "unknown kind"),
+        (["fl", "r", 1, 0, 5], "fl ready.round"),
+        (["fl", "r", -1, 1, 5], "fl ready.robot"),
+        (["fl", "r", 1, 1, -5], "fl ready.n_samples"),
+        (["fl", "r", 1, 1], "fl ready"),
+        (["fl", "u", 1, 1, 2.5, 0.1, ["<f4", [1], b"\0" * 4]], "n_samples"),
+        (["fl", "u", 1, 1, 2, "x", ["<f4", [1], b"\0" * 4]], "val_loss"),
+        (["fl", "u", 1, 1, 2, 0.1, ["<f8", [1], b"\0" * 8]], "not accepted"),
+        (["fl", "u", 1, 1, 2, 0.1, ["<f4", [2, 2], b"\0" * 16]], "does not match"),
+        (["fl", "u", 1, 1, 2, 0.1, ["<f4", [3], b"\0" * 4]], "do not fill"),
+        (["fl", "s", 1, [1, 1], ["<f4", [1], b"\0" * 4]], "repeated"),
+        (["fl", "s", 1, "ab", ["<f4", [1], b"\0" * 4]], "learners"),
+        (["fl", "d", 0, [1]], "fl done.round"),
+        (["vs", "p", "k", b"v", 1, 1], "expected a 'fl' message"),
+        (["sview", 1, [], False], "expected a 'fl' message"),
+    ],
+)
+def test_bad_fl_messages_raise_message_error(obj, fragment):
+    with pytest.raises(MessageError, match=fragment):
+        codec.decode_fl(msgpack.packb(obj, use_bin_type=True))
+
+
+@pytest.mark.parametrize(
+    "decode, obj, fragment",
+    [
+        (codec.decode_server_view, ["sview", 1, [], 1], "stop"),
+        (codec.decode_server_view, ["sview", -1, [], False], "step"),
+        (codec.decode_server_view, ["sview", 1, [[[0], [1, 2], b"x"]], False], "differ in length"),
+        (codec.decode_server_view, ["sview", 1, [[[1], [1], b"x"]], False], "positions"),
+        (codec.decode_server_view, ["sview", 1, [[[0], [1], "x"]], False], "payload"),
+        (codec.decode_server_view, ["sview", 1, []], "server view"),
+        (codec.decode_server_command, ["scmd", 1, [[[0], [-1], b"x"]], 0], "dest"),
+        (codec.decode_server_command, ["scmd", 1, [], -1], "completed"),
+        (codec.decode_server_command, ["cmd", 1, [], 0], "expected a 'scmd' message"),
+    ],
+)
+def test_bad_server_messages_raise_message_error(decode, obj, fragment):
+    with pytest.raises(MessageError, match=fragment):
+        decode(msgpack.packb(obj, use_bin_type=True))
+
+
+@given(st.lists(st.integers(0, 6), max_size=8), st.sampled_from(["junk", -1, None, [], b"x", 1.5]))
+@settings(max_examples=150, deadline=None)
+def test_mutated_fl_messages_raise_message_error_only(positions, junk):
+    w = np.ones(4, np.float32)
+    for m in (FlUpdate(1, 2, 3, 0.5, w), FlStart(2, (1, 2), w)):
+        raw = msgpack.unpackb(codec.encode_fl(m), raw=False)
+        for p in positions:
+            if p < len(raw):
+                raw[p] = junk
+        try:
+            codec.decode_fl(msgpack.packb(raw, use_bin_type=True))
+        except MessageError:
+            pass

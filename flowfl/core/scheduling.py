@@ -276,9 +276,12 @@ class RoundScheduler:
         if self.state is State.BARRIER:
             r = self.board.learning_round(self.round)
             if r is not None and r != self.round:  # the board put this robot in a later round
-                moved = self.rounds.pop(self.round)
-                old = self._info(r)
-                old.role, old.step_ready = LEARNER, moved.step_ready
+                skipped = self._info(self.round)  # (FL: the server's quorum filled without it)
+                moved = self._info(r)
+                moved.role, moved.step_ready = LEARNER, skipped.step_ready
+                skipped.role, skipped.step_ready = OBSERVER, -1  # it followed that round as an observer
+                if self.completed >= self.round:  # completed while this robot waited: account for it now
+                    self._emit(self.round)
                 self.round = r
             if r is not None:
                 info = self._info(r)

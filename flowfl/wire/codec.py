@@ -18,13 +18,20 @@ from flowfl.wire.messages import (
     LEARNER,
     N_PROXIMITY,
     OBSERVER,
+    Addressed,
     Command,
+    FlDone,
+    FlReady,
+    FlStart,
+    FlUpdate,
     Frame,
     Neighbour,
     Packet,
     RoundRecord,
     Sample,
     Sensors,
+    ServerCommand,
+    ServerView,
     View,
 )
 
@@ -115,11 +122,11 @@ def decode_array(
 
 def encode_view(v: View) -> bytes:
     return encode_view_parts(v.step, v.robot, v.pose, [x for n in v.neighbours for x in (n.id, n.x, n.y)],
-                             v.sensors, v.inbox, v.stop)
+                             v.sensors, v.inbox, v.stop, v.downlink)
 
 
 def encode_view_parts(step: int, robot: int, pose, neighbours_flat: list, sensors: Sensors,
-                      inbox, stop: bool) -> bytes:
+                      inbox, stop: bool, downlink=()) -> bytes:
     """`encode_view` without building the View: neighbours as a flat [id, x, y, ...] list (the
     world's hot path; `decode_view` reads both the same)."""
     s = sensors
@@ -133,6 +140,7 @@ def encode_view_parts(step: int, robot: int, pose, neighbours_flat: list, sensor
             [list(s.proximity), s.light[0], s.light[1], s.on_nest, s.carrying, s.zone],
             _encode_inbox(inbox),
             stop,
+            list(downlink),
         ]
     )
 
@@ -144,33 +152,43 @@ def _encode_inbox(inbox) -> list:
     robot's inbox holds the same 12 KB of weights from dozens of senders; each payload goes on
     the wire once, and the decoder gives back every packet, in order.
     """
-    groups: dict[bytes, tuple[list[int], list[int]]] = {}
-    for i, p in enumerate(inbox):
-        pos, senders = groups.setdefault(p.payload, ([], []))
-        pos.append(i)
-        senders.append(p.sender)
-    return [[pos, senders, payload] for payload, (pos, senders) in groups.items()]
+    return _encode_grouped((p.sender, p.payload) for p in inbox)
 
 
 def _decode_inbox(v: Any) -> tuple[Packet, ...]:
-    slots: dict[int, Packet] = {}
+    return tuple(Packet(s, b) for s, b in _decode_grouped(v, "view.inbox", "sender"))
+
+
+def _encode_grouped(pairs) -> list:
+    """(robot id, payload) pairs grouped by identical payload: [[positions], [ids], payload] each."""
+    groups: dict[bytes, tuple[list[int], list[int]]] = {}
+    for i, (rid, payload) in enumerate(pairs):
+        pos, ids = groups.setdefault(payload, ([], []))
+        pos.append(i)
+        ids.append(rid)
+    return [[pos, ids, payload] for payload, (pos, ids) in groups.items()]
+
+
+def _decode_grouped(v: Any, what: str, role: str) -> list[tuple[int, bytes]]:
+    """The (robot id, payload) pairs of `_encode_grouped`, in their original order."""
+    slots: dict[int, tuple[int, bytes]] = {}
     total = 0
-    for g in _list(v, "view.inbox"):
-        pos, senders, payload = _list(g, "view.inbox[]", 3)
-        pos, senders, payload = _list(pos, "inbox.positions"), _list(senders, "inbox.senders"), _bytes(payload, "inbox.payload")
-        if len(pos) != len(senders):
-            raise MessageError("view.inbox: positions and senders differ in length")
+    for g in _list(v, what):
+        pos, ids, payload = _list(g, f"{what}[]", 3)
+        pos, ids, payload = _list(pos, f"{what}.positions"), _list(ids, f"{what}.{role}s"), _bytes(payload, f"{what}.payload")
+        if len(pos) != len(ids):
+            raise MessageError(f"{what}: positions and {role}s differ in length")
         total += len(pos)
-        for i, s in zip(pos, senders, strict=True):
-            slots[_int(i, "inbox.position")] = Packet(_int(s, "packet.sender"), payload)
+        for i, s in zip(pos, ids, strict=True):
+            slots[_int(i, f"{what}.position")] = (_int(s, f"{what}.{role}"), payload)
     if total != len(slots) or sorted(slots) != list(range(total)):
-        raise MessageError("view.inbox: positions are not 0..n-1 exactly once")
-    return tuple(slots[i] for i in range(len(slots)))
+        raise MessageError(f"{what}: positions are not 0..n-1 exactly once")
+    return [slots[i] for i in range(len(slots))]
 
 
 def decode_view(data: bytes) -> View:
     o = _unpack(data, TAG_VIEW)
-    _list(o, "view", 8)
+    _list(o, "view", 9)
     step = _int(o[1], "view.step")
     robot = _int(o[2], "view.robot")
     pose = tuple(_float(x, "view.pose") for x in _list(o[3], "view.pose", 3))
@@ -204,7 +222,8 @@ def decode_view(data: bytes) -> View:
     inbox = _decode_inbox(o[6])
     if not isinstance(o[7], bool):
         raise MessageError("view.stop must be a boolean")
-    return View(step, robot, pose, neighbours, sensors, inbox, o[7])  # type: ignore[arg-type]
+    downlink = tuple(_bytes(b, "view.downlink[]") for b in _list(o[8], "view.downlink"))
+    return View(step, robot, pose, neighbours, sensors, inbox, o[7], downlink)  # type: ignore[arg-type]
 
 
 # ---------------------------------------------------------------- Command (robot -> world)
@@ -238,25 +257,27 @@ def encode_command(c: Command) -> bytes:
             [encode_sample(s) for s in c.samples],
             [encode_round(r) for r in c.rounds],
             c.state,
+            list(c.uplink),
         ]
     )
 
 
 def decode_command(data: bytes) -> Command:
     o = _unpack(data, TAG_COMMAND)
-    _list(o, "command", 8)
+    _list(o, "command", 9)
     if not isinstance(o[7], str) or len(o[7]) > 16:
         raise MessageError(f"command.state: expected a short string, got {o[7]!r:.40}")
     wheels = tuple(_float(x, "command.wheels") for x in _list(o[3], "command.wheels", 2))
     broadcast = tuple(_bytes(b, "command.broadcast[]") for b in _list(o[4], "command.broadcast"))
     samples = tuple(decode_sample(s) for s in _list(o[5], "command.samples"))
     rounds = tuple(decode_round(r) for r in _list(o[6], "command.rounds"))
+    uplink = tuple(_bytes(b, "command.uplink[]") for b in _list(o[8], "command.uplink"))
     robot = _int(o[2], "command.robot")
     if any(s.observer != robot for s in samples):
         raise MessageError(f"command from robot {robot} carries samples of another observer")
     if any(r.robot != robot for r in rounds):
         raise MessageError(f"command from robot {robot} carries round records of another robot")
-    return Command(_int(o[1], "command.step"), robot, wheels, broadcast, samples, rounds, o[7])  # type: ignore[arg-type]
+    return Command(_int(o[1], "command.step"), robot, wheels, broadcast, samples, rounds, o[7], uplink)  # type: ignore[arg-type]
 
 
 def encode_round(r: RoundRecord) -> list:
@@ -420,3 +441,89 @@ def decode_frame(data: bytes) -> Frame:
         raise MessageError("frame.geometry: expected a map")
     return Frame(_int(o[1], "frame.step"), poses, pairs, live, tuple(states),
                  tuple(decode_round(r) for r in _list(o[6], "frame.rounds")), geometry)
+
+
+# ---------------------------------------------------------------- FL server link (world <-> server)
+
+TAG_SERVER_VIEW = "sview"
+TAG_SERVER_COMMAND = "scmd"
+
+
+def encode_server_view(v: ServerView) -> bytes:
+    return _pack([TAG_SERVER_VIEW, v.step, _encode_grouped((p.sender, p.payload) for p in v.packets), v.stop])
+
+
+def decode_server_view(data: bytes) -> ServerView:
+    o = _unpack(data, TAG_SERVER_VIEW)
+    _list(o, "server view", 4)
+    if not isinstance(o[3], bool):
+        raise MessageError("server view.stop must be a boolean")
+    packets = tuple(Packet(s, b) for s, b in _decode_grouped(o[2], "server view.packets", "sender"))
+    return ServerView(_int(o[1], "server view.step"), packets, o[3])
+
+
+def encode_server_command(c: ServerCommand) -> bytes:
+    return _pack([TAG_SERVER_COMMAND, c.step, _encode_grouped((a.dest, a.payload) for a in c.packets), c.completed])
+
+
+def decode_server_command(data: bytes) -> ServerCommand:
+    o = _unpack(data, TAG_SERVER_COMMAND)
+    _list(o, "server command", 4)
+    packets = tuple(Addressed(d, b) for d, b in _decode_grouped(o[2], "server command.packets", "dest"))
+    return ServerCommand(_int(o[1], "server command.step"), packets, _int(o[3], "server command.completed"))
+
+
+# ---------------------------------------------------------------- FL messages (payloads on the link)
+
+TAG_FL = "fl"
+_FL_READY, _FL_UPDATE, _FL_START, _FL_DONE = "r", "u", "s", "d"
+
+FlMessage = FlReady | FlUpdate | FlStart | FlDone
+
+
+def encode_fl(msg: FlMessage) -> bytes:
+    """One FL message as an infrastructure-link payload."""
+    if isinstance(msg, FlReady):
+        return _pack([TAG_FL, _FL_READY, msg.robot, msg.round, msg.n_samples])
+    if isinstance(msg, FlUpdate):
+        return _pack([TAG_FL, _FL_UPDATE, msg.robot, msg.round, int(msg.n_samples), float(msg.val_loss),
+                      encode_array(np.asarray(msg.weights, np.float32))])
+    if isinstance(msg, FlStart):
+        return _pack([TAG_FL, _FL_START, msg.round, list(msg.learners), encode_array(np.asarray(msg.weights, np.float32))])
+    if isinstance(msg, FlDone):
+        return _pack([TAG_FL, _FL_DONE, msg.round, list(msg.learners)])
+    raise TypeError(f"not an FL message: {msg!r}")
+
+
+def _learners(v: Any, what: str) -> tuple[int, ...]:
+    ids = tuple(_int(x, f"{what}.learners") for x in _list(v, f"{what}.learners"))
+    if len(set(ids)) != len(ids):
+        raise MessageError(f"{what}.learners: repeated ids in {list(ids)}")
+    return ids
+
+
+def decode_fl(data: bytes) -> FlMessage:
+    """Decode an FL payload. Weights must be a flat float32 vector; their size, finiteness and a
+    positive count are the server's to check (`fedavg.validate_update`), so they reach it."""
+    o = _unpack(data, TAG_FL)
+    kind = o[1] if len(o) > 1 else None
+    if kind == _FL_READY:
+        _list(o, "fl ready", 5)
+        return FlReady(_int(o[2], "fl ready.robot"), _int(o[3], "fl ready.round", 1), _int(o[4], "fl ready.n_samples"))
+    if kind == _FL_UPDATE:
+        _list(o, "fl update", 7)
+        n, loss = o[4], o[5]
+        if not isinstance(n, int) or isinstance(n, bool):
+            raise MessageError(f"fl update.n_samples: expected an integer, got {n!r}")
+        if isinstance(loss, bool) or not isinstance(loss, (int, float)):
+            raise MessageError(f"fl update.val_loss: expected a number, got {loss!r}")
+        return FlUpdate(_int(o[2], "fl update.robot"), _int(o[3], "fl update.round", 1), n, float(loss),
+                        decode_array(o[6], "fl update.weights", "<f4", (None,)))
+    if kind == _FL_START:
+        _list(o, "fl start", 5)
+        return FlStart(_int(o[2], "fl start.round", 1), _learners(o[3], "fl start"),
+                       decode_array(o[4], "fl start.weights", "<f4", (None,)))
+    if kind == _FL_DONE:
+        _list(o, "fl done", 4)
+        return FlDone(_int(o[2], "fl done.round", 1), _learners(o[3], "fl done"))
+    raise MessageError(f"fl: unknown kind {kind!r:.20}")

@@ -7,6 +7,9 @@ for put/liveliness and its own `down` for subscribe):
     flowfl/R/robot/N/up       robot N -> world: Command, once per step
     flowfl/R/robot/N/alive    liveliness token of robot N's process
     flowfl/R/world/alive      liveliness token of the world process
+    flowfl/R/server/down      world -> FL server: ServerView, once per step (mode fl)
+    flowfl/R/server/up        FL server -> world: ServerCommand, once per step
+    flowfl/R/server/alive     liveliness token of the FL server process
     flowfl/R/world/status     world progress (step, sim time, speed, live robots), ~2 Hz
     flowfl/R/world/frame      what the viewer shows of a step (poses, links, states, rounds); DROP
     flowfl/R/config           queryable: the resolved run configuration (TOML text)
@@ -59,6 +62,22 @@ def all_robot_alive(run: str) -> str:
 
 def world_alive(run: str) -> str:
     return f"{ROOT}/{run}/world/alive"
+
+
+def server(run: str) -> str:
+    return f"{ROOT}/{run}/server"
+
+
+def server_down(run: str) -> str:
+    return f"{server(run)}/down"
+
+
+def server_up(run: str) -> str:
+    return f"{server(run)}/up"
+
+
+def server_alive(run: str) -> str:
+    return f"{server(run)}/alive"
 
 
 def world_status(run: str) -> str:

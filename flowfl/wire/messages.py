@@ -8,6 +8,11 @@ One message each way per robot per control step (DESIGN.md):
 - `Command`, robot N -> world: the step it answers, its wheel speeds, the radio payloads it
   broadcasts this step, and the training samples its recorder completed this step (the world
   writes them to the run's `trajectories.dat`).
+
+In mode fl the world also relays an infrastructure link between the robots and the FL server
+(`View.downlink`, `Command.uplink`, `ServerView`, `ServerCommand`) with a fixed latency, and the
+payloads on it are the FL messages `FlReady`, `FlUpdate` (robot -> server), `FlStart`, `FlDone`
+(server -> robot).
 """
 
 from __future__ import annotations
@@ -72,6 +77,8 @@ class View:
     inbox: tuple[Packet, ...] = ()
     stop: bool = False
     """The run is over: the robot flushes what it holds and exits."""
+    downlink: tuple[bytes, ...] = ()
+    """Payloads from the FL server over the infrastructure link (mode fl), in the server's order."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -147,6 +154,8 @@ class Command:
     """Rounds this robot finished accounting for at this step (the world writes rounds.csv)."""
     state: str = ""
     """The robot's learning-tier state after this step (IDLE, BARRIER, ...); "" without learning."""
+    uplink: tuple[bytes, ...] = ()
+    """Payloads for the FL server over the infrastructure link (mode fl; no range filter)."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -165,3 +174,90 @@ class Frame:
     """Round records the world received since the previous frame."""
     geometry: dict | None = None
     """The arena (`Sim.geometry()`), sent now and then (lights and food move)."""
+
+
+# ---------------------------------------------------------------- FL with a server (mode fl)
+
+
+@dataclass(frozen=True)
+class Addressed:
+    """A payload the FL server sends to one robot over the infrastructure link."""
+
+    dest: RobotId
+    payload: bytes
+
+
+@dataclass(frozen=True)
+class ServerView:
+    """World -> FL server, once per step: the uplink payloads due at this step, in order."""
+
+    step: Step
+    packets: tuple[Packet, ...] = ()
+    """(sender robot, payload), stamped by the world from the sender's key."""
+    stop: bool = False
+    """The run is over: the server writes its files and exits."""
+
+
+@dataclass(frozen=True)
+class ServerCommand:
+    """FL server -> world, once per step: the payloads to deliver to robots."""
+
+    step: Step
+    packets: tuple[Addressed, ...] = ()
+    completed: int = 0
+    """Rounds the server has aggregated so far (the world's progress line)."""
+
+
+@dataclass(frozen=True)
+class FlReady:
+    """Robot -> server: the robot has its quota of samples and asks to learn (from `round` on)."""
+
+    robot: RobotId
+    round: int
+    n_samples: int
+
+
+@dataclass(frozen=True, eq=False)
+class FlUpdate:
+    """Robot -> server: a learner's result of `round` (flat float32 weights)."""
+
+    robot: RobotId
+    round: int
+    n_samples: int
+    val_loss: float
+    weights: np.ndarray
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, FlUpdate):
+            return NotImplemented
+        same_loss = self.val_loss == other.val_loss or (self.val_loss != self.val_loss and other.val_loss != other.val_loss)
+        return ((self.robot, self.round, self.n_samples) == (other.robot, other.round, other.n_samples)
+                and same_loss and self.weights.dtype == other.weights.dtype
+                and bool(np.array_equal(self.weights, other.weights)))
+
+    __hash__ = None  # type: ignore[assignment]
+
+
+@dataclass(frozen=True, eq=False)
+class FlStart:
+    """Server -> each learner of `round`: the round's learners and its base (global) weights."""
+
+    round: int
+    learners: tuple[RobotId, ...]
+    weights: np.ndarray
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, FlStart):
+            return NotImplemented
+        return ((self.round, self.learners) == (other.round, other.learners)
+                and self.weights.dtype == other.weights.dtype and bool(np.array_equal(self.weights, other.weights)))
+
+    __hash__ = None  # type: ignore[assignment]
+
+
+@dataclass(frozen=True)
+class FlDone:
+    """Server -> every robot: `round` is aggregated; these were its learners."""
+
+    round: int
+    learners: tuple[RobotId, ...]
