@@ -17,6 +17,7 @@ from agent.controllers import (
     Steering,
     make_controller,
 )
+from flowfl.wire import codec
 from flowfl.wire.messages import (
     ZONE_AVOIDANCE,
     ZONE_FLOCKING,
@@ -25,7 +26,7 @@ from flowfl.wire.messages import (
     Sensors,
     View,
 )
-from world.sim import Sim
+from world.sim import Sim, neighbour_views
 
 CLEAR = (0.0,) * 8
 
@@ -51,10 +52,14 @@ def run_swarm(sim: Sim, behavior: str, seed: int, steps: int, each=None) -> list
     for t in range(steps):
         p = sim.poses()
         sens = sim.sensors()
-        nbs = sim.neighbours(2.0, poses=p)
-        wheels = np.array(
-            [c.step(View(t, i, tuple(p[i]), nbs[i], sens[i])) for i, c in enumerate(ctrls)]
-        )
+        pairs = sim.pairs(2.0, poses=p)
+        seen = neighbour_views(p, pairs, np.zeros((len(pairs), 2)))
+        # Through the wire format, as a robot gets its view from the world.
+        views = [
+            codec.decode_view(codec.encode_view_parts(t, i, p[i], seen.get(i, []), sens[i], (), False))
+            for i in range(sim.n_robots)
+        ]
+        wheels = np.array([c.step(v) for c, v in zip(ctrls, views, strict=True)])
         sim.step(wheels)
         if each is not None:
             each(t, sim)

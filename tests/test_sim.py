@@ -16,7 +16,7 @@ from flowfl.wire.messages import (
     View,
 )
 from world.arenas import FOOD_RADIUS, ROBOT_RADIUS, ArenaParams, Light
-from world.sim import AXLE, PROXIMITY_RANGE, Sim
+from world.sim import AXLE, PROXIMITY_RANGE, Sim, neighbour_views
 
 BEHAVIORS = ("avoidance", "flocking", "foraging", "mixed")
 
@@ -206,9 +206,9 @@ def test_one_robot_far_from_everyone_sees_nothing() -> None:
     ]
     sim = Sim("avoidance", 10, seed=0, params=ArenaParams(size_m=20.0, placement=tuple(placement)))
     assert np.allclose(sim.poses(), np.array(placement))
-    nbs = sim.neighbours(2.0)
-    assert nbs[0] == ()
-    assert all(len(n) >= 1 for n in nbs[1:])
+    seen = neighbour_views(sim.poses(), sim.pairs(2.0), np.zeros((len(sim.pairs(2.0)), 2)))
+    assert 0 not in seen
+    assert all(len(seen.get(i, [])) >= 3 for i in range(1, 10))
     assert sim.sensors()[0].proximity == (0.0,) * 8
     # No obstacle was dropped on top of the placed robots.
     assert _penetrations(sim)[1] < 0
@@ -217,9 +217,11 @@ def test_one_robot_far_from_everyone_sees_nothing() -> None:
 def test_neighbours_are_in_the_observer_frame() -> None:
     params = ArenaParams(size_m=10.0, placement=((0.0, 0.0, math.pi / 2), (1.0, 0.0, 0.0)))
     sim = Sim("flocking", 2, seed=0, params=params)
-    (n0,), (n1,) = sim.neighbours(2.0)
-    assert n0.id == 1 and n0.x == pytest.approx(0.0, abs=1e-12) and n0.y == pytest.approx(-1.0)
-    assert n1.id == 0 and n1.x == pytest.approx(-1.0) and n1.y == pytest.approx(0.0, abs=1e-12)
+    pairs = sim.pairs(2.0)
+    seen = neighbour_views(sim.poses(), pairs, np.zeros((len(pairs), 2)))
+    (id0, x0, y0), (id1, x1, y1) = seen[0], seen[1]
+    assert id0 == 1 and x0 == pytest.approx(0.0, abs=1e-12) and y0 == pytest.approx(-1.0)
+    assert id1 == 0 and x1 == pytest.approx(-1.0) and y1 == pytest.approx(0.0, abs=1e-12)
 
 
 def test_mixed_zones() -> None:

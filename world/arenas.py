@@ -63,6 +63,10 @@ class ArenaParams:
     """Number of food items (foraging and mixed arenas)."""
     placement: tuple[Pose, ...] | None = None
     """Explicit start pose (x, y, theta) per robot instead of random placement."""
+    box_placement: tuple[Pose, ...] | None = None
+    """Explicit boxes (x, y, angle), in any arena, instead of the randomly placed ones."""
+    cylinder_placement: tuple[tuple[float, float], ...] | None = None
+    """Explicit cylinders (x, y), in any arena, instead of the randomly placed ones."""
 
 
 _DEFAULTS: dict[str, tuple[float, int, int, int]] = {
@@ -198,7 +202,13 @@ def build_layout(
         start = arena
 
     robots = _place_robots(n_robots, rng, start, half, placement)
-    boxes, cylinders = _place_obstacles(rng, obstacle_region, n_boxes, n_cyl, robots)
+    fixed_boxes, fixed_cyl = _fixed_obstacles(params, half)
+    if fixed_boxes is not None:
+        n_boxes = 0
+    if fixed_cyl is not None:
+        n_cyl = 0
+    fixed = (fixed_boxes or ()), (fixed_cyl or ())
+    boxes, cylinders = _place_obstacles(rng, obstacle_region, n_boxes, n_cyl, robots, fixed)
     if light_region is not None:
         zone = ZONE_FLOCKING if behavior == "mixed" else NO_ZONE
         centroid = _centroid(robots, zones, zone)
@@ -327,19 +337,51 @@ def _place_robots(
     return tuple(pts)
 
 
+def _fixed_obstacles(
+    params: ArenaParams | None, half: float
+) -> tuple[tuple[Box, ...] | None, tuple[tuple[float, float, float], ...] | None]:
+    """Return the explicitly placed boxes and cylinders (None: that kind is drawn at random)."""
+    if params is None:
+        return None, None
+    boxes = cylinders = None
+    if params.box_placement is not None:
+        boxes = []
+        for i, b in enumerate(params.box_placement):
+            if len(b) != 3 or not all(math.isfinite(float(v)) for v in b):
+                raise ValueError(f"box_placement[{i}] must be a finite (x, y, angle), got {b}")
+            if max(abs(float(b[0])), abs(float(b[1]))) > half:
+                raise ValueError(f"box_placement[{i}] = ({b[0]}, {b[1]}) is outside the walls")
+            boxes.append(Box(float(b[0]), float(b[1]), float(b[2]), BOX_SIDE / 2))
+        boxes = tuple(boxes)
+    if params.cylinder_placement is not None:
+        cylinders = []
+        for i, c in enumerate(params.cylinder_placement):
+            if len(c) != 2 or not all(math.isfinite(float(v)) for v in c):
+                raise ValueError(f"cylinder_placement[{i}] must be a finite (x, y), got {c}")
+            if max(abs(float(c[0])), abs(float(c[1]))) > half:
+                raise ValueError(f"cylinder_placement[{i}] = ({c[0]}, {c[1]}) is outside the walls")
+            cylinders.append((float(c[0]), float(c[1]), CYLINDER_RADIUS))
+        cylinders = tuple(cylinders)
+    return boxes, cylinders
+
+
 def _place_obstacles(
     rng: np.random.Generator,
     region: Rect | None,
     n_boxes: int,
     n_cyl: int,
     robots: tuple[Pose, ...],
+    fixed: tuple[tuple[Box, ...], tuple[tuple[float, float, float], ...]] = ((), ()),
 ) -> tuple[tuple[Box, ...], tuple[tuple[float, float, float], ...]]:
+    """Draw n_boxes boxes and n_cyl cylinders in `region`, clear of the robots and of `fixed`
+    (explicit boxes and cylinders, returned with the drawn ones)."""
+    boxes: list[Box] = list(fixed[0])
+    cylinders: list[tuple[float, float, float]] = list(fixed[1])
     if region is None or n_boxes + n_cyl == 0:
-        return (), ()
+        return tuple(boxes), tuple(cylinders)
     box_r = BOX_SIDE / math.sqrt(2)  # circumradius
     placed: list[tuple[float, float, float]] = [(x, y, ROBOT_RADIUS) for x, y, _ in robots]
-    boxes: list[Box] = []
-    cylinders: list[tuple[float, float, float]] = []
+    placed += [(b.x, b.y, box_r) for b in boxes] + list(cylinders)
     kinds = ["box"] * n_boxes + ["cylinder"] * n_cyl
     area = (region[2] - region[0]) * (region[3] - region[1])
     if n_boxes * BOX_SIDE**2 + n_cyl * math.pi * CYLINDER_RADIUS**2 > 0.3 * area:

@@ -24,13 +24,13 @@ import numpy as np
 
 from flowfl import rundir
 from flowfl.config import Config
-from flowfl.core.radio import Radio, in_range_pairs
+from flowfl.core.radio import Radio
 from flowfl.errors import MessageError
 from flowfl.log import Drops
 from flowfl.wire import codec, keys
 from flowfl.wire.messages import Command, Frame
 from flowfl.wire.transport import Bus
-from world.sim import ArenaParams, Sim
+from world.sim import ArenaParams, Sim, neighbour_views
 
 log = logging.getLogger("flowfl.world")
 
@@ -76,26 +76,9 @@ def arena_params(cfg: Config) -> ArenaParams:
         n_cylinders=None if a.cylinders < 0 else a.cylinders,
         n_food=None if a.food < 0 else a.food,
         placement=tuple(tuple(float(x) for x in p) for p in a.placement) or None,
+        box_placement=tuple(tuple(float(x) for x in b) for b in a.box_placement) or None,
+        cylinder_placement=tuple(tuple(float(x) for x in c) for c in a.cylinder_placement) or None,
     )
-
-
-def neighbour_views(poses: np.ndarray, pairs: np.ndarray, noise: np.ndarray) -> dict[int, list]:
-    """Per observer, its neighbours as a flat [id, x, y, ...] list in its own frame, plus noise."""
-    out: dict[int, list] = {}
-    if len(pairs) == 0:
-        return out
-    i, j = pairs[:, 0], pairs[:, 1]
-    d = poses[j, :2] - poses[i, :2]
-    c, s = np.cos(poses[i, 2]), np.sin(poses[i, 2])
-    lx = (c * d[:, 0] + s * d[:, 1] + noise[:, 0]).tolist()
-    ly = (-s * d[:, 0] + c * d[:, 1] + noise[:, 1]).tolist()
-    ids = j.tolist()
-    cuts = (np.flatnonzero(i[1:] != i[:-1]) + 1).tolist()  # pairs are sorted by observer
-    for a, b in zip([0, *cuts], [*cuts, len(ids)], strict=True):
-        flat = [None] * (3 * (b - a))
-        flat[0::3], flat[1::3], flat[2::3] = ids[a:b], lx[a:b], ly[a:b]
-        out[int(i[a])] = flat
-    return out
 
 
 class Background:
@@ -145,7 +128,8 @@ class World:
         r = cfg.run
         self.k = r.robots
         self.run = r.name
-        self.sim = Sim(r.behavior, r.robots, r.seed, arena_params(cfg))
+        self.sim = Sim(r.behavior, r.robots, r.seed, arena_params(cfg),
+                       line_of_sight=cfg.sensing.line_of_sight, robots_block=cfg.sensing.robots_block)
         self.noise_rng = np.random.default_rng([r.seed, 1])
         self.radio = Radio(
             radius=cfg.radio.range, loss=cfg.radio.loss, delay_steps=cfg.radio.delay_steps,
@@ -248,9 +232,18 @@ class World:
 
     # ---------------------------------------------------------------- one step
 
-    def _views(self, step: int, poses: np.ndarray, stop: bool = False) -> dict[int, bytes]:
+    def _pairs(self, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Return this step's sensing pairs and radio links (the live robots among them when the
+        two ranges are equal: one range-and-bearing medium, as in ARGoS)."""
+        live = np.zeros(self.k, dtype=bool)
+        live[list(self.members.live)] = True
+        sense = self.sim.pairs(self.cfg.sensing.range, poses)
+        if self.cfg.radio.range == self.cfg.sensing.range:
+            return sense, sense[live[sense[:, 0]] & live[sense[:, 1]]]
+        return sense, self.sim.pairs(self.cfg.radio.range, poses, live)
+
+    def _views(self, step: int, poses: np.ndarray, sense_pairs: np.ndarray, stop: bool = False) -> dict[int, bytes]:
         sensors = self.sim.sensors()
-        sense_pairs = in_range_pairs(poses[:, :2], self.cfg.sensing.range)
         noise = self.noise_rng.normal(0.0, self.cfg.sensing.noise, (len(sense_pairs), 2))
         seen = neighbour_views(poses, sense_pairs, noise)
         inbox = self.radio.deliver(step)
@@ -356,10 +349,8 @@ class World:
                     break
                 self.step = step
                 poses = self.sim.poses()
-                live_mask = np.zeros(self.k, dtype=bool)
-                live_mask[list(self.members.live)] = True
-                pairs = in_range_pairs(poses[:, :2], cfg.radio.range, live_mask)
-                views = self._views(step, poses)
+                sense_pairs, pairs = self._pairs(poses)
+                views = self._views(step, poses, sense_pairs)
                 for i, payload in views.items():
                     self.pubs[i].put(payload)
                 tick_end = None if lockstep else self.t_start + (step + 1) * tick
@@ -383,7 +374,7 @@ class World:
     def finish(self) -> None:
         """Tell every live robot the run is over, publish a final status, write the summary."""
         poses = self.sim.poses()
-        for i, payload in self._views(self.step, poses, stop=True).items():
+        for i, payload in self._views(self.step, poses, self._pairs(poses)[0], stop=True).items():
             self.pubs[i].put(payload)
         now = self.clock()
         self._publish_status(now, final=True)

@@ -16,6 +16,9 @@ same engine through pymunk (paper Sec. V, `scenarios.md`).
 - Proximity: 8 rays at 2*pi*k/8 from the heading, from the robot's rim out to 0.25 m; reading
   1 - d / 0.25 of the nearest wall, obstacle or other robot (0: nothing). Computed analytically
   with numpy (walls as half-planes, boxes as segments, cylinders and robots as circles).
+- Range-and-bearing (neighbour sensing and the radio): `Sim.pairs`, the robots within range
+  and, with line of sight on, with no box or cylinder (optionally no robot) between their
+  centres, as ARGoS's range-and-bearing medium (`world.sight`).
 - Light: sum over the lights a robot can see of 1 / (1 + d^2) times the unit vector to the
   light, in the robot's frame. In the mixed arena a light is only seen from its own zone.
 - Flocking light: it is moved (to a random spot >= 1.5 m from the swarm centroid) when the
@@ -35,7 +38,8 @@ import numpy as np
 import pymunk
 import pymunk.batch as pbatch
 
-from flowfl.wire.messages import N_PROXIMITY, NO_ZONE, Neighbour, Sensors
+from flowfl.core.radio import in_range_pairs
+from flowfl.wire.messages import N_PROXIMITY, NO_ZONE, Sensors
 from world.arenas import (
     FOOD_RADIUS,
     ROBOT_RADIUS,
@@ -46,8 +50,12 @@ from world.arenas import (
     draw_food,
     draw_light,
 )
+from world.sight import Occluders, occluders, visible
 
-__all__ = ["Sim", "ArenaParams", "ROBOT_RADIUS", "AXLE", "DT", "SUBSTEPS", "PROXIMITY_RANGE"]
+__all__ = [
+    "Sim", "ArenaParams", "ROBOT_RADIUS", "AXLE", "DT", "SUBSTEPS", "PROXIMITY_RANGE",
+    "neighbour_views",
+]
 
 AXLE = 0.1054
 ROBOT_MASS = 0.54
@@ -72,7 +80,14 @@ class Sim:
     """A seeded arena with `n_robots` robots driven by wheel commands, one control step at a time."""
 
     def __init__(
-        self, behavior: str, n_robots: int, seed: int, params: ArenaParams | None = None
+        self,
+        behavior: str,
+        n_robots: int,
+        seed: int,
+        params: ArenaParams | None = None,
+        *,
+        line_of_sight: bool = False,
+        robots_block: bool = False,
     ) -> None:
         root = np.random.SeedSequence(seed)
         layout_ss, bias_ss, events_ss = root.spawn(3)
@@ -81,6 +96,11 @@ class Sim:
         )
         self.behavior = behavior
         self.n_robots = n_robots
+        self.line_of_sight = line_of_sight
+        """Boxes and cylinders cut range-and-bearing pairs (`pairs`)."""
+        self.robots_block = robots_block
+        """With line of sight, a third robot's body cuts a pair too."""
+        self.occluders: Occluders = occluders(self.layout)
         self.half = self.layout.half
         self.step_count = 0
         self._events = np.random.default_rng(events_ss)
@@ -277,36 +297,20 @@ class Sim:
             for i in range(self.n_robots)
         ]
 
-    def neighbours(
-        self,
-        range_m: float = 2.0,
-        noise_std: float = 0.0,
-        rng: np.random.Generator | None = None,
-        poses: np.ndarray | None = None,
-    ) -> list[tuple[Neighbour, ...]]:
-        """Return, per robot, the other robots within `range_m` in its frame (range-and-bearing).
+    def pairs(
+        self, radius: float, poses: np.ndarray | None = None, live: np.ndarray | None = None
+    ) -> np.ndarray:
+        """Return the ordered pairs (i, j) that range-and-bearing links at this step.
 
-        With `noise_std` > 0, Gaussian noise of that std (m) from `rng` is added to each x and y.
+        Both live (if `live` is given), within `radius` (`in_range_pairs`) and, with line of
+        sight on, with no box, cylinder (or, with robots_block, robot) between them
+        (`world.sight`). Sorted by (i, j), symmetric. Sensing and the radio both use it.
         """
         p = self.poses() if poses is None else poses
-        dx = p[None, :, 0] - p[:, None, 0]  # [i, j]: j relative to i, arena frame
-        dy = p[None, :, 1] - p[:, None, 1]
-        c, s = np.cos(p[:, 2])[:, None], np.sin(p[:, 2])[:, None]
-        lx, ly = c * dx + s * dy, -s * dx + c * dy
-        if noise_std > 0:
-            if rng is None:
-                raise ValueError("neighbours: noise_std > 0 needs an rng")
-            lx = lx + rng.normal(0.0, noise_std, lx.shape)
-            ly = ly + rng.normal(0.0, noise_std, ly.shape)
-        seen = np.hypot(dx, dy) <= range_m
-        np.fill_diagonal(seen, False)
-        ii, jj = np.nonzero(seen)
-        out: list[list[Neighbour]] = [[] for _ in range(self.n_robots)]
-        for i, j, x, y in zip(
-            ii.tolist(), jj.tolist(), lx[ii, jj].tolist(), ly[ii, jj].tolist(), strict=True
-        ):
-            out[i].append(Neighbour(j, x, y))
-        return [tuple(row) for row in out]
+        pairs = in_range_pairs(p[:, :2], radius, live)
+        if not self.line_of_sight or len(pairs) == 0:
+            return pairs
+        return pairs[visible(pairs, p[:, :2], self.occluders, self.robots_block)]
 
     # -- dynamics -----------------------------------------------------------------------------
 
@@ -395,6 +399,29 @@ class Sim:
             "food_radius": FOOD_RADIUS,
             "zones": [[z.xmin, z.xmax, z.zone] for z in lay.zones],
         }
+
+
+def neighbour_views(poses: np.ndarray, pairs: np.ndarray, noise: np.ndarray) -> dict[int, list]:
+    """Per observer, its neighbours as a flat [id, x, y, ...] list in its own frame, plus noise.
+
+    `pairs` are `Sim.pairs` (sorted by observer), `noise` one (x, y) row per pair. The flat list
+    is what a view carries on the wire (`codec.encode_view_parts`).
+    """
+    out: dict[int, list] = {}
+    if len(pairs) == 0:
+        return out
+    i, j = pairs[:, 0], pairs[:, 1]
+    d = poses[j, :2] - poses[i, :2]
+    c, s = np.cos(poses[i, 2]), np.sin(poses[i, 2])
+    lx = (c * d[:, 0] + s * d[:, 1] + noise[:, 0]).tolist()
+    ly = (-s * d[:, 0] + c * d[:, 1] + noise[:, 1]).tolist()
+    ids = j.tolist()
+    cuts = (np.flatnonzero(i[1:] != i[:-1]) + 1).tolist()
+    for a, b in zip([0, *cuts], [*cuts, len(ids)], strict=True):
+        flat = [None] * (3 * (b - a))
+        flat[0::3], flat[1::3], flat[2::3] = ids[a:b], lx[a:b], ly[a:b]
+        out[int(i[a])] = flat
+    return out
 
 
 def _ray_circles(
