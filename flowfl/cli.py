@@ -114,6 +114,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, required=True)
     _add_exit_with(p)
 
+    p = sub.add_parser("server", help="run the FL server process (mode fl; the launcher starts it)")
+    p.add_argument("--config", type=Path, required=True)
+    _add_zenoh(p)
+    p.add_argument("--out", type=Path, required=True)
+    _add_exit_with(p)
+
     p = sub.add_parser("router", help="run a Zenoh router (the launcher starts it)")
     p.add_argument("--listen", required=True, metavar="ENDPOINT")
     p.add_argument("--lease-ms", type=int, default=1000)
@@ -132,6 +138,23 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("rounds", help="per-round federated loss and barrier time of a learning run")
     p.add_argument("run_dir", type=Path)
+
+    p = sub.add_parser("replay", help="replay a recorded run's learning in one process (any mode, q_F, quota, model)")
+    p.add_argument("run_dir", type=Path)
+    p.add_argument("--mode", choices=("flowfl", "fl"), help="learning mode (default: the run's)")
+    p.add_argument("--q-f", type=float, help="quorum fraction q_F (default: the run's)")
+    p.add_argument("--quota", type=int, help="sample quota (default: the run's)")
+    p.add_argument("--model", help="forecaster: paper or delta (default: the run's)")
+    p.add_argument("--out", type=Path, help="output directory (default RUN_DIR/replays/<settings>)")
+    p.add_argument("--no-progress", action="store_true")
+
+    p = sub.add_parser("evaluate", help="ADE/FDE of a run's models and baselines on its test period, "
+                                        "round timing, plots")
+    p.add_argument("run_dir", type=Path)
+    p.add_argument("--test", type=Path, metavar="OTHER_RUN_DIR",
+                   help="score RUN_DIR's models on this run's test period instead (e.g. another seed)")
+    p.add_argument("--out", type=Path, metavar="DIR",
+                   help="where eval.json, predictions.npz and the PNGs go (default RUN_DIR/eval)")
 
     p = sub.add_parser("dataset", help="federated dataset tools")
     dsub = p.add_subparsers(dest="dataset_cmd", required=True)
@@ -192,6 +215,12 @@ def _dispatch(args: argparse.Namespace) -> int:
         flog.setup("world", args.log_level)
         _exit_with(args.exit_with)
         return world_main(config.load(args.config), args.out, args.connect)
+    if args.cmd == "server":
+        from flowfl.procs.server import main as server_main
+
+        flog.setup("server", args.log_level)
+        _exit_with(args.exit_with)
+        return server_main(config.load(args.config), args.out, args.connect)
     if args.cmd == "router":
         from flowfl.procs.router import main as router_main
 
@@ -237,6 +266,19 @@ def _dispatch(args: argparse.Namespace) -> int:
         diam = {s.round: rounds.hop_diameter_at(graph, s.step_quorum, range(cfg.run.robots))
                 for s in summaries if s.step_quorum >= 0}
         sys.stdout.write(rounds.format_rounds(summaries, diam) + "\n")
+        return 0
+    if args.cmd == "replay":
+        from flowfl.eval import replay
+
+        flog.setup("replay", args.log_level)
+        return replay.main(str(args.run_dir), str(args.out) if args.out else None, args.mode, args.q_f,
+                           args.quota, args.model, progress=not args.no_progress)
+    if args.cmd == "evaluate":
+        flog.setup("flowfl", args.log_level)
+        from flowfl.eval import evaluate
+
+        report = evaluate.evaluate(args.run_dir, args.test, args.out)
+        sys.stdout.write(evaluate.format_report(report) + "\n")
         return 0
     if args.cmd == "dataset":
         from flowfl import rundir

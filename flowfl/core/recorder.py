@@ -30,6 +30,9 @@ from flowfl.wire.messages import Neighbour, RobotId, Sample, Step
 
 #: Points per sample in the paper's datasets (10 s at 10 steps per second).
 SAMPLE_LENGTH = 100
+#: Decimals of a sample's coordinates (micrometres), as trajectories.dat holds them: a robot trains
+#: on exactly the values a replay of the run reads back from the file.
+SAMPLE_DECIMALS = 6
 
 
 @dataclass(frozen=True)
@@ -117,7 +120,7 @@ class Recorder:
             if len(track.points) == self.length:
                 del self._tracks[rid]
                 self._emitted += 1
-                done.append(Sample(self.observer, rid, track.start, track.in_start_frame()))
+                done.append(Sample(self.observer, rid, track.start, np.round(track.in_start_frame(), SAMPLE_DECIMALS)))
         return done
 
     def stats(self) -> RecorderStats:

@@ -31,6 +31,8 @@ class RoundSummary:
     """Per learner: step it saw the quorum minus `step_quorum`."""
     step_done: int
     """Last step at which a robot saw the round complete."""
+    step_first_done: int = -1
+    """First step at which a robot saw the round complete: the swarm holds the round's model."""
 
     @property
     def barrier_mean(self) -> float:
@@ -53,7 +55,8 @@ def summarize(records: Iterable[RoundRecord], quorum: int) -> list[RoundSummary]
         out.append(RoundSummary(
             rnd, tuple(r.robot for r in learners), sum(r.n_samples for r in learners),
             federated_loss(losses) if losses else float("nan"), t_q, times,
-            max((r.step_done for r in rows), default=-1)))
+            max((r.step_done for r in rows), default=-1),
+            min((r.step_done for r in rows if r.step_done >= 0), default=-1)))
     return out
 
 

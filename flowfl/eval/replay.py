@@ -1,0 +1,329 @@
+"""Replay: the learning tiers of all K robots in one process over a recorded run.
+
+A recorded run's trajectories.dat says which sample each robot completed at which step, and its
+comm_graph.dat which robots could hear each other at every step. A replay feeds both to K
+learning tiers built by the same factory as the live robot processes (`flowfl.core.learning`),
+trains with the same local epoch, and carries stigmergy messages over the same radio core
+(`flowfl.core.radio`), one hop per step along the recorded graph; in mode fl it carries the
+uplinks and downlinks over the same infrastructure link core to the same server core. A
+lossless lockstep run replayed with its own learning settings gives the same rounds.csv and the
+same final weights as live; with other settings (q_F, quota, model, mode) it is the experiment
+the paper runs on its recorded datasets (Section V).
+
+Timing, as the live world has it: the view of step t carries the packets sent at steps < t that
+are due (one hop per step); a sample whose last point is at step t reaches its robot's tier at
+step t; the radio links of step t are comm_graph.dat's rows of step t.
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+import time
+from collections import defaultdict
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from flowfl import rundir
+from flowfl.config import Config, from_dict
+from flowfl.core.radio import Radio
+from flowfl.core.scheduling import InlineJob, RoundScheduler, digest
+from flowfl.errors import ConfigError, RunDirError
+from flowfl.wire import codec
+from flowfl.wire.messages import Neighbour, RoundRecord, Sample, View
+
+log = logging.getLogger("flowfl.replay")
+
+_NO_PAIRS = np.empty((0, 2), dtype=np.int64)
+
+
+@dataclass
+class Recording:
+    """What a replay reads of a recorded run."""
+
+    path: Path
+    cfg: Config
+    samples: dict[int, dict[int, list[Sample]]]
+    """Step -> robot -> samples completed at that step, in neighbour-id order (as the recorder emits)."""
+    graph: dict[int, np.ndarray]
+    """Step -> (M, 2) ordered pairs in communication range, sorted."""
+    steps: int
+    """Steps the run recorded (its last step + 1)."""
+
+
+def load_recording(run_dir: str | Path) -> Recording:
+    """Read a recorded run; RunDirError in one line if something it needs is missing."""
+    path = Path(run_dir)
+    if not path.is_dir():
+        raise RunDirError(f"{path}: no such run directory")
+    toml = path / rundir.RUN_TOML
+    if not toml.is_file():
+        raise RunDirError(f"{path}: not a flowfl run directory (no {rundir.RUN_TOML})")
+    try:
+        cfg = from_dict(rundir.read_run_toml(toml), str(toml))
+    except ConfigError as exc:
+        raise RunDirError(str(exc)) from None
+    for name in (rundir.TRAJECTORIES, rundir.COMM_GRAPH):
+        if not (path / name).is_file():
+            raise RunDirError(f"{path}: no {name}: a replay needs the recorded samples and communication graph")
+    graph = rundir.read_comm_graph(path / rundir.COMM_GRAPH)
+    samples: dict[int, dict[int, list[Sample]]] = defaultdict(lambda: defaultdict(list))
+    last = max(graph) if graph else -1
+    for s in rundir.read_trajectories(path / rundir.TRAJECTORIES):
+        if not 0 <= s.observer < cfg.run.robots:
+            raise RunDirError(f"{path / rundir.TRAJECTORIES}: observer {s.observer} is not a robot of this "
+                              f"{cfg.run.robots}-robot run")
+        done = s.start + len(s.xy) - 1
+        samples[done][s.observer].append(s)
+        last = max(last, done)
+    for by_robot in samples.values():
+        for lst in by_robot.values():
+            lst.sort(key=lambda s: s.neighbour)
+    steps = min(cfg.run.steps, last + 1) if last >= 0 else 0
+    world = path / rundir.WORLD_JSON
+    if world.is_file():
+        try:
+            steps = int(rundir.read_world(world).steps)
+        except (RunDirError, AttributeError, TypeError, ValueError):
+            pass
+    return Recording(path, cfg, samples, graph, steps)
+
+
+def replay_config(cfg: Config, mode: str | None = None, q_f: float | None = None, quota: int | None = None,
+                  model: str | None = None, overrides: dict | None = None) -> Config:
+    """The recorded run's configuration with the replay's learning settings."""
+    changes = dict(overrides or {})
+    for name, value in (("mode", mode), ("q_f", q_f), ("quota", quota), ("model", model)):
+        if value is not None:
+            changes[name] = value
+    data = cfg.to_dict()
+    data["learning"].update(changes)
+    data["clock"]["mode"] = "lockstep"
+    out = from_dict(data, "replay settings")
+    if out.learning.mode == "none":
+        raise ConfigError("replay settings: [learning] mode: a replay needs a learning mode (flowfl or fl)")
+    return out
+
+
+@dataclass
+class ReplayResult:
+    records: list[RoundRecord]
+    final_round: int
+    final_weights: np.ndarray
+    summaries: list[dict]
+    steps: int
+    wall_s: float
+    server: dict | None = None
+
+
+class Progress:
+    """A live line on a terminal (or a line every 10% elsewhere): step, simulated time, speed, rounds, ETA."""
+
+    def __init__(self, total: int, stream=None, label: str = "replay") -> None:
+        self.total = max(total, 1)
+        self.stream = stream or sys.stderr
+        self.label = label
+        self.tty = getattr(self.stream, "isatty", lambda: False)()
+        self.t0 = time.monotonic()
+        self._next = 0.0
+        self._decile = -1
+
+    def update(self, step: int, rounds: int) -> None:
+        now = time.monotonic()
+        decile = 10 * step // self.total
+        if self.tty and now < self._next:
+            return
+        if not self.tty and decile == self._decile:
+            return
+        self._next, self._decile = now + 0.5, decile
+        elapsed = now - self.t0
+        speed = step / elapsed if elapsed > 0 else 0.0
+        eta = (self.total - step) / speed if speed > 0 else float("nan")
+        line = (f"{self.label}: step {step}/{self.total}  sim {step / 10:.0f} s  {speed / 10:.0f}x real time  "
+                f"rounds {rounds}  ETA {eta:.0f} s" if eta == eta else f"{self.label}: step {step}/{self.total}")
+        self.stream.write(("\r" + line + "\x1b[K") if self.tty else line + "\n")
+        self.stream.flush()
+
+    def close(self) -> None:
+        if self.tty:
+            self.stream.write("\n")
+            self.stream.flush()
+
+
+TrainFactory = Callable[[int, Config], Callable]
+
+
+def _default_train(rid: int, cfg: Config):
+    try:
+        from flowfl.core.training import make_train
+    except ImportError:  # pragma: no cover - the training module is the one source of the local epoch
+        from agent.main import make_train
+    return make_train(rid, cfg)
+
+
+def _initial(cfg: Config) -> np.ndarray:
+    from flowfl.core import model
+
+    lc = cfg.learning
+    kind = getattr(lc, "model", "paper")
+    try:
+        return model.initial_weights(lc.seed, lc.hidden, kind=kind)
+    except TypeError:
+        return model.initial_weights(lc.seed, lc.hidden)
+
+
+def run(rec: Recording, cfg: Config, train_factory: TrainFactory = _default_train,
+        progress: Progress | None = None) -> ReplayResult:
+    """Replay `rec` with the learning settings of `cfg`."""
+    from flowfl.core.learning import make_tier
+
+    t0 = time.monotonic()
+    k = cfg.run.robots
+    initial = _initial(cfg)
+    tiers: list[RoundScheduler] = [make_tier(i, cfg, train_factory(i, cfg), InlineJob, initial) for i in range(k)]
+    radio = Radio(cfg.radio.range, 0.0, cfg.radio.delay_steps, classify=codec.payload_tag)
+    fl = None
+    if cfg.learning.mode == "fl":
+        fl = _FLSide(cfg, initial)
+    records: list[RoundRecord] = []
+    completed = 0
+    for step in range(rec.steps):
+        pairs = rec.graph.get(step, _NO_PAIRS)
+        inbox = radio.deliver(step)
+        down = fl.take_down(step) if fl is not None else {}
+        if fl is not None:
+            fl.server_step(step)
+        by_robot = rec.samples.get(step, {})
+        heard: dict[int, list[int]] = defaultdict(list)
+        for a, b in pairs.tolist():
+            heard[a].append(b)
+        for i in range(k):
+            view = View(step, i, (0.0, 0.0, 0.0), tuple(Neighbour(j, 0.0, 0.0) for j in heard.get(i, ())),
+                        inbox=tuple(inbox.get(i, ())), downlink=down.get(i, ()))
+            packets = [p for p in inbox.get(i, ()) if codec.payload_tag(p.payload) == codec.TAG_VS]
+            out = tiers[i].on_step(view, packets, by_robot.get(i, []))
+            if out.radio:
+                radio.send(step, i, list(out.radio), pairs)
+            if fl is not None and out.uplink:
+                fl.send_up(step, i, out.uplink)
+            records.extend(tiers[i].take_records())
+        if fl is not None:
+            fl.after_robots(step)
+        completed = min(t.completed for t in tiers)
+        if progress is not None:
+            progress.update(step + 1, completed)
+    if progress is not None:
+        progress.close()
+    finals = [t.final_model() for t in tiers]
+    summaries = [t.summary() for t in tiers]
+    if fl is not None:
+        final_round, weights = fl.server.final_model()
+    else:
+        final_round, weights = vote(finals)
+    return ReplayResult(records, final_round, weights, summaries, rec.steps, time.monotonic() - t0,
+                        fl.server.summary() if fl is not None else None)
+
+
+def vote(finals: list[tuple[int, np.ndarray]]) -> tuple[int, np.ndarray]:
+    """The newest round's aggregate that most robots agree on (ties: the smallest digest)."""
+    if not finals:
+        raise ValueError("no robot to vote")
+    newest = max(r for r, _ in finals)
+    tally: dict[str, list] = {}
+    for r, w in finals:
+        if r == newest:
+            tally.setdefault(digest(w), [0, w])[0] += 1
+    best = min(tally, key=lambda d: (-tally[d][0], d))
+    return newest, tally[best][1]
+
+
+class _FLSide:
+    """The server core and the infrastructure link, stepped as the live world steps them."""
+
+    def __init__(self, cfg: Config, initial: np.ndarray) -> None:
+        from flowfl.core.fl_server import FLServer
+        from flowfl.core.infralink import InfraLink
+
+        lc = cfg.learning
+        self.link = InfraLink(lc.server_latency_steps, cfg.run.robots)
+        self.server = FLServer(cfg.run.robots, lc.q_f, initial, lc.share_timeout_steps)
+        self._answer: list = []
+
+    def take_down(self, step: int) -> dict[int, tuple[bytes, ...]]:
+        return self.link.take_down(step)
+
+    def server_step(self, step: int) -> None:
+        self._answer = self.server.on_step(step, self.link.take_up(step))
+
+    def send_up(self, step: int, rid: int, payloads) -> None:
+        self.link.send_up(step, rid, payloads)
+
+    def after_robots(self, step: int) -> None:
+        for a in self._answer:
+            self.link.send_down(step, a.dest, a.payload)
+        self._answer = []
+
+
+def write_outputs(out: Path, rec: Recording, cfg: Config, res: ReplayResult) -> None:
+    """A replay directory that `flowfl evaluate` reads like a run directory."""
+    out.mkdir(parents=True, exist_ok=True)
+    data = cfg.to_dict()
+    data["run"]["steps"] = rec.cfg.run.steps
+    rundir.write_run_toml(out / rundir.RUN_TOML, data)
+    with rundir.RoundsWriter(out / rundir.ROUNDS) as w:
+        for r in res.records:  # in the order the world writes them: by step, then robot id
+            w.write(r)
+    for name in (rundir.TRAJECTORIES, rundir.COMM_GRAPH):
+        link = out / name
+        if link.is_symlink() or link.exists():
+            link.unlink()
+        link.symlink_to((rec.path / name).resolve())
+    lc = cfg.learning
+    _write_model(out / rundir.FINAL_MODEL, res.final_weights, res.final_round, lc.hidden, getattr(lc, "model", "paper"))
+    import json
+
+    (out / "replay.json").write_text(json.dumps({
+        "source": str(rec.path.resolve()), "steps": res.steps, "wall_s": round(res.wall_s, 3),
+        "mode": lc.mode, "q_f": lc.q_f, "quota": lc.quota, "model": getattr(lc, "model", "paper"),
+        "final_round": res.final_round, "final_digest": digest(res.final_weights),
+        "rounds_completed": min((s["completed"] for s in res.summaries), default=0),
+        "server": res.server, "robots": res.summaries}, indent=1, default=str))
+
+
+def _write_model(path: Path, weights: np.ndarray, round_: int, hidden: int, kind: str) -> None:
+    if hasattr(rundir, "ModelFile") and hasattr(rundir, "write_model"):
+        rundir.write_model(path, rundir.ModelFile(weights=np.asarray(weights, np.float32), round=int(round_),
+                                                  hidden=int(hidden), model=kind))
+    else:
+        np.savez(path, weights=weights, round=round_, hidden=hidden, model=kind)
+
+
+def default_out(run_dir: Path, cfg: Config) -> Path:
+    lc = cfg.learning
+    return run_dir / "replays" / f"{lc.mode}-q{lc.q_f:g}-quota{lc.quota}-{getattr(lc, 'model', 'paper')}"
+
+
+def main(run_dir: str, out: str | None = None, mode: str | None = None, q_f: float | None = None,
+         quota: int | None = None, model: str | None = None, progress: bool = True) -> int:
+    """`flowfl replay`: replay RUN_DIR's learning with these settings; 0 on success, 2 on bad input."""
+    try:
+        rec = load_recording(run_dir)
+        cfg = replay_config(rec.cfg, mode, q_f, quota, model)
+    except (RunDirError, ConfigError) as exc:
+        log.error("%s", exc)
+        return 2
+    dest = Path(out) if out else default_out(rec.path, cfg)
+    # K tiers in one process: their per-round lines are the live robots' logs, not the replay's.
+    logging.getLogger("flowfl.learning").setLevel(max(logging.WARNING, log.getEffectiveLevel()))
+    lc = cfg.learning
+    log.info("replaying %s (%d robots, %d steps) in mode %s, q_F %g, quota %d -> %s", rec.path, cfg.run.robots,
+             rec.steps, lc.mode, lc.q_f, lc.quota, dest)
+    res = run(rec, cfg, progress=Progress(rec.steps) if progress else None)
+    write_outputs(dest, rec, cfg, res)
+    rounds = min((s["completed"] for s in res.summaries), default=0)
+    log.info("replay done in %.1f s (%.0fx real time): %d rounds complete everywhere, final model of round %d",
+             res.wall_s, rec.steps / 10 / max(res.wall_s, 1e-9), rounds, res.final_round)
+    return 0
