@@ -18,6 +18,10 @@ Files (paper Section IV-A, "Data format", for the first two):
 - `agents/robot-N.json` (`AgentSummary`) and `agents/robot-N-model.npz` (`ModelFile`): each
   robot's account and its replica's final model, written when its process ends.
 - `processes.json` (`Processes`): pids and the router endpoint, written by the launcher.
+- `server.json` (mode fl): the FL server's account, written when it ends: its quorum, the
+  READY order, every round (learners, start/done steps, updates used, federated loss), the
+  rejected updates per reason (`write_server` / `read_server`). In mode fl the server writes
+  `final_model.npz` too (its newest aggregate).
 - `final_model.npz` (`ModelFile`): the swarm's final model, the newest round's aggregate that
   most robots agree on (`vote_final_model`). A model file holds `weights` (flat float32),
   `round`, `hidden` and `model` (the forecaster kind, "paper" when absent).
@@ -470,6 +474,7 @@ def read_rounds(path: PathArg) -> list[RoundRecord]:
 WORLD_JSON = "world.json"
 AGENTS = "agents"
 PROCESSES_JSON = "processes.json"
+SERVER_JSON = "server.json"
 CENTRALIZED_JSON = "centralized.json"
 CENTRALIZED_MODEL = "centralized_model.npz"
 EVAL_JSON = "eval.json"
@@ -545,6 +550,9 @@ class WorldSummary:
     missed_answers: int = 0
     dropped: Mapping[str, Any] = dataclasses.field(default_factory=dict)
     radio: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+    link: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+    """Mode fl: the infrastructure link to the FL server (latency, packets and bytes each way,
+    drops, the server's up/down events); empty otherwise."""
 
 
 def write_world(path: PathArg, w: WorldSummary) -> None:
@@ -574,6 +582,7 @@ def read_world(path: PathArg) -> WorldSummary:
         live_at_end=live, membership=membership,
         late_commands=int(d.get("late_commands", 0)), missed_answers=int(d.get("missed_answers", 0)),
         dropped=dict(d.get("dropped") or {}), radio=dict(d.get("radio") or {}),
+        link=dict(d.get("link") or {}),
     )
 
 
@@ -650,6 +659,26 @@ class Processes:
     viewer: int | None = None
     viewer_url: str | None = None
     viewer_grpc: str | None = None
+
+
+#: Fields every server.json has (flowfl.core.fl_server.FLServer.summary).
+SERVER_FIELDS = {"k": int, "quorum": int, "completed": int, "final_round": int, "ready_order": list,
+                 "rounds": list, "rejected": dict, "rejected_total": int}
+
+
+def write_server(path: PathArg, data: Mapping[str, Any]) -> None:
+    """Write a `server.json` (mode fl), checked as `read_server` checks it."""
+    for name, kind in SERVER_FIELDS.items():
+        _field(path, data, name, kind)
+    _write_json(path, dict(data))
+
+
+def read_server(path: PathArg) -> dict[str, Any]:
+    """Read a `server.json`; RunDirError names a missing or mistyped field."""
+    d = _read_json_object(path)
+    for name, kind in SERVER_FIELDS.items():
+        _field(path, d, name, kind)
+    return d
 
 
 def write_processes(path: PathArg, p: Processes) -> None:
@@ -737,7 +766,9 @@ def _weight_count(kind: str, hidden: int) -> int:
     """Number of flat weights of a forecaster of this kind and hidden size."""
     from flowfl.core import model
 
-    return model.weight_spec(hidden).size
+    if kind == "paper":
+        return model.weight_spec(hidden=hidden).size
+    return model.weight_spec(kind=kind, hidden=hidden).size  # type: ignore[call-arg]
 
 
 def _check_model(path: PathArg, m: ModelFile) -> None:

@@ -111,3 +111,83 @@ def test_stopping_round_rejects_bad_parameters() -> None:
         stopping_round([1.0] * 10, window=0)
     with pytest.raises(ValueError):
         stopping_round([1.0] * 10, threshold=0.0)
+
+
+# Kinematic baselines --------------------------------------------------------------------------
+
+from flowfl.core.metrics import (  # noqa: E402
+    best_velocity_window,
+    constant_velocity,
+    intervals,
+    zero_velocity,
+)
+
+
+def _straight(n: int, observed: int = 32, predicted: int = 48, seed: int = 0):
+    """n straight-line tracks at constant speed: any window k predicts them exactly."""
+    rng = np.random.default_rng(seed)
+    start = rng.uniform(-1, 1, size=(n, 1, 2))
+    v = rng.uniform(-0.02, 0.02, size=(n, 1, 2))
+    t = np.arange(observed + predicted)[None, :, None]
+    xy = start + v * t
+    return xy[:, :observed], xy[:, observed:]
+
+
+def test_constant_velocity_is_exact_on_straight_lines() -> None:
+    x, y = _straight(5)
+    for k in (1, 7, 31):
+        assert ade(constant_velocity(x, k, 48), y).mean == pytest.approx(0.0, abs=1e-12)
+    k, ades = best_velocity_window(x, y)
+    assert k == 1 and ades.shape == (31,) and np.all(ades < 1e-12)
+
+
+def test_best_window_finds_the_known_k() -> None:
+    # The last 12 observed steps move at v plus a zigzag that sums to zero over exactly 12 steps;
+    # the 19 before moved at another velocity; the truth goes on straight at v. Only k = 12
+    # averages to v: shorter windows keep part of the zigzag, longer ones mix the old velocity in.
+    n, obs, pred, period = 4, 32, 48, 12
+    rng = np.random.default_rng(3)
+    v = rng.uniform(-0.02, 0.02, size=(n, 1, 2))
+    old = rng.uniform(-0.02, 0.02, size=(n, 1, 2))
+    zigzag = rng.uniform(-0.01, 0.01, size=(1, period, 2))
+    zigzag -= zigzag.mean(axis=1, keepdims=True)  # sums to zero over the 12 steps only
+    steps = np.concatenate([np.repeat(old, obs - 1 - period, axis=1), v + zigzag], axis=1)
+    x = np.concatenate([np.zeros((n, 1, 2)), np.cumsum(steps, axis=1)], axis=1)
+    y = x[:, -1:] + v * np.arange(1, pred + 1)[None, :, None]
+    k, ades = best_velocity_window(x, y)
+    assert k == period and ades[k - 1] < 1e-12
+    assert np.all(np.delete(ades, k - 1) > 1e-5)
+    assert ade(constant_velocity(x, k, pred), y).mean < 1e-12 and fde(constant_velocity(x, k, pred), y).mean < 1e-12
+
+
+def test_best_window_prefers_long_windows_on_noisy_tracks() -> None:
+    # Straight tracks observed with independent noise: the longest window averages the noise out.
+    x, y = _straight(200, seed=4)
+    noisy = x + np.random.default_rng(5).normal(scale=0.01, size=x.shape)
+    k, ades = best_velocity_window(noisy, y)
+    assert k == 31 and ades[-1] < ades[0]
+
+
+def test_zero_velocity_stays_at_last_position() -> None:
+    x, _ = _straight(3)
+    p = zero_velocity(x, 48)
+    assert p.shape == (3, 48, 2) and np.array_equal(p, np.repeat(x[:, -1:], 48, axis=1))
+    # A neighbour that really stands still is predicted exactly.
+    still = np.ones((2, 32, 2))
+    assert ade(zero_velocity(still, 48), np.ones((2, 48, 2))).mean == 0.0
+
+
+def test_constant_velocity_hand_values_and_bad_k() -> None:
+    x = np.array([[[0.0, 0.0], [1.0, 0.0], [2.0, 0.0], [4.0, 0.0]]])  # last step 2, mean of last 3: 4/3
+    np.testing.assert_allclose(constant_velocity(x, 1, 2)[0], [[6.0, 0.0], [8.0, 0.0]])
+    np.testing.assert_allclose(constant_velocity(x, 3, 3)[0, :, 0], [4 + 4 / 3, 4 + 8 / 3, 8.0])
+    for bad in (0, 4):
+        with pytest.raises(ValueError, match="k must be in 1..3"):
+            constant_velocity(x, bad, 2)
+    with pytest.raises(ValueError):
+        best_velocity_window(np.zeros((0, 32, 2)), np.zeros((0, 48, 2)))
+
+
+def test_intervals() -> None:
+    np.testing.assert_array_equal(intervals([500, 948, 1305]), [500, 448, 357])
+    assert intervals([]).size == 0

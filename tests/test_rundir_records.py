@@ -146,4 +146,4 @@ def test_run_dir_says_what_is_missing(tmp_path) -> None:
     rundir.write_model(tmp_path / rundir.CENTRALIZED_MODEL, _model(round_=7))
     assert sorted(d.models()) == ["centralized_model", "final_model"]
     assert d.models()["centralized_model"].round == 7
-    assert weight_spec(16).size == d.final_model().weights.size
+    assert weight_spec(hidden=16).size == d.final_model().weights.size

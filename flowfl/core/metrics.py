@@ -87,3 +87,56 @@ def stopping_round(losses: Sequence[float], window: int = 5, threshold: float = 
     if hits.size == 0:
         return None
     return int(hits[0]) + window
+
+
+# ---------------------------------------------------------------------------------------------
+# Kinematic baselines (not in the paper): what a forecaster must beat to be worth learning.
+
+
+def _observed(observed: np.ndarray) -> np.ndarray:
+    x = np.asarray(observed, dtype=np.float64)
+    if x.ndim != 3 or x.shape[2] != 2 or x.shape[1] < 1:
+        raise ValueError(f"observed must have shape (N, T_obs, 2) with T_obs >= 1, got {x.shape}")
+    return x
+
+
+def zero_velocity(observed: np.ndarray, predicted: int) -> np.ndarray:
+    """Predict that every neighbour stays at its last observed position: (N, predicted, 2)."""
+    x = _observed(observed)
+    return np.repeat(x[:, -1:, :], predicted, axis=1)
+
+
+def constant_velocity(observed: np.ndarray, k: int, predicted: int) -> np.ndarray:
+    """Extrapolate the mean displacement over the last `k` observed steps: (N, predicted, 2).
+
+    The velocity is (x[-1] - x[-1 - k]) / k per step, i.e. the mean of the last k one-step
+    displacements; prediction t = 1..predicted is x[-1] + t * velocity.
+    """
+    x = _observed(observed)
+    if not 1 <= k < x.shape[1]:
+        raise ValueError(f"k must be in 1..{x.shape[1] - 1} for {x.shape[1]} observed steps, got {k}")
+    velocity = (x[:, -1] - x[:, -1 - k]) / k
+    t = np.arange(1, predicted + 1, dtype=np.float64)[None, :, None]
+    return x[:, -1:, :] + t * velocity[:, None, :]
+
+
+def best_velocity_window(observed: np.ndarray, true: np.ndarray) -> tuple[int, np.ndarray]:
+    """Choose k of `constant_velocity` by minimum ADE on (observed, true); return (k, ADE per k).
+
+    k runs over 1 .. T_obs - 1; `ades[k - 1]` is the ADE with window k. Ties (within 1e-12 m,
+    rounding) go to the smaller k. Use training samples only: choosing k on the test set leaks it.
+    """
+    x = _observed(observed)
+    y = np.asarray(true, dtype=np.float64)
+    if x.shape[0] == 0:
+        raise ValueError("no sample to choose k on")
+    ades = np.array([ade(constant_velocity(x, k, y.shape[1]), y).mean for k in range(1, x.shape[1])])
+    return int(np.flatnonzero(ades <= ades.min() + 1e-12)[0]) + 1, ades
+
+
+def intervals(steps: Sequence[int]) -> np.ndarray:
+    """Steps between consecutive events, the first from step 0: (len(steps),) int64."""
+    s = np.asarray(steps, dtype=np.int64)
+    if s.ndim != 1:
+        raise ValueError("steps must be a sequence of integers")
+    return np.diff(s, prepend=0)
