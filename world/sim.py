@@ -308,9 +308,12 @@ class Sim:
         """
         p = self.poses() if poses is None else poses
         pairs = in_range_pairs(p[:, :2], radius, live)
+        occ = self.occluders
         if not self.line_of_sight or len(pairs) == 0:
             return pairs
-        return pairs[visible(pairs, p[:, :2], self.occluders, self.robots_block)]
+        if not (len(occ.boxes) or len(occ.circles) or self.robots_block):
+            return pairs  # nothing in the arena can cut a line of sight
+        return pairs[visible(pairs, p[:, :2], occ, self.robots_block)]
 
     # -- dynamics -----------------------------------------------------------------------------
 
