@@ -63,7 +63,7 @@ class Run:
         self.proc.wait()
         # The launcher's children live in their own sessions: kill them too.
         info = self.processes()
-        for pid in [v for k, v in info.items() if k in ("router", "world", "template")] + list(
+        for pid in [v for k, v in info.items() if k in ("router", "world", "template", "server")] + list(
             info.get("robots", {}).values()
         ):
             try:

@@ -30,6 +30,7 @@ from flowfl.log import Drops
 from flowfl.wire import codec, keys
 from flowfl.wire.messages import Command, Frame
 from flowfl.wire.transport import Bus
+from world.server_relay import SERVER, ServerRelay
 from world.sim import ArenaParams, Sim, neighbour_views
 
 log = logging.getLogger("flowfl.world")
@@ -151,6 +152,8 @@ class World:
         self._frame_rounds: list = []  # round records not yet sent to the viewer feed
         self.missed = 0  # robot-steps that passed without the robot's answer (lockstep)
         self.t_start = 0.0
+        self.relay = (ServerRelay(self.run, self.k, cfg.learning.server_latency_steps, self.drops)
+                      if cfg.learning.mode == "fl" else None)
 
     # ---------------------------------------------------------------- transport glue
 
@@ -164,6 +167,8 @@ class World:
         b, run = self.bus, self.run
         b.subscribe(keys.all_up(run), self._on_up)
         b.watch_alive(keys.all_robot_alive(run), self._on_alive)
+        if self.relay is not None:
+            self.relay.connect(b, self.inq.put)
         toml = rundir.dumps_toml(self.cfg.to_dict()).encode()
         b.serve(keys.config(run), lambda _key: toml)
         self.pubs = [b.publisher(keys.down(run, i)) for i in range(self.k)]
@@ -175,6 +180,10 @@ class World:
 
     def _handle(self, item, pending: set[int], commands: dict[int, list[Command]]) -> None:
         kind, key, value = item
+        if self.relay is not None and kind.startswith("server"):
+            if self.relay.handle(kind, value, self.step):
+                pending.discard(SERVER)
+            return
         try:
             rid = keys.robot_of(key)
         except ValueError:
@@ -209,12 +218,15 @@ class World:
         queued.append(cmd)
 
     def wait_for_robots(self) -> None:
-        """Start when all K robots are up, or at the startup timeout with those that are."""
+        """Start when all K robots (and the FL server) are up, or at the startup timeout with those that are."""
         t_end = self.clock() + self.cfg.clock.startup_timeout_s
         last_log = 0.0
-        while not self.stop.is_set() and len(self.members.live) < self.k:
+        while not self.stop.is_set() and (len(self.members.live) < self.k
+                                          or (self.relay is not None and not self.relay.live)):
             now = self.clock()
             if now >= t_end:
+                if self.relay is not None and not self.relay.live:
+                    log.warning("startup timeout: the FL server is not up; robots get no downlink")
                 log.warning("startup timeout: starting with %d of %d robots (missing: %s)",
                             len(self.members.live), self.k,
                             sorted(set(range(self.k)) - self.members.live))
@@ -247,11 +259,12 @@ class World:
         noise = self.noise_rng.normal(0.0, self.cfg.sensing.noise, (len(sense_pairs), 2))
         seen = neighbour_views(poses, sense_pairs, noise)
         inbox = self.radio.deliver(step)
+        down = self.relay.downlinks(step, self.members.live) if self.relay is not None and not stop else {}
         views = {}
         pose_list = poses.tolist()
         for i in sorted(self.members.live):
             views[i] = codec.encode_view_parts(step, i, pose_list[i], seen.get(i, []), sensors[i],
-                                               inbox.get(i, ()), stop)
+                                               inbox.get(i, ()), stop, down.get(i, ()))
         return views
 
     def _collect(self, views: dict[int, bytes], tick_end: float | None) -> dict[int, list[Command]]:
@@ -270,7 +283,10 @@ class World:
                 break
             if lockstep and now >= resend:
                 for i in sorted(pending):
-                    self.pubs[i].put(views[i])
+                    if i == SERVER:
+                        self.relay.resend()
+                    else:
+                        self.pubs[i].put(views[i])
                 resend = now + RESEND_AFTER_S
             try:
                 item = self.inq.get(timeout=max(0.0, min(deadline, resend if lockstep else deadline) - now))
@@ -288,6 +304,10 @@ class World:
             self.missed += len(late)
             log.warning("step %d: no answer from robots %s within %.1f s: stepping without them",
                         self.step, late, self.cfg.clock.deadline_s)
+        if lockstep and SERVER in pending and self.relay is not None and self.relay.live:
+            self.relay.missed += 1
+            log.warning("step %d: no answer from the FL server within %.1f s: stepping without it",
+                        self.step, self.cfg.clock.deadline_s)
         return commands
 
     def _apply(self, step: int, commands: dict[int, list[Command]], pairs: np.ndarray, traj, rounds) -> None:
@@ -298,6 +318,10 @@ class World:
                 if cmd.state:
                     self.states[i] = cmd.state
                 self.radio.send(step, i, cmd.broadcast, pairs)
+                if self.relay is not None:
+                    self.relay.send_up(step, i, cmd.uplink)
+                elif cmd.uplink:
+                    self.drops.drop("uplink without an FL server", f"robot {i}")
                 for s in cmd.samples:
                     traj.write(s)
                     self.samples_written += 1
@@ -306,6 +330,8 @@ class World:
                     self.rounds_seen = max(self.rounds_seen, r.round)
                     if self.showing:
                         self._frame_rounds.append(r)
+        if self.relay is not None:
+            self.relay.apply(step)
         dead = np.ones(self.k, dtype=bool)
         dead[list(self.members.live)] = False
         self.wheels[dead] = 0.0
@@ -353,6 +379,8 @@ class World:
                 views = self._views(step, poses, sense_pairs)
                 for i, payload in views.items():
                     self.pubs[i].put(payload)
+                if self.relay is not None and self.relay.view(step) is not None:
+                    views[SERVER] = b""  # waited for like a robot (its view lives in the relay)
                 tick_end = None if lockstep else self.t_start + (step + 1) * tick
                 commands = self._collect(views, tick_end)
                 self._apply(step, commands, pairs, traj, rounds)
@@ -376,6 +404,8 @@ class World:
         poses = self.sim.poses()
         for i, payload in self._views(self.step, poses, self._pairs(poses)[0], stop=True).items():
             self.pubs[i].put(payload)
+        if self.relay is not None:
+            self.relay.view(self.step, stop=True)
         now = self.clock()
         self._publish_status(now, final=True)
         wall = now - self.t_start
@@ -385,6 +415,7 @@ class World:
             membership=tuple(tuple(e) for e in self.members.events), late_commands=self.late_commands,
             missed_answers=self.missed, dropped=self.drops.as_dict(),
             radio=dataclasses.asdict(self.radio.stats()),
+            link=self.relay.summary() if self.relay is not None else {},
         )
         rundir.write_world(self.out / rundir.WORLD_JSON, summary)
 

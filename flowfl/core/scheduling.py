@@ -223,7 +223,7 @@ class RoundScheduler:
 
     def on_step(self, view: View, inbox: list[Packet], new_samples: list[Sample]) -> Outgoing:
         step = view.step
-        self.bytes_received += sum(len(p.payload) for p in inbox)
+        self.bytes_received += sum(len(p.payload) for p in inbox) + sum(len(b) for b in view.downlink)
         self.board.receive(step, view, inbox, self.completed)
         if self.test_start is None:
             self.samples.extend(new_samples)

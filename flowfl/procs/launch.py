@@ -4,6 +4,7 @@ Processes, each in its own session so that a terminal's Ctrl-C reaches only the 
 then stops them in order (world first, so that it can tell the robots and flush its files):
 
     router     Zenoh session in router mode on the run's endpoint
+    server     mode fl only: the FL server (rounds, FedAvg); writes server.json, final_model.npz
     world      physics, sensing, radio, clock; writes the run directory
     template   has imported torch & co. once; forks one robot process per id
     robot N    forked from the template; its own Zenoh session
@@ -166,6 +167,8 @@ class Launch:
         if self.viewer is not None:
             self._popen("viewer-feed", _cli("viewer-feed", "--config", str(run_toml), "--connect", self.endpoint,
                                             "--exit-with", me))
+        if self.cfg.learning.mode == "fl":  # up before the world, which waits for its token
+            self._popen("server", _cli("server", *common))
         self._popen("world", _cli("world", *common))
         if self.agents:
             tpl = self._popen(
@@ -293,6 +296,11 @@ class Launch:
             except OSError:
                 pass
             _wait(tpl, 5.0)
+        server = self.procs.get("server")
+        if server:  # it ends on the world's stop view (or when the world's token is gone)
+            if _wait(server, STOP_GRACE_S) != 0:
+                log.warning("the FL server exited with code %s (see %s)", server.returncode,
+                            self.logs / "server.log")
         feed = self.procs.get("viewer-feed")
         if feed:
             _wait(feed, 30.0)  # it ends when the world's token is gone, after flushing
@@ -372,7 +380,7 @@ def up(
         log.error("%s", exc)
     finally:
         world_code = launch.stop_all()
-        if cfg.learning.mode != "none":
+        if cfg.learning.mode == "flowfl":  # in mode fl the server wrote it
             write_final_model(out)
         launch.close_viewer(stop, keep=sys.stdin.isatty())
         for s, h in old.items():

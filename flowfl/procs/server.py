@@ -9,15 +9,12 @@ rejects) and `final_model.npz` (the newest aggregate) into the run directory.
 
 from __future__ import annotations
 
-import json
 import logging
 import queue
 import signal
 import threading
 import time
 from pathlib import Path
-
-import numpy as np
 
 from flowfl import rundir
 from flowfl.config import Config
@@ -29,7 +26,6 @@ from flowfl.wire.messages import ServerCommand, ServerView
 
 log = logging.getLogger("flowfl.server")
 
-SERVER_JSON = "server.json"
 #: Seconds between two checks that the world is still there.
 IDLE_CHECK_S = 1.0
 #: A server that never sees its world gives up this long after the world's startup timeout.
@@ -59,12 +55,12 @@ class ServerShell:
         return self.last_answer
 
 
-def write_outputs(core: FLServer, out: Path, hidden: int, extra: dict) -> None:
+def write_outputs(core: FLServer, out: Path, hidden: int, kind: str, extra: dict) -> None:
     """server.json and the final model (the newest aggregate) into the run directory."""
     out.mkdir(parents=True, exist_ok=True)
-    (out / SERVER_JSON).write_text(json.dumps({**core.summary(), **extra}, indent=1))
+    rundir.write_server(out / rundir.SERVER_JSON, {**core.summary(), **extra})
     final_round, weights = core.final_model()
-    np.savez(out / rundir.FINAL_MODEL, weights=weights, round=final_round, hidden=hidden)
+    rundir.write_model(out / rundir.FINAL_MODEL, rundir.ModelFile(weights, final_round, hidden, kind))
     log.info("final model: round %d -> %s", final_round, out / rundir.FINAL_MODEL)
 
 
@@ -82,7 +78,8 @@ def main(cfg: Config, out: Path, connect: str) -> int:
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
     lc = cfg.learning
-    core = FLServer(cfg.run.robots, lc.q_f, model.initial_weights(lc.seed, lc.hidden), lc.share_timeout_steps)
+    core = FLServer(cfg.run.robots, lc.q_f, model.initial_weights(lc.seed, lc.hidden, kind=lc.model),
+                    lc.share_timeout_steps)
     shell = ServerShell(core)
     name = cfg.run.name
     how = "stopped"
@@ -131,7 +128,7 @@ def main(cfg: Config, out: Path, connect: str) -> int:
     except TransportError as exc:
         log.error("server: %s", exc)
         return 2
-    write_outputs(core, out, lc.hidden, {"ended": how, "views": shell.views, "last_step": shell.last_step,
+    write_outputs(core, out, lc.hidden, lc.model, {"ended": how, "views": shell.views, "last_step": shell.last_step,
                                          "dropped": shell.drops.as_dict()})
     st = core.stats()
     log.info("server done: %d rounds, %d rejected updates", st.completed, st.rejected)
