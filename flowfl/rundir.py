@@ -771,7 +771,7 @@ def _weight_count(kind: str, hidden: int) -> int:
     return model.weight_spec(kind=kind, hidden=hidden).size  # type: ignore[call-arg]
 
 
-def _check_model(path: PathArg, m: ModelFile) -> None:
+def _check_model(path: PathArg, m: ModelFile, shape: bool = True) -> None:
     if m.model not in MODEL_KINDS:
         raise RunDirError(f"model kind {m.model!r} is not one of {', '.join(MODEL_KINDS)}", path)
     if m.hidden < 1:
@@ -781,7 +781,7 @@ def _check_model(path: PathArg, m: ModelFile) -> None:
     w = m.weights
     if w.ndim != 1 or not np.issubdtype(w.dtype, np.floating):
         raise RunDirError(f"weights have shape {w.shape} and dtype {w.dtype}, expected a flat float vector", path)
-    need = _weight_count(m.model, m.hidden)
+    need = _weight_count(m.model, m.hidden) if shape else w.size
     if w.size != need:
         raise RunDirError(f"weights have {w.size} values, a {m.model!r} model with hidden {m.hidden} has {need}",
                           path)
@@ -790,17 +790,21 @@ def _check_model(path: PathArg, m: ModelFile) -> None:
         raise RunDirError(f"{bad} of {w.size} weights are NaN or infinite", path)
 
 
-def write_model(path: PathArg, m: ModelFile) -> None:
+def write_model(path: PathArg, m: ModelFile, *, check_shape: bool = True) -> None:
     """Write a model file (checked as `read_model` checks it), atomically."""
-    _check_model(path, m)
+    _check_model(path, m, check_shape)
     tmp = Path(f"{os.fspath(path)}.tmp.npz")
     np.savez(tmp, weights=np.asarray(m.weights, dtype=np.float32), round=np.int64(m.round),
              hidden=np.int64(m.hidden), model=np.str_(m.model))
     os.replace(tmp, path)
 
 
-def read_model(path: PathArg) -> ModelFile:
-    """Read a model file; refuse a missing field, NaN/inf weights or a wrong shape for its kind."""
+def read_model(path: PathArg, *, check_shape: bool = True) -> ModelFile:
+    """Read a model file; refuse a missing field, NaN/inf weights or a wrong shape for its kind.
+
+    `check_shape=False` skips the size check, which builds the model (imports torch): for the
+    launcher's vote over files the robots wrote, which `write_model` checked.
+    """
     try:
         with np.load(path, allow_pickle=False) as z:
             fields = {k: z[k] for k in z.files}
@@ -824,7 +828,7 @@ def read_model(path: PathArg) -> ModelFile:
             raise RunDirError(f"field 'model' is not a string (shape {v.shape}, dtype {v.dtype})", path)
         kind = str(v.item().decode() if isinstance(v.item(), bytes) else v.item())
     m = ModelFile(np.asarray(fields["weights"]), scalars["round"], scalars["hidden"], kind)
-    _check_model(path, m)
+    _check_model(path, m, check_shape)
     return dataclasses.replace(m, weights=m.weights.astype(np.float32, copy=False))
 
 
@@ -870,7 +874,7 @@ def vote_final_model(run_dir: PathArg) -> FinalModelVote | None:
         key = (agent.final_round or 0, agent.final_digest or "")
         if key not in files:
             try:
-                files[key] = (path, read_model(path))
+                files[key] = (path, read_model(path, check_shape=False))
             except RunDirError as exc:
                 refused.append(str(exc))
                 continue
@@ -887,7 +891,7 @@ def write_final_model(run_dir: PathArg) -> FinalModelVote | None:
     """Vote (`vote_final_model`) and write the winner to `final_model.npz`; None if no robot voted."""
     vote = vote_final_model(run_dir)
     if vote is not None:
-        write_model(Path(run_dir) / FINAL_MODEL, vote.model)
+        write_model(Path(run_dir) / FINAL_MODEL, vote.model, check_shape=False)
     return vote
 
 

@@ -236,11 +236,13 @@ def format_report(report: dict[str, Any]) -> str:
     lines = [f"test set: {report['n_test']} samples of {report['test_run_dir']} starting at or after "
              f"{tp['start_s']:.0f} s (of {tp['end_s']:.0f} s); constant velocity k = {report['cv_k']} "
              f"(chosen on {report['n_train']} training samples)"]
-    head = f"{'predictor':<20} {'ADE (m)':>16} {'FDE (m)':>16} {'n':>6}"
-    lines += [head, "-" * len(head)]
+    head = f"{'predictor':<20} {'ADE (m)':>16} {'FDE (m)':>16} {'n':>6}  note"
+    lines += [head, "-" * (len(head) + 20)]
     for name, e in report["predictors"].items():
+        note = f"{e['model']} model, round {e['round']}" if e["kind"] == "model" else \
+            f"k = {e['k']}" if "k" in e else ""
         lines.append(f"{name:<20} {e['ade']:>7.3f} +- {e['ade_std']:<5.3f} {e['fde']:>7.3f} +- {e['fde_std']:<5.3f} "
-                     f"{e['n']:>6}")
+                     f"{e['n']:>6}  {note}")
     if report["no_model"]:
         lines.append(f"no model: {report['no_model']}")
     if report["rounds"]:
