@@ -118,6 +118,26 @@ def test_agrees_with_pymunk_segment_queries_on_random_arenas(seed: int, robots_b
         assert len(ref.pairs(2.0)) > len(pairs) > 0  # something was cut, not everything
 
 
+@pytest.mark.parametrize("behavior", ["avoidance", "flocking"])
+def test_robots_prefilter_gives_the_same_answer_as_testing_every_robot(behavior: str) -> None:
+    rng = np.random.default_rng(4)
+    empty = Occluders(np.zeros((0, 4)), np.zeros((0, 3)))
+    for _ in range(20):
+        pos = rng.uniform(-2.0, 2.0, (60, 2)) if behavior == "avoidance" else rng.uniform(-1.0, 1.0, (60, 2))
+        a, b = np.triu_indices(60, 1)
+        ends = np.column_stack([a, b])
+        fast = blocked_segments(pos[a], pos[b], empty, pos, ends)
+        # Every robot tested exactly, its two ends excluded by hand.
+        px, py = pos[a, 0:1], pos[a, 1:2]
+        dx, dy = pos[b, 0:1] - px, pos[b, 1:2] - py
+        w = pos[None, :, :] - pos[a][:, None, :]
+        t = np.clip((w[..., 0] * dx + w[..., 1] * dy) / (dx * dx + dy * dy), 0.0, 1.0)
+        d2 = (w[..., 0] - t * dx) ** 2 + (w[..., 1] - t * dy) ** 2
+        d2[np.arange(len(a)), a] = d2[np.arange(len(a)), b] = np.inf
+        assert np.array_equal(fast, (d2 < ROBOT_RADIUS**2).any(axis=1))
+        assert 0 < fast.sum() < len(fast)
+
+
 def test_blocked_segments_edge_cases() -> None:
     empty = Occluders(np.zeros((0, 4)), np.zeros((0, 3)))
     assert blocked_segments(np.zeros((0, 2)), np.zeros((0, 2)), empty).shape == (0,)

@@ -63,23 +63,48 @@ def blocked_segments(
         cut |= _boxes_cut(px, py, dx, dy, occ.boxes)
     if len(occ.circles):
         c = occ.circles
-        cut |= np.any(_distance2(px, py, dx, dy, c[:, 0], c[:, 1]) < c[:, 2] ** 2, axis=1)
+        cut |= np.any(_distance2(px, py, dx, dy, c[None, :, 0], c[None, :, 1]) < c[:, 2] ** 2, axis=1)
     if robots is not None and len(robots) > 2:
-        near = _distance2(px, py, dx, dy, robots[:, 0], robots[:, 1]) < ROBOT_RADIUS**2  # (N, K)
-        if ends is not None:
-            rows = np.arange(n)
-            near[rows, ends[:, 0]] = False
-            near[rows, ends[:, 1]] = False
-        cut |= near.any(axis=1)
+        cut |= _robots_cut(px, py, dx, dy, robots, ends)
+    return cut
+
+
+def _robots_cut(
+    px: np.ndarray, py: np.ndarray, dx: np.ndarray, dy: np.ndarray, robots: np.ndarray,
+    ends: np.ndarray | None,
+) -> np.ndarray:
+    """Return, per segment, whether a robot other than its two ends comes within ROBOT_RADIUS.
+
+    With `ends` given, only the robots m inside the segment's ellipse |m - p| + |m - q| <
+    |p - q| + 2 r (a necessary condition, with a margin) get the exact distance test, which is
+    the same arithmetic as for all of them.
+    """
+    n = len(px)
+    rx, ry = robots[:, 0], robots[:, 1]
+    if ends is None:
+        near = _distance2(px, py, dx, dy, rx[None, :], ry[None, :]) < ROBOT_RADIUS**2  # (N, K)
+        return near.any(axis=1)
+    d = np.hypot(rx[:, None] - rx[None, :], ry[:, None] - ry[None, :])  # (K, K)
+    a, b = ends[:, 0], ends[:, 1]
+    inside = d[a] + d[b] < (d[a, b] + 2 * ROBOT_RADIUS + 1e-9)[:, None]  # (N, K)
+    rows = np.arange(n)
+    inside[rows, a] = False
+    inside[rows, b] = False
+    seg, m = np.nonzero(inside)
+    cut = np.zeros(n, dtype=bool)
+    if len(seg):
+        near = _distance2(px[seg, 0], py[seg, 0], dx[seg, 0], dy[seg, 0], rx[m], ry[m]) < ROBOT_RADIUS**2
+        cut[seg[near]] = True
     return cut
 
 
 def _distance2(
     px: np.ndarray, py: np.ndarray, dx: np.ndarray, dy: np.ndarray, cx: np.ndarray, cy: np.ndarray
 ) -> np.ndarray:
-    """Return the (N, C) squared distance from each centre (cx, cy) to each segment p + t d."""
-    wx = cx[None, :] - px
-    wy = cy[None, :] - py
+    """Return the squared distance from each centre (cx, cy) to each segment p + t d, t in [0, 1]
+    (all arrays broadcast together, e.g. segments (N, 1) against centres (1, C))."""
+    wx = cx - px
+    wy = cy - py
     dd = np.maximum(dx * dx + dy * dy, 1e-300)
     t = np.clip((wx * dx + wy * dy) / dd, 0.0, 1.0)
     wx -= t * dx
@@ -96,7 +121,7 @@ def _boxes_cut(
     against the box's two slabs in its own frame.
     """
     n = len(px)
-    near = _distance2(px, py, dx, dy, boxes[:, 0], boxes[:, 1]) <= 2 * boxes[:, 3] ** 2  # (N, B)
+    near = _distance2(px, py, dx, dy, boxes[None, :, 0], boxes[None, :, 1]) <= 2 * boxes[:, 3] ** 2  # (N, B)
     seg, box = np.nonzero(near)
     if len(seg) == 0:
         return np.zeros(n, dtype=bool)
