@@ -53,6 +53,28 @@ def test_replay_of_a_lossless_live_run_gives_the_same_rounds_and_final_weights(r
     assert 0 < res2.final_round < res.final_round
 
 
+FL_CONFIG = CONFIG.replace('mode = "flowfl"', 'mode = "fl"\nserver_latency_steps = 2').replace(
+    "quota = 8", "quota = 6").replace("q_f = 0.5", "q_f = 0.4").replace("steps = 2500", "steps = 1800")
+
+
+@pytest.mark.e2e
+def test_replay_of_a_live_fl_run_gives_the_same_rounds_and_server_model(run_factory, tmp_path):
+    live = run_factory(FL_CONFIG, "live-fl")
+    live.check(300)
+    rec = replay.load_recording(live.out)
+    cfg = replay.replay_config(rec.cfg)
+    assert cfg.learning.mode == "fl"
+    res = replay.run(rec, cfg)
+    out = tmp_path / "replayed"
+    replay.write_outputs(out, rec, cfg, res)
+    live_rows = (live.out / rundir.ROUNDS).read_bytes()
+    assert live_rows.count(b"\n") > 12
+    assert (out / rundir.ROUNDS).read_bytes() == live_rows
+    with np.load(live.out / rundir.FINAL_MODEL) as a, np.load(out / rundir.FINAL_MODEL) as b:
+        assert int(a["round"]) == int(b["round"]) >= 2
+        assert a["weights"].tobytes() == b["weights"].tobytes()
+
+
 def test_replay_refuses_what_is_not_a_run(tmp_path):
     (tmp_path / "empty").mkdir()
     for target, expect in ((tmp_path / "missing", "no such run directory"),
