@@ -175,22 +175,10 @@ class Robot:
 
 
 def make_train(rid: int, cfg: Config):
-    """The learner's local epoch: 80/20 split, one epoch of RMSProp from `base`, validation MSE."""
-    from flowfl.core import model
+    """The learner's local epoch (`flowfl.core.training`): 80/20 split, one epoch from `base`."""
+    from flowfl.core import training
 
-    lc = cfg.learning
-    trainer = model.Trainer(hidden=lc.hidden, lr=lc.lr, batch_size=lc.batch_size,
-                            seed=cfg.run.seed * 100_003 + rid, dropout=lc.dropout)
-
-    def train(base, samples: list[Sample], epoch_seed: int):
-        train_s, val_s = model.split(samples)
-        x, y = model.windows(train_s)
-        steps = None if lc.batches_per_epoch == 0 else (len(train_s) if lc.batches_per_epoch < 0 else lc.batches_per_epoch)
-        weights, _ = trainer.train_epoch(base, x, y, epoch_seed, steps=steps)
-        vx, vy = model.windows(val_s)
-        return weights, trainer.evaluate(weights, vx, vy)
-
-    return train
+    return training.make_train(rid, cfg)
 
 
 def make_learning_tier(rid: int, cfg: Config, submit):
@@ -199,7 +187,7 @@ def make_learning_tier(rid: int, cfg: Config, submit):
     from flowfl.core.learning import make_tier
 
     lc = cfg.learning
-    return make_tier(rid, cfg, make_train(rid, cfg), submit, model.initial_weights(lc.seed, lc.hidden))
+    return make_tier(rid, cfg, make_train(rid, cfg), submit, model.initial_weights(lc.seed, lc.hidden, kind=lc.model))
 
 
 def fetch_config(bus, run: str | None, timeout_s: float = 30.0) -> Config:

@@ -50,7 +50,7 @@ class RobotView:
         from flowfl.core import model
 
         if self._predictor is None:
-            self._predictor = model.Predictor(self.cfg.learning.hidden)
+            self._predictor = model.Predictor(self.cfg.learning.model, self.cfg.learning.hidden)
         xy = np.asarray(s.xy, dtype=np.float32)
         pred = self._predictor.predict(weights, xy[None, : model.OBSERVED])[0]
         viz.log_prediction(self.out, self.rid, s.neighbour, step, xy[: model.OBSERVED], pred,

@@ -103,6 +103,8 @@ class RobotSection:
 
 
 LEARNING_MODES = ("none", "flowfl", "fl")
+#: Forecaster kinds (`flowfl.core.model.MODELS`; listed here so that loading a config needs no torch).
+LEARNING_MODELS = ("paper", "delta")
 
 
 @dataclass(frozen=True)
@@ -114,6 +116,9 @@ class LearningSection:
     """Samples a robot collects before it marks itself ready for the next round."""
     q_f: float = 0.2
     """Quorum fraction: a round starts when round(q_f * K) robots are ready."""
+    model: str = "paper"
+    """Forecaster: paper (absolute positions in, the paper's architecture); delta (displacements in,
+    a correction on constant velocity out; same budget, 3,040 weights at hidden 16)."""
     hidden: int = 16
     """LSTM hidden size (the paper's text says 16, the authors' scripts 32)."""
     dropout: float = 0.2
@@ -302,6 +307,8 @@ def _validate(cfg: Config, source: str) -> None:
         raise bad("learning", "quota", "expected >= 1")
     if not 0.0 < lc.q_f <= 1.0:
         raise bad("learning", "q_f", "expected a fraction in (0, 1]")
+    if lc.model not in LEARNING_MODELS:
+        raise bad("learning", "model", f"expected one of {', '.join(LEARNING_MODELS)}")
     if lc.hidden < 1:
         raise bad("learning", "hidden", "expected >= 1")
     if not 0.0 <= lc.dropout < 1.0:

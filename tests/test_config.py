@@ -40,6 +40,7 @@ def write(tmp_path, text):
         ("[radio]\nloss = 1.5\n", "[radio] loss: expected a probability"),
         ("[radio]\nrange = -1\n", "[radio] range"),
         ("[clock]\nmode = 'fast'\n", "[clock] mode"),
+        ("[learning]\nmodel = 'huge'\n", "[learning] model: expected one of paper, delta"),
         ("[nope]\nx = 1\n", "unknown section [nope]"),
         ("[run]\nrobotz = 3\n", "[run] robotz: unknown field"),
         (

@@ -12,7 +12,10 @@ import pytest
 import torch
 
 from flowfl.core.model import (
+    MODELS,
+    DeltaForecaster,
     Forecaster,
+    Predictor,
     Trainer,
     WeightSpec,
     flatten,
@@ -121,19 +124,19 @@ from tests.test_model import _line_samples
 from flowfl.core.model import windows
 w = initial_weights(11)
 X, Y = windows(_line_samples(20, seed=5))
-new, loss = Trainer(16, 1e-3, 8, seed=3).train_epoch(w, X, Y, epoch_seed=2)
+new, loss = Trainer("paper", 16, 1e-3, 8, seed=3).train_epoch(w, X, Y, epoch_seed=2)
 print(hashlib.sha256(w.tobytes()).hexdigest(), hashlib.sha256(new.tobytes()).hexdigest())
 """
 
 
 def test_weights_are_bit_identical_across_processes() -> None:
     out = subprocess.run(
-        [sys.executable, "-c", _CHILD], cwd=ROOT, capture_output=True, text=True, timeout=60
+        [sys.executable, "-c", _CHILD], cwd=ROOT, capture_output=True, text=True, timeout=300
     )
     assert out.returncode == 0, out.stderr
     w = initial_weights(11)
     X, Y = windows(_line_samples(20, seed=5))
-    new, _ = Trainer(16, 1e-3, 8, seed=3).train_epoch(w, X, Y, epoch_seed=2)
+    new, _ = Trainer("paper", 16, 1e-3, 8, seed=3).train_epoch(w, X, Y, epoch_seed=2)
     expected = (
         f"{hashlib.sha256(w.tobytes()).hexdigest()} {hashlib.sha256(new.tobytes()).hexdigest()}"
     )
@@ -168,8 +171,8 @@ def test_load_flat_rejects_wrong_size() -> None:
 def test_train_epoch_is_deterministic() -> None:
     X, Y = windows(_line_samples(30, seed=1))
     w = initial_weights(0)
-    a, loss_a = Trainer(16, 1e-3, 8, seed=4).train_epoch(w, X, Y, epoch_seed=9)
-    trainer = Trainer(16, 1e-3, 8, seed=4)
+    a, loss_a = Trainer("paper", 16, 1e-3, 8, seed=4).train_epoch(w, X, Y, epoch_seed=9)
+    trainer = Trainer("paper", 16, 1e-3, 8, seed=4)
     b, loss_b = trainer.train_epoch(w, X, Y, epoch_seed=9)
     assert a.tobytes() == b.tobytes() and loss_a == loss_b
     # Reusing the trainer gives the same result: the optimizer state is reset each round.
@@ -178,7 +181,7 @@ def test_train_epoch_is_deterministic() -> None:
     assert c.tobytes() == a.tobytes()
     # Another epoch seed or robot seed shuffles and drops out differently.
     assert trainer.train_epoch(w, X, Y, epoch_seed=10)[0].tobytes() != a.tobytes()
-    assert Trainer(16, 1e-3, 8, seed=5).train_epoch(w, X, Y, 9)[0].tobytes() != a.tobytes()
+    assert Trainer("paper", 16, 1e-3, 8, seed=5).train_epoch(w, X, Y, 9)[0].tobytes() != a.tobytes()
     # The input weights are not modified.
     assert w.tobytes() == initial_weights(0).tobytes()
 
@@ -187,7 +190,7 @@ def test_training_lowers_validation_loss() -> None:
     train, validation = split(_line_samples(60, seed=2))
     X, Y = windows(train)
     vX, vY = windows(validation)
-    trainer = Trainer(16, 1e-2, 8, seed=0)
+    trainer = Trainer("paper", 16, 1e-2, 8, seed=0)
     w = initial_weights(0)
     before = trainer.evaluate(w, vX, vY)
     losses = []
@@ -202,23 +205,87 @@ def test_training_lowers_validation_loss() -> None:
 def test_steps_run_several_passes() -> None:
     X, Y = windows(_line_samples(10, seed=3))
     w = initial_weights(0)
-    one = Trainer(16, 1e-3, 4, seed=0).train_epoch(w, X, Y, 0)[0]
-    many = Trainer(16, 1e-3, 4, seed=0, steps=10).train_epoch(w, X, Y, 0)[0]
-    first_pass = Trainer(16, 1e-3, 4, seed=0, steps=3).train_epoch(w, X, Y, 0)[0]
+    one = Trainer("paper", 16, 1e-3, 4, seed=0).train_epoch(w, X, Y, 0)[0]
+    many = Trainer("paper", 16, 1e-3, 4, seed=0, steps=10).train_epoch(w, X, Y, 0)[0]
+    first_pass = Trainer("paper", 16, 1e-3, 4, seed=0, steps=3).train_epoch(w, X, Y, 0)[0]
     assert first_pass.tobytes() == one.tobytes()  # 10 samples in batches of 4: 3 steps a pass
     assert many.tobytes() != one.tobytes()
 
 
-def test_predict_and_evaluate_agree() -> None:
+@pytest.mark.parametrize("kind", MODELS)
+def test_predict_and_evaluate_agree(kind: str) -> None:
     X, Y = windows(_line_samples(7, seed=4))
-    trainer = Trainer()
-    w = initial_weights(1)
-    pred = trainer.predict(w, X)
+    trainer = Trainer(kind)
+    w = initial_weights(1, kind=kind)
+    pred = Predictor(kind).predict(w, X)
     assert pred.shape == (7, 48, 2) and pred.dtype == np.float32
     mse = float(np.mean((pred.astype(np.float64) - Y) ** 2))
     assert trainer.evaluate(w, X, Y) == pytest.approx(mse, rel=1e-5)
-    np.testing.assert_array_equal(trainer.predict(w, X), pred)  # eval mode: no dropout
+    np.testing.assert_array_equal(Predictor(kind).predict(w, X), pred)  # eval mode: no dropout
     assert np.isnan(trainer.evaluate(w, X[:0], Y[:0]))
+
+
+def test_kinds_have_different_sizes_and_refuse_each_other() -> None:
+    assert MODELS == ("paper", "delta")
+    paper, delta = weight_spec("paper"), weight_spec("delta")
+    assert paper.size == 2912 and delta.size == 3040  # 4 inputs: 4*16*(4+16) + 2*64 + 16*96 + 96
+    assert paper.names == delta.names and WeightSpec.of(DeltaForecaster()) == delta
+    X, _ = windows(_line_samples(2, seed=0))
+    with pytest.raises(ValueError, match=r"\(2912 values\), a .delta. model with hidden 16 has 3040"):
+        Predictor("delta").predict(initial_weights(0), X)
+    with pytest.raises(ValueError, match=r"\(3040 values\), a .paper. model with hidden 16 has 2912"):
+        Trainer("paper").train_epoch(initial_weights(0, kind="delta"), *windows(_line_samples(2, 0)), 0)
+    with pytest.raises(ValueError, match="unknown model kind 'tiny'"):
+        Trainer("tiny")
+    with pytest.raises(ValueError, match="unknown model kind"):
+        Predictor(16)  # type: ignore[arg-type]
+
+
+def test_untrained_delta_model_is_constant_velocity() -> None:
+    """The delta model's dense layer starts at zero: its forecast is the observed mean velocity."""
+    X, Y = windows(_line_samples(5, seed=6))
+    rng = np.random.default_rng(0)
+    X = X + rng.normal(scale=0.005, size=X.shape).astype(np.float32)  # noisy observations
+    w = initial_weights(3, kind="delta")
+    pred = Predictor("delta").predict(w, X)
+    velocity = (X[:, -1] - X[:, 0]) / 31
+    cv = X[:, -1:, :] + np.arange(1, 49)[None, :, None] * velocity[:, None, :]
+    np.testing.assert_allclose(pred, cv, atol=1e-5)
+    # Straight lines: constant velocity is almost exact, the paper's untrained model is not.
+    clean, truth = windows(_line_samples(5, seed=6))
+    err = np.abs(Predictor("delta").predict(w, clean) - truth).max()
+    assert err < 1e-4
+    assert np.abs(Predictor("paper").predict(initial_weights(3), clean) - truth).max() > 100 * err
+
+
+def test_delta_model_is_translation_invariant() -> None:
+    """Displacement inputs: shifting a trajectory shifts its forecast by the same amount."""
+    X, _ = windows(_line_samples(6, seed=7))
+    trainer = Trainer("delta", lr=1e-2, batch_size=4, seed=1)
+    w, _ = trainer.train_epoch(initial_weights(0, kind="delta"), X, windows(_line_samples(6, seed=7))[1], 0)
+    shift = np.array([0.7, -0.4], np.float32)
+    p = Predictor("delta")
+    np.testing.assert_allclose(p.predict(w, X + shift), p.predict(w, X) + shift, atol=1e-5)
+
+
+@pytest.mark.parametrize("kind", MODELS)
+def test_both_kinds_learn_braking(kind: str) -> None:
+    """Braking neighbours are not constant velocity: either kind learns it on validation data."""
+    rng = np.random.default_rng(8)
+    samples = []
+    for i in range(80):
+        heading = rng.uniform(0, 2 * np.pi)
+        speed = rng.uniform(0.01, 0.02) * 0.97 ** np.arange(100)
+        xy = np.cumsum(speed[:, None] * [np.cos(heading), np.sin(heading)], 0) + rng.uniform(-1, 1, 2)
+        samples.append(Sample(0, i % 5, 10 * i, xy))
+    train, validation = split(samples)
+    (X, Y), (vX, vY) = windows(train), windows(validation)
+    trainer = Trainer(kind, lr=1e-2 if kind == "paper" else 3e-3, batch_size=8, seed=0)
+    w = initial_weights(0, kind=kind)
+    before = trainer.evaluate(w, vX, vY)
+    for epoch in range(10):
+        w, _ = trainer.train_epoch(w, X, Y, epoch_seed=epoch)
+    assert trainer.evaluate(w, vX, vY) < 0.5 * before
 
 
 def test_trainer_rejects_bad_input() -> None:

@@ -1,13 +1,24 @@
-"""The trajectory forecaster of the paper (Section IV-A, "ML model architecture").
+"""The trajectory forecasters: the paper's (Section IV-A, "ML model architecture") and ours.
 
-One LSTM layer (16 units, no returned sequences: only the last hidden state) over the 32
+Two kinds (`MODELS`, chosen by `[learning] model`), both mapping the 32 observed absolute
+positions of a neighbour (in the observer's frame fixed at the sample's start) to its 48 next
+absolute positions, trained with MSE on positions and RMSProp:
+
+- "paper" (`Forecaster`): the paper's architecture, below.
+- "delta" (`DeltaForecaster`): the same LSTM + dense budget fed scaled per-step displacements,
+  predicting a correction on top of the constant-velocity extrapolation; see its docstring.
+
+Paper model: one LSTM layer (16 units, no returned sequences: only the last hidden state) over the 32
 observed (x, y) positions of a neighbour, dropout 0.2, and a dense layer to 96 values reshaped to
 48 predicted (x, y) positions. MSE loss, RMSProp. Each learner trains one local epoch per round on
 its own samples, split in time 80/20 into training and validation (Section V, "Dataset split").
 
-Weights travel as one flat float32 vector in the order of `WeightSpec`; `initial_weights` gives
-the common starting point every robot derives from a shared seed, and `Trainer` turns
-(global weights, local samples) into (new weights, training loss).
+Weights travel as one flat float32 vector in the order of `WeightSpec` (`weight_spec(kind,
+hidden)`; the two kinds have different sizes); `initial_weights` gives the common starting point
+every robot derives from a shared seed, `Trainer` turns (global weights, local samples) into
+(new weights, training loss), and `Predictor` forecasts absolute positions with either kind.
+The local-epoch recipe around `Trainer` (split, batches per epoch, seeds) is in
+`flowfl.core.training`.
 
 Departures from the authors' TensorFlow scripts, on purpose:
 - No masking layer: the scripts mask the value -10 for padding, but a recorded sample is always
@@ -30,6 +41,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from flowfl.config import LEARNING_MODELS
 from flowfl.wire.messages import Sample
 
 #: Observed steps fed to the LSTM (3.2 s at 10 steps per second).
@@ -46,8 +58,22 @@ RMSPROP_EPSILON = 1e-7
 BATCH_SIZE = 32
 
 
+#: Forecaster kinds (`[learning] model`).
+MODELS = LEARNING_MODELS
+
+
+def check_kind(kind: str) -> str:
+    """Return `kind` if it is one of MODELS, else raise ValueError naming them."""
+    if kind not in MODELS:
+        raise ValueError(f"unknown model kind {kind!r}, expected one of {', '.join(MODELS)}")
+    return kind
+
+
 class Forecaster(nn.Module):
-    """LSTM encoder + dense decoder: (N, observed, 2) positions -> (N, predicted, 2) positions."""
+    """The paper's model: LSTM + dense, (N, observed, 2) positions -> (N, predicted, 2) positions."""
+
+    KIND = "paper"
+    INPUTS = 2
 
     def __init__(
         self,
@@ -57,31 +83,85 @@ class Forecaster(nn.Module):
         predicted: int = PREDICTED,
     ) -> None:
         super().__init__()
-        if hidden < 1 or observed < 1 or predicted < 1:
-            raise ValueError("hidden, observed and predicted must be positive")
+        if hidden < 1 or observed < 2 or predicted < 1:
+            raise ValueError("hidden and predicted must be positive, observed at least 2")
         if not 0.0 <= dropout < 1.0:
             raise ValueError(f"dropout must be in [0, 1), got {dropout}")
         self.hidden = hidden
         self.dropout = dropout
         self.observed = observed
         self.predicted = predicted
-        self.lstm = nn.LSTM(input_size=2, hidden_size=hidden, batch_first=True)
+        self.lstm = nn.LSTM(input_size=self.INPUTS, hidden_size=hidden, batch_first=True)
         self.dense = nn.Linear(hidden, predicted * 2)
 
     def forward(self, x: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
-        """Predict; in training mode draw the dropout mask from `generator` (global RNG if None).
+        """Predict; in training mode draw the dropout mask from `generator` (global RNG if None)."""
+        return self.dense(self._encode(x, generator)).reshape(-1, self.predicted, 2)
+
+    def _encode(self, features: torch.Tensor, generator: torch.Generator | None) -> torch.Tensor:
+        """The LSTM's last hidden state, with dropout in training mode.
 
         Dropout is written out rather than taken from `nn.Dropout` so that its mask comes from
         an explicit generator: a seeded epoch then repeats exactly without touching torch's
         global random state.
         """
-        _, (h, _) = self.lstm(x)
+        _, (h, _) = self.lstm(features)
         last = h[-1]
         if self.training and self.dropout > 0.0:
             keep = 1.0 - self.dropout
             mask = torch.rand(last.shape, generator=generator, dtype=last.dtype) < keep
             last = last * mask / keep
-        return self.dense(last).reshape(-1, self.predicted, 2)
+        return last
+
+
+#: DeltaForecaster: metres per unit of its displacement inputs (a neighbour moves ~1-2 cm/step).
+DISPLACEMENT_SCALE = 0.02
+#: DeltaForecaster: metres per unit of its position inputs (positions relative to the last one).
+POSITION_SCALE = 0.2
+#: DeltaForecaster: metres per unit of its dense outputs (corrections on constant velocity).
+CORRECTION_SCALE = 0.1
+
+
+class DeltaForecaster(Forecaster):
+    """Our forecaster: displacements in, a correction on constant velocity out.
+
+    The inputs are, per observed step after the first, the step's displacement and the position
+    relative to the last observed one, each scaled to O(1) (`DISPLACEMENT_SCALE`,
+    `POSITION_SCALE`): translation-free, so the LSTM learns motion rather than where in the
+    frame the neighbour happens to be. The output is the constant-velocity extrapolation (the
+    mean displacement over all observed steps, which the recorded data favours over shorter
+    windows because observations are noisy) plus the dense layer's correction times
+    `CORRECTION_SCALE` at each predicted step. The dense layer starts at zero, so the untrained
+    model is exactly constant velocity, and the loss stays the MSE on absolute positions.
+
+    4 inputs instead of 2: 3,040 weights for hidden 16 (the paper's model has 2,912).
+    """
+
+    KIND = "delta"
+    INPUTS = 4
+
+    def forward(self, x: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+        """Predict absolute positions from absolute observed positions."""
+        last = x[:, -1:, :]
+        step = x[:, 1:] - x[:, :-1]
+        features = torch.cat([step / DISPLACEMENT_SCALE, (x[:, 1:] - last) / POSITION_SCALE], dim=2)
+        correction = self.dense(self._encode(features, generator)).reshape(-1, self.predicted, 2)
+        velocity = (x[:, -1] - x[:, 0]) / (self.observed - 1)
+        ahead = torch.arange(1, self.predicted + 1, dtype=x.dtype).reshape(1, -1, 1)
+        return last + ahead * velocity[:, None, :] + CORRECTION_SCALE * correction
+
+
+_CLASSES: dict[str, type[Forecaster]] = {"paper": Forecaster, "delta": DeltaForecaster}
+
+
+def build(
+    kind: str = "paper",
+    hidden: int = HIDDEN,
+    dropout: float = DROPOUT,
+    predicted: int = PREDICTED,
+) -> Forecaster:
+    """Build a forecaster of `kind` (one of MODELS)."""
+    return _CLASSES[check_kind(kind)](hidden=hidden, dropout=dropout, predicted=predicted)
 
 
 @dataclass(frozen=True)
@@ -90,6 +170,7 @@ class WeightSpec:
 
     names: tuple[str, ...]
     shapes: tuple[tuple[int, ...], ...]
+    kind: str = "paper"
 
     @property
     def size(self) -> int:
@@ -100,20 +181,23 @@ class WeightSpec:
     def of(cls, model: nn.Module) -> WeightSpec:
         """Read the spec of a model."""
         params = list(model.named_parameters())
-        return cls(tuple(n for n, _ in params), tuple(tuple(p.shape) for _, p in params))
+        return cls(tuple(n for n, _ in params), tuple(tuple(p.shape) for _, p in params),
+                   getattr(model, "KIND", "paper"))
 
     def check(self, flat: np.ndarray) -> None:
         """Raise ValueError unless `flat` is a 1-D vector of `size` values."""
         if flat.ndim != 1 or flat.size != self.size:
+            hidden = self.shapes[1][1] if len(self.shapes) > 1 else "?"
             raise ValueError(
-                f"flat weights have shape {flat.shape}, expected ({self.size},) for {self.names}"
+                f"flat weights have shape {flat.shape} ({flat.size} values), a {self.kind!r} model "
+                f"with hidden {hidden} has {self.size}"
             )
 
 
 @cache
-def weight_spec(hidden: int = HIDDEN, predicted: int = PREDICTED) -> WeightSpec:
-    """Return the spec of a `Forecaster` with these sizes (2,912 values for the defaults)."""
-    return WeightSpec.of(Forecaster(hidden=hidden, predicted=predicted))
+def weight_spec(kind: str = "paper", hidden: int = HIDDEN, predicted: int = PREDICTED) -> WeightSpec:
+    """Return the spec of a forecaster of `kind` (2,912 values for the paper's defaults)."""
+    return WeightSpec.of(build(kind, hidden=hidden, predicted=predicted))
 
 
 def flatten(model: nn.Module) -> np.ndarray:
@@ -136,15 +220,18 @@ def load_flat(model: nn.Module, flat: np.ndarray) -> None:
             offset += n
 
 
-def initial_weights(seed: int, hidden: int = HIDDEN, predicted: int = PREDICTED) -> np.ndarray:
+def initial_weights(
+    seed: int, hidden: int = HIDDEN, predicted: int = PREDICTED, *, kind: str = "paper"
+) -> np.ndarray:
     """Draw the common initial flat weights from `seed` (numpy only: same seed, same bits).
 
     Keras's default initialisation, which the authors' model started from: Glorot-uniform
     kernels, an orthogonal recurrent kernel, zero biases except 1 on the forget gate (carried by
     `bias_ih`; `bias_hh` stays 0). torch's gate order (input, forget, cell, output) is Keras's.
+    The delta model's dense layer starts at zero (its untrained forecast is constant velocity).
     """
     rng = np.random.default_rng(seed)
-    spec = weight_spec(hidden, predicted)
+    spec = weight_spec(kind, hidden, predicted)
     parts: dict[str, np.ndarray] = {}
     for name, shape in zip(spec.names, spec.shapes, strict=True):
         if name == "lstm.weight_hh_l0":
@@ -156,6 +243,8 @@ def initial_weights(seed: int, hidden: int = HIDDEN, predicted: int = PREDICTED)
         else:
             parts[name] = np.zeros(shape)
     parts["lstm.bias_ih_l0"][hidden : 2 * hidden] = 1.0
+    if kind == "delta":
+        parts["dense.weight"][:] = 0.0
     flat = np.concatenate([parts[n].reshape(-1) for n in spec.names]).astype(np.float32)
     spec.check(flat)
     return flat
@@ -230,6 +319,7 @@ class Trainer:
 
     def __init__(
         self,
+        kind: str = "paper",
         hidden: int = HIDDEN,
         lr: float = LEARNING_RATE,
         batch_size: int = BATCH_SIZE,
@@ -238,7 +328,7 @@ class Trainer:
         dropout: float = DROPOUT,
         steps: int | None = None,
     ) -> None:
-        """Build the model; `steps` minibatch steps per epoch if given, else one pass over the data.
+        """Build a `kind` model; `steps` minibatch steps per epoch if given, else one pass.
 
         The authors' scripts ran `steps_per_epoch=len(train)` steps over a repeating dataset,
         i.e. many passes per "epoch"; `steps=None` is the paper's one local epoch.
@@ -250,12 +340,13 @@ class Trainer:
         if steps is not None and steps < 1:
             raise ValueError(f"steps must be positive or None, got {steps}")
         torch.set_num_threads(1)
+        self.kind = check_kind(kind)
         self.hidden = hidden
         self.lr = lr
         self.batch_size = batch_size
         self.seed = seed
         self.steps = steps
-        self.model = Forecaster(hidden=hidden, dropout=dropout)
+        self.model = build(kind, hidden=hidden, dropout=dropout)
         self.spec = WeightSpec.of(self.model)
         self._optimizer = torch.optim.RMSprop(
             self.model.parameters(), lr=lr, alpha=RMSPROP_RHO, eps=RMSPROP_EPSILON
@@ -307,14 +398,6 @@ class Trainer:
         with torch.inference_mode():
             return float(self._loss(self.model(x), y).item())
 
-    def predict(self, weights_flat: np.ndarray, X: np.ndarray) -> np.ndarray:
-        """Predict (N, 48, 2) float32 positions from (N, 32, 2) observed positions."""
-        x = self._input(X)
-        load_flat(self.model, weights_flat)
-        self.model.eval()
-        with torch.inference_mode():
-            return self.model(x).numpy().copy()
-
     def _batches(self, rng: np.random.Generator, n: int, steps: int | None) -> list[np.ndarray]:
         """Index batches of one epoch: seeded shuffled passes, cut to `steps` if set."""
         passes = 1 if steps is None else math.ceil(steps / math.ceil(n / self.batch_size))
@@ -326,8 +409,8 @@ class Trainer:
 
     def _input(self, X: np.ndarray) -> torch.Tensor:
         x = np.asarray(X, dtype=np.float32)
-        if x.ndim != 3 or x.shape[2] != 2:
-            raise ValueError(f"X must have shape (N, observed, 2), got {x.shape}")
+        if x.ndim != 3 or x.shape[1] != self.model.observed or x.shape[2] != 2:
+            raise ValueError(f"X must have shape (N, {self.model.observed}, 2), got {x.shape}")
         return torch.from_numpy(np.ascontiguousarray(x))
 
     def _tensors(self, X: np.ndarray, Y: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
@@ -342,12 +425,16 @@ class Trainer:
 class Predictor:
     """Inference only, with its own model instance (usable beside a Trainer's thread)."""
 
-    def __init__(self, hidden: int = HIDDEN) -> None:
-        self.model = Forecaster(hidden=hidden)
+    def __init__(self, kind: str = "paper", hidden: int = HIDDEN) -> None:
+        self.kind = check_kind(kind)
+        self.model = build(kind, hidden=hidden)
         self.model.eval()
 
     def predict(self, weights_flat: np.ndarray, X: np.ndarray) -> np.ndarray:
-        """Predict (N, 48, 2) float32 positions from (N, 32, 2) observed positions."""
+        """Predict (N, 48, 2) float32 absolute positions from (N, 32, 2) observed positions."""
+        x = np.asarray(X, dtype=np.float32)
+        if x.ndim != 3 or x.shape[1] != self.model.observed or x.shape[2] != 2:
+            raise ValueError(f"X must have shape (N, {self.model.observed}, 2), got {x.shape}")
         load_flat(self.model, weights_flat)
         with torch.inference_mode():
-            return self.model(torch.as_tensor(np.asarray(X, dtype=np.float32))).numpy().copy()
+            return self.model(torch.from_numpy(np.ascontiguousarray(x))).numpy().copy()
