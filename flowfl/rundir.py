@@ -715,6 +715,12 @@ class CentralizedSummary:
     train_loss: tuple[float, ...] = ()
     n_train: int = 0
     n_val: int = 0
+    model: str = "paper"
+    """Forecaster kind trained (MODEL_KINDS)."""
+    wall_s: float = 0.0
+    """Wall time of the training, seconds."""
+    batches_per_epoch: int = 0
+    """Minibatch steps per epoch (0: one pass over the training samples)."""
 
 
 def write_centralized(path: PathArg, c: CentralizedSummary) -> None:
@@ -723,7 +729,8 @@ def write_centralized(path: PathArg, c: CentralizedSummary) -> None:
         return [None if not math.isfinite(x) else float(x) for x in xs]
 
     _write_json(path, {"epochs": c.epochs, "val_loss": nums(c.val_loss), "train_loss": nums(c.train_loss),
-                       "n_train": c.n_train, "n_val": c.n_val})
+                       "n_train": c.n_train, "n_val": c.n_val, "model": c.model, "wall_s": c.wall_s,
+                       "batches_per_epoch": c.batches_per_epoch})
 
 
 def read_centralized(path: PathArg) -> CentralizedSummary:
@@ -738,7 +745,8 @@ def read_centralized(path: PathArg) -> CentralizedSummary:
             raise RunDirError(f"field {name!r} is not a list of numbers", path) from None
 
     return CentralizedSummary(_field(path, d, "epochs", int), nums("val_loss", True), nums("train_loss", False),
-                              int(d.get("n_train", 0)), int(d.get("n_val", 0)))
+                              int(d.get("n_train", 0)), int(d.get("n_val", 0)), str(d.get("model", "paper")),
+                              float(d.get("wall_s", 0.0)), int(d.get("batches_per_epoch", 0)))
 
 
 # ---------------------------------------------------------------------------------------------
