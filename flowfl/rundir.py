@@ -46,12 +46,15 @@ from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
-from typing import IO, Any, Self
+from typing import IO, TYPE_CHECKING, Any, Self
 
 import numpy as np
 
 from flowfl.errors import RunDirError
 from flowfl.wire.messages import RoundRecord, Sample, Step
+
+if TYPE_CHECKING:
+    from flowfl.config import Config
 
 TRAJECTORIES = "trajectories.dat"
 COMM_GRAPH = "comm_graph.dat"
@@ -519,16 +522,10 @@ def _field(path: PathArg, data: Mapping[str, Any], name: str, kind: type | tuple
     if name not in data:
         raise RunDirError(f"missing field {name!r}", path)
     v = data[name]
-    if isinstance(v, bool) and bool not in (kind if isinstance(kind, tuple) else (kind,)):
-        raise RunDirError(f"field {name!r} is {v!r}, expected {_kind_name(kind)}", path)
-    if not isinstance(v, kind):
-        raise RunDirError(f"field {name!r} is {v!r}, expected {_kind_name(kind)}", path)
-    return v
-
-
-def _kind_name(kind: type | tuple[type, ...]) -> str:
     kinds = kind if isinstance(kind, tuple) else (kind,)
-    return " or ".join(k.__name__ for k in kinds)
+    if not isinstance(v, kinds) or (isinstance(v, bool) and bool not in kinds):  # JSON true is no int
+        raise RunDirError(f"field {name!r} is {v!r}, expected {' or '.join(k.__name__ for k in kinds)}", path)
+    return v
 
 
 @dataclass(frozen=True)
@@ -867,8 +864,6 @@ def vote_final_model(run_dir: PathArg) -> FinalModelVote | None:
     files: dict[tuple[int, str], tuple[Path, ModelFile]] = {}
     refused = []
     for summary in sorted((root / AGENTS).glob("robot-*.json")):
-        if summary.name.endswith("-model.json"):
-            continue
         try:
             agent = read_agent(summary)
         except RunDirError as exc:
@@ -1031,8 +1026,8 @@ class RunDir:
             raise RunDirError(f"{self.path} has no {name}" + (f": {why}" if why else ""))
         return p
 
-    def config(self) -> Any:
-        """The run's resolved configuration (`flowfl.config.Config`)."""
+    def config(self) -> Config:
+        """The run's resolved configuration."""
         from flowfl import config
 
         return config.load(self.require(RUN_TOML))

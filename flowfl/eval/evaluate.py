@@ -15,12 +15,11 @@ Writes `eval.json`, `predictions.npz` and PNG plots into the output directory.
 
 from __future__ import annotations
 
-import logging
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -30,7 +29,9 @@ from flowfl.core.model import OBSERVED, PREDICTED, windows
 from flowfl.errors import RunDirError
 from flowfl.wire.messages import Sample
 
-log = logging.getLogger("flowfl.eval")
+if TYPE_CHECKING:
+    from flowfl.config import Config
+
 
 #: Control steps per simulated second.
 STEPS_PER_S = 10
@@ -102,7 +103,7 @@ def predict_with(m: rundir.ModelFile, observed: np.ndarray) -> np.ndarray:
     return np.asarray(predictor.predict(m.weights, observed), dtype=np.float64)
 
 
-def round_report(rd: rundir.RunDir, cfg: Any) -> dict[str, Any] | None:
+def round_report(rd: rundir.RunDir, cfg: Config) -> dict[str, Any] | None:
     """Per-round loss, timing and barrier figures of a learning run; None without rounds.csv rows."""
     from flowfl.core import rounds
     from flowfl.core.barrier import quorum_for
