@@ -156,6 +156,28 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, metavar="DIR",
                    help="where eval.json, predictions.npz and the PNGs go (default RUN_DIR/eval)")
 
+    p = sub.add_parser("centralized", help="train the centralized baseline on a run's training-period samples")
+    p.add_argument("run_dir", type=Path)
+    p.add_argument("--epochs", type=int, help="epochs (default: the run's completed rounds in rounds.csv)")
+    p.add_argument("--model", choices=("paper", "delta"), help="forecaster (default: the run's [learning] model)")
+    p.add_argument("--out", type=Path, metavar="FILE",
+                   help="centralized.json path (default RUN_DIR/centralized.json; the model goes beside it)")
+    p.add_argument("--batches-per-epoch", type=int, default=0, metavar="N",
+                   help="0: one pass over the pooled samples (default); -1: as many steps as samples; N: N steps")
+    p.add_argument("--no-progress", action="store_true")
+
+    p = sub.add_parser("sweep", help="the paper's Section V grid on recorded datasets (resumable) and its report")
+    p.add_argument("--name", default="paper", help="sweep name: runs/sweeps/NAME and reports/NAME (default paper)")
+    p.add_argument("--behaviors", default="avoidance", help="comma-separated (default avoidance)")
+    p.add_argument("--robots", default="15", help="comma-separated K values (default 15)")
+    p.add_argument("--settings", default="0.2:20,0.2:60,0.6:20,0.6:60", help="q_F:quota pairs")
+    p.add_argument("--models", default="paper,delta", help="comma-separated forecasters")
+    p.add_argument("--datasets", type=Path, help="recorded datasets, DIR/<behavior>-<K> (default runs/datasets)")
+    p.add_argument("--out", type=Path, help="cell directories (default runs/sweeps/NAME)")
+    p.add_argument("--report-dir", type=Path, help="reports go to REPORT_DIR/NAME (default reports)")
+    p.add_argument("--steps", type=int, help="steps of datasets recorded now (default the compose file's 50,000)")
+    p.add_argument("--no-record", action="store_true", help="never record a missing dataset")
+
     p = sub.add_parser("dataset", help="federated dataset tools")
     dsub = p.add_subparsers(dest="dataset_cmd", required=True)
     s = dsub.add_parser("stats", help="print the paper's Table II for a run directory")
@@ -280,6 +302,19 @@ def _dispatch(args: argparse.Namespace) -> int:
         report = evaluate.evaluate(args.run_dir, args.test, args.out)
         sys.stdout.write(evaluate.format_report(report) + "\n")
         return 0
+    if args.cmd == "centralized":
+        return _centralized(args)
+    if args.cmd == "sweep":
+        from flowfl.eval import sweep
+
+        flog.setup("sweep", args.log_level)
+        try:
+            robots = [int(x) for x in args.robots.split(",")]
+        except ValueError:
+            raise FlowflError(f"--robots: expected comma-separated integers, got {args.robots!r}") from None
+        return sweep.main(args.name, args.out, args.datasets, args.behaviors.split(","), robots,
+                          sweep.parse_settings(args.settings), args.models.split(","), args.steps,
+                          not args.no_record, args.report_dir)
     if args.cmd == "dataset":
         from flowfl import rundir
         from flowfl.core import dataset
@@ -292,6 +327,28 @@ def _dispatch(args: argparse.Namespace) -> int:
         sys.stdout.write(dataset.format_table(stats, cfg.run.behavior) + "\n")
         return 0
     raise AssertionError(args.cmd)
+
+
+def _centralized(args: argparse.Namespace) -> int:
+    """`flowfl centralized`: train, with a live progress line on stderr; print where it wrote."""
+    from flowfl.eval import centralized
+
+    flog.setup("flowfl", args.log_level)
+    tty = sys.stderr.isatty()
+
+    def progress(epoch: int, epochs: int, r, elapsed: float) -> None:
+        line = centralized.format_progress(epoch, epochs, r, elapsed)
+        sys.stderr.write(("\r" + line + "\x1b[K" if tty else line + "\n") + ("\n" if tty and epoch == epochs else ""))
+        sys.stderr.flush()
+
+    result = centralized.main(args.run_dir, args.epochs, args.model, args.out,
+                              batches_per_epoch=args.batches_per_epoch, clock=time.perf_counter,
+                              progress=None if args.no_progress else progress)
+    s = result.summary
+    where = args.out or args.run_dir / "centralized.json"
+    log.info("centralized %s model: %d epochs on %d samples (%d validation), final val loss %.5f, %.1f s -> %s",
+             s.model, s.epochs, s.n_train, s.n_val, s.val_loss[-1], s.wall_s, where)
+    return 0
 
 
 if __name__ == "__main__":

@@ -1,0 +1,201 @@
+"""`flowfl sweep`: the paper's Section V grid on recorded datasets, resumable, with a report.
+
+Grid: behaviours x K x (q_F, quota) x models, and for each cell three modes: serverless Flow-FL
+and FL with a server (replays of the recorded dataset, `flowfl.eval.replay`), and the
+centralized baseline trained for as many epochs as the Flow-FL cell had rounds
+(`flowfl.eval.centralized`). Every cell is then scored on the dataset's test period by
+`flowfl evaluate`. Live runs happen only to record a dataset that is missing.
+
+Each step runs as its own `flowfl` command (a crash or a full disk costs one cell, memory is
+given back between cells) and leaves its files in the cell's directory; a step whose output is
+there is skipped, so an interrupted sweep resumes where it stopped. Layout:
+
+    SWEEP_DIR/<behavior>-<K>/<mode>-q<q_F>-quota<quota>-<model>/   replay dir (+ eval/)
+    SWEEP_DIR/<behavior>-<K>/flowfl-.../centralized.json            centralized baseline
+
+The report (`flowfl.eval.report`) reads only these files.
+"""
+
+from __future__ import annotations
+
+import logging
+import subprocess
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from flowfl import rundir
+from flowfl.errors import FlowflError
+from flowfl.eval import paper
+
+log = logging.getLogger("flowfl.sweep")
+
+BEHAVIORS = ("avoidance", "flocking", "foraging", "mixed")
+MODELS = ("paper", "delta")
+
+
+@dataclass(frozen=True)
+class Cell:
+    """One (dataset, q_F, quota, model) point of the grid."""
+
+    behavior: str
+    robots: int
+    q_f: float
+    quota: int
+    model: str
+
+    @property
+    def dataset(self) -> str:
+        return f"{self.behavior}-{self.robots}"
+
+    def name(self, mode: str) -> str:
+        return f"{mode}-q{self.q_f:g}-quota{self.quota}-{self.model}"
+
+
+@dataclass
+class Plan:
+    """What a sweep does, and where."""
+
+    out: Path
+    datasets: Path
+    behaviors: Sequence[str] = ("avoidance",)
+    robots: Sequence[int] = (15,)
+    settings: Sequence[tuple[float, int]] = paper.SETTINGS
+    models: Sequence[str] = MODELS
+    steps: int | None = None
+    """Record missing datasets with this many steps (default: the compose file's 50,000)."""
+    record: bool = True
+    cells: list[Cell] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        self.cells = [Cell(b, k, q, n, m) for b in self.behaviors for k in self.robots
+                      for (q, n) in self.settings for m in self.models]
+
+    def dataset_dir(self, cell: Cell) -> Path:
+        return self.datasets / cell.dataset
+
+    def cell_dir(self, cell: Cell, mode: str) -> Path:
+        return self.out / cell.dataset / cell.name(mode)
+
+
+def parse_settings(text: str) -> list[tuple[float, int]]:
+    """'0.2:20,0.6:60' -> [(0.2, 20), (0.6, 60)]."""
+    out = []
+    for part in text.split(","):
+        try:
+            q, n = part.split(":")
+            out.append((float(q), int(n)))
+        except ValueError:
+            raise FlowflError(f"--settings: expected q_F:quota pairs such as 0.2:20,0.6:60, got {part!r}") from None
+    return out
+
+
+def _flowfl(*args: str) -> list[str]:
+    return [sys.executable, "-m", "flowfl.cli", *args]
+
+
+class Runner:
+    """Run the plan's steps in order, skipping those already done; count what ran and failed."""
+
+    def __init__(self, plan: Plan, stream=None) -> None:
+        self.plan = plan
+        self.stream = stream or sys.stderr
+        self.log_dir = plan.out / "logs"
+        self.failed: list[str] = []
+        self.ran = 0
+        self.skipped = 0
+        self.t0 = time.monotonic()
+
+    def _step(self, what: str, done: Path, cmd: list[str], index: int, total: int) -> bool:
+        if done.exists():
+            self.skipped += 1
+            return True
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        logfile = self.log_dir / (what.replace("/", "_").replace(" ", "_") + ".log")
+        elapsed = time.monotonic() - self.t0
+        per = elapsed / self.ran if self.ran else float("nan")
+        eta = per * (total - index) if self.ran else float("nan")
+        self.stream.write(f"sweep [{index}/{total}] {what}  (elapsed {elapsed / 60:.1f} min"
+                          + (f", ETA {eta / 60:.0f} min)" if eta == eta else ")") + "\n")
+        self.stream.flush()
+        t = time.monotonic()
+        with open(logfile, "w") as f:
+            p = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT)
+        self.ran += 1
+        if p.returncode != 0 or not done.exists():
+            tail = logfile.read_text(errors="replace").strip().splitlines()[-1:] or ["(no output)"]
+            self.failed.append(f"{what}: exit {p.returncode}: {tail[0]} (log: {logfile})")
+            self.stream.write(f"sweep: FAILED {what}: {tail[0]}\n")
+            return False
+        log.info("%s done in %.0f s", what, time.monotonic() - t)
+        return True
+
+    def run(self) -> int:
+        plan = self.plan
+        steps = self.steps()
+        for i, (what, done, cmd) in enumerate(steps, 1):
+            self._step(what, done, cmd, i, len(steps))
+        self.stream.write(f"sweep: {self.ran} steps run, {self.skipped} already done, {len(self.failed)} failed "
+                          f"in {(time.monotonic() - self.t0) / 60:.1f} min; cells under {plan.out}\n")
+        for line in self.failed:
+            self.stream.write(f"  failed: {line}\n")
+        return 1 if self.failed else 0
+
+    def steps(self) -> list[tuple[str, Path, list[str]]]:
+        """Every step of the plan: (label, the file that says it is done, command)."""
+        plan = self.plan
+        out: list[tuple[str, Path, list[str]]] = []
+        recorded: set[str] = set()
+        for cell in plan.cells:
+            ds = plan.dataset_dir(cell)
+            if cell.dataset not in recorded:
+                recorded.add(cell.dataset)
+                if plan.record:
+                    cmd = ["up", str(_compose(cell)), "--out", str(ds), "--no-progress",
+                           "--set", 'learning.mode="none"']
+                    if plan.steps:
+                        cmd += ["--steps", str(plan.steps)]
+                    out.append((f"record {cell.dataset}", ds / rundir.WORLD_JSON, _flowfl(*cmd)))
+            for mode in ("flowfl", "fl"):
+                d = plan.cell_dir(cell, mode)
+                out.append((f"{cell.dataset}/{cell.name(mode)} replay", d / "replay.json",
+                            _flowfl("replay", str(ds), "--mode", mode, "--q-f", f"{cell.q_f:g}",
+                                    "--quota", str(cell.quota), "--model", cell.model, "--out", str(d),
+                                    "--no-progress")))
+                if mode == "flowfl":
+                    out.append((f"{cell.dataset}/{cell.name('centralized')}", d / "centralized.json",
+                                _flowfl("centralized", str(d), "--model", cell.model, "--no-progress")))
+                out.append((f"{cell.dataset}/{cell.name(mode)} evaluate", d / "eval" / "eval.json",
+                            _flowfl("evaluate", str(d), "--out", str(d / "eval"))))
+        return out
+
+
+def _compose(cell: Cell) -> Path:
+    root = Path(__file__).resolve().parents[2]
+    return root / "compose" / f"{cell.dataset}.toml"
+
+
+def main(name: str, out: Path | None, datasets: Path | None, behaviors: Sequence[str], robots: Sequence[int],
+         settings: Sequence[tuple[float, int]], models: Sequence[str], steps: int | None, record: bool,
+         report_dir: Path | None) -> int:
+    """`flowfl sweep`: run (or resume) the grid, then write reports/<name>/report.md."""
+    from flowfl.eval import report
+
+    for b in behaviors:
+        if b not in BEHAVIORS:
+            raise FlowflError(f"--behaviors: unknown behaviour {b!r}: expected some of {', '.join(BEHAVIORS)}")
+    for m in models:
+        if m not in MODELS:
+            raise FlowflError(f"--models: unknown model {m!r}: expected some of {', '.join(MODELS)}")
+    root = Path.cwd()
+    plan = Plan(out=out or root / "runs" / "sweeps" / name, datasets=datasets or root / "runs" / "datasets",
+                behaviors=behaviors, robots=robots, settings=settings, models=models, steps=steps, record=record)
+    plan.out.mkdir(parents=True, exist_ok=True)
+    code = Runner(plan).run()
+    dest = (report_dir or root / "reports") / name
+    command = " ".join(["flowfl", "sweep", *sys.argv[2:]]) if len(sys.argv) > 1 else "flowfl sweep"
+    path = report.write(plan, dest, command)
+    log.info("report: %s", path)
+    return code
