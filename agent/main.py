@@ -294,7 +294,7 @@ def main(rid: int, connect: str, run: str | None = None, out: Path | None = None
             final_round, weights = robot.learning.final_model()
             try:
                 rundir.write_model(out / rundir.agent_model(rid), rundir.ModelFile(
-                    weights, final_round, cfg.learning.hidden, getattr(cfg.learning, "model", "paper")))
+                    weights, final_round, cfg.learning.hidden, cfg.learning.model))
             except FlowflError as exc:  # NaN weights: no model file, the swarm's vote goes without it
                 log.error("robot %d: final model not written: %s", rid, exc)
     log.info("robot %d done: %d views, %d samples, dropped %s", rid, summary["views"], summary["samples"],

@@ -771,9 +771,7 @@ def _weight_count(kind: str, hidden: int) -> int:
     """Number of flat weights of a forecaster of this kind and hidden size."""
     from flowfl.core import model
 
-    if kind == "paper":
-        return model.weight_spec(hidden=hidden).size
-    return model.weight_spec(kind=kind, hidden=hidden).size  # type: ignore[call-arg]
+    return model.weight_spec(kind=kind, hidden=hidden).size
 
 
 def _check_model(path: PathArg, m: ModelFile, shape: bool = True) -> None:

@@ -147,3 +147,16 @@ def test_run_dir_says_what_is_missing(tmp_path) -> None:
     assert sorted(d.models()) == ["centralized_model", "final_model"]
     assert d.models()["centralized_model"].round == 7
     assert weight_spec(hidden=16).size == d.final_model().weights.size
+
+
+def test_model_kinds_match_the_models_and_delta_round_trips(tmp_path) -> None:
+    from flowfl.core import model
+
+    assert rundir.MODEL_KINDS == model.MODELS
+    w = model.initial_weights(1, 16, kind="delta")
+    rundir.write_model(tmp_path / "d.npz", rundir.ModelFile(w, 2, 16, "delta"))
+    back = rundir.read_model(tmp_path / "d.npz")
+    assert back.model == "delta" and np.array_equal(back.weights, w)
+    np.savez(tmp_path / "wrong.npz", weights=initial_weights(1), round=2, hidden=16, model="delta")
+    with pytest.raises(RunDirError, match=f"weights have 2912 values, a 'delta' model with hidden 16 has {w.size}"):
+        rundir.read_model(tmp_path / "wrong.npz")

@@ -55,7 +55,7 @@ class Period:
 def period_of(rd: rundir.RunDir) -> Period:
     """The test period of a run, from its world.json (steps done) and run.toml (train fraction)."""
     cfg = rd.config()
-    fraction = getattr(cfg.learning, "train_fraction", timesplit.TRAIN_FRACTION)
+    fraction = cfg.learning.train_fraction
     steps = rd.steps()
     return Period(rd.path, steps, fraction, timesplit.test_start(steps, fraction))
 
@@ -96,10 +96,7 @@ def predict_with(m: rundir.ModelFile, observed: np.ndarray) -> np.ndarray:
     """Rebuild the forecaster of a model file and predict (N, 48, 2) positions."""
     from flowfl.core import model
 
-    if m.model == "paper":
-        predictor = model.Predictor(hidden=m.hidden)
-    else:
-        predictor = model.Predictor(kind=m.model, hidden=m.hidden)  # type: ignore[call-arg]
+    predictor = model.Predictor(kind=m.model, hidden=m.hidden)
     return np.asarray(predictor.predict(m.weights, observed), dtype=np.float64)
 
 
