@@ -105,11 +105,14 @@ class LocalEpoch:
         """Split `samples` 80/20 in time, train one epoch from `base`, validate the result."""
         self._refuse_test(samples)
         train_s, val_s = model.split(samples)
-        x, y = model.windows(train_s)
-        steps = batch_steps(self.recipe.batches_per_epoch, len(train_s))
+        return self.run_windows(base, *model.windows(train_s), *model.windows(val_s), epoch_seed)
+
+    def run_windows(self, base: np.ndarray, x: np.ndarray, y: np.ndarray, val_x: np.ndarray,
+                    val_y: np.ndarray, epoch_seed: int) -> EpochResult:
+        """One epoch on windows already cut and split (`model.windows`); the caller filtered them."""
+        steps = batch_steps(self.recipe.batches_per_epoch, len(x))
         weights, loss = self.trainer.train_epoch(base, x, y, epoch_seed, steps=steps)
-        vx, vy = model.windows(val_s)
-        return EpochResult(weights, loss, self.trainer.evaluate(weights, vx, vy), len(train_s), len(val_s))
+        return EpochResult(weights, loss, self.trainer.evaluate(weights, val_x, val_y), len(x), len(val_x))
 
     def __call__(self, base: np.ndarray, samples: list[Sample], epoch_seed: int) -> tuple[np.ndarray, float]:
         """`run`, as (new weights, validation loss)."""

@@ -1,0 +1,195 @@
+"""The centralized baseline (paper Section V): one model trained on every robot's samples.
+
+What the swarm could learn if all its samples sat on one machine:
+
+- Samples: every training-period sample of every robot (start < the run's test start,
+  `flowfl.core.timesplit`); test samples are never trained on.
+- Validation, the learners' rule: each robot's training-period samples are split 80/20 in time
+  (`model.split`); the pooled first 80%s train, the pooled last 20%s validate, so the per-epoch
+  validation MSE is comparable with the federated loss of Eq. 2 (metres^2).
+- Epochs: as many as the Flow-FL (or FL) run had rounds (the rounds some robot saw complete in
+  its `rounds.csv`), unless given.
+- Recipe: the local epoch of `flowfl.core.training` (same model kind, hidden size, dropout,
+  RMSProp settings, batch size; RMSProp state reset each epoch; initial weights from the run's
+  `[learning] seed`; epoch seed = epoch number; stream `robot_seed(run seed, K)`, the id after
+  the last robot's) with one exception: an epoch is one pass over the pooled samples
+  (`batches_per_epoch` 0) unless told otherwise. The learners' default rule (-1: as many
+  minibatch steps as samples, the authors' scripts) means 16 passes over a learner's 16
+  training samples, but 32 passes over the pooled ~27,000 samples of a 50,000-step K=15 run
+  (EPOCH_COST), which a sweep of 16+ cells cannot afford; one pass is the ordinary meaning of
+  an epoch.
+
+Pure apart from reading and writing the run directory; the wall clock and the progress report
+are injected.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections import defaultdict
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+from flowfl import rundir
+from flowfl.config import Config
+from flowfl.core import model, timesplit, training
+from flowfl.errors import RunDirError
+from flowfl.wire.messages import RoundRecord, Sample, Step
+
+#: Called after every epoch with (epoch, epochs, result, seconds since the start).
+Progress = Callable[[int, int, training.EpochResult, float], None]
+
+
+@dataclass(frozen=True)
+class Pools:
+    """The pooled training and validation samples of a run's training period."""
+
+    train: list[Sample]
+    val: list[Sample]
+    test_start: Step
+    """First step of the test period; no sample here starts at or after it."""
+
+
+def pool(samples: Sequence[Sample], test_start: Step) -> Pools:
+    """Split each robot's training-period samples 80/20 in time and pool the parts."""
+    by_robot: dict[int, list[Sample]] = defaultdict(list)
+    for s in samples:
+        if s.start < test_start:
+            by_robot[s.observer].append(s)
+    train: list[Sample] = []
+    val: list[Sample] = []
+    for rid in sorted(by_robot):
+        t, v = model.split(by_robot[rid])
+        train.extend(t)
+        val.extend(v)
+    return Pools(train, val, test_start)
+
+
+def rounds_completed(records: Sequence[RoundRecord]) -> int:
+    """Rounds of a learning run that some robot saw complete (`step_done` set)."""
+    return len({r.round for r in records if r.step_done >= 0})
+
+
+@dataclass(frozen=True)
+class Result:
+    """The baseline's account (`rundir.CentralizedSummary`) and its final model."""
+
+    summary: rundir.CentralizedSummary
+    model: rundir.ModelFile
+
+
+def train(
+    cfg: Config,
+    pools: Pools,
+    epochs: int,
+    *,
+    kind: str | None = None,
+    batches_per_epoch: int = 0,
+    clock: Callable[[], float] | None = None,
+    progress: Progress | None = None,
+) -> Result:
+    """Train the centralized model of run `cfg` for `epochs` epochs on `pools`.
+
+    `kind` overrides the run's `[learning] model`; `batches_per_epoch` follows the
+    `[learning] batches_per_epoch` rule (0: one pass). Raise ValueError without training samples.
+    """
+    if epochs < 1:
+        raise ValueError(f"epochs must be >= 1, got {epochs}")
+    if not pools.train:
+        raise ValueError("no training-period samples to train on")
+    lc = cfg.learning
+    recipe = dataclasses.replace(training.Recipe.of(lc), batches_per_epoch=batches_per_epoch,
+                                 **({"kind": model.check_kind(kind)} if kind is not None else {}))
+    learner = training.LocalEpoch(recipe, training.robot_seed(cfg.run.seed, cfg.run.robots),
+                                  test_start=pools.test_start)
+    x, y = model.windows(pools.train)
+    vx, vy = model.windows(pools.val)
+    now = clock or (lambda: 0.0)
+    t0 = now()
+    weights = recipe.initial_weights(lc.seed)
+    train_loss, val_loss = [], []
+    for epoch in range(1, epochs + 1):
+        r = learner.run_windows(weights, x, y, vx, vy, epoch)
+        weights = r.weights
+        train_loss.append(r.train_loss)
+        val_loss.append(r.val_loss)
+        if progress is not None:
+            progress(epoch, epochs, r, now() - t0)
+    summary = rundir.CentralizedSummary(epochs, tuple(val_loss), tuple(train_loss), len(x), len(vx),
+                                        recipe.kind, now() - t0, batches_per_epoch)
+    return Result(summary, rundir.ModelFile(weights, epochs, recipe.hidden, recipe.kind))
+
+
+def run_steps(rd: rundir.RunDir, cfg: Config) -> int:
+    """Control steps the run simulated: world.json if the world wrote it, else `[run] steps`."""
+    return rd.steps() if rd.has(rundir.WORLD_JSON) else cfg.run.steps
+
+
+def load(run_dir: Path | str) -> tuple[rundir.RunDir, Config, Pools]:
+    """Open a run directory and pool its training-period samples; RunDirError says what is wrong."""
+    rd = rundir.RunDir(run_dir)
+    cfg = rd.config()
+    samples = rd.samples()
+    if not samples:
+        raise RunDirError(f"{rd.path / rundir.TRAJECTORIES} holds no sample: nothing to train on")
+    start = timesplit.test_start(run_steps(rd, cfg), cfg.learning.train_fraction)
+    pools = pool(samples, start)
+    if not pools.train:
+        raise RunDirError(f"{rd.path / rundir.TRAJECTORIES}: no sample starts before the test period "
+                          f"(step {start}): nothing to train on")
+    return rd, cfg, pools
+
+
+def default_epochs(rd: rundir.RunDir) -> int | None:
+    """The run's completed learning rounds, or None without a rounds.csv or a completed round."""
+    if not rd.has(rundir.ROUNDS):
+        return None
+    n = rounds_completed(rd.rounds())
+    return n or None
+
+
+def main(
+    run_dir: Path | str,
+    epochs: int | None = None,
+    kind: str | None = None,
+    out: Path | str | None = None,
+    *,
+    batches_per_epoch: int = 0,
+    clock: Callable[[], float] | None = None,
+    progress: Progress | None = None,
+) -> Result:
+    """Train the baseline of `run_dir`; write centralized.json and centralized_model.npz.
+
+    `out` is where centralized.json goes (default: in the run directory); the model file goes
+    beside it. Raise RunDirError for a missing or empty run directory or an unknown epoch count.
+    """
+    rd, cfg, pools = load(run_dir)
+    if epochs is None:
+        epochs = default_epochs(rd)
+        if epochs is None:
+            raise RunDirError(f"{rd.path} has no completed learning round in {rundir.ROUNDS}: give --epochs N")
+    if epochs < 1:
+        raise RunDirError(f"epochs must be >= 1, got {epochs}")
+    result = train(cfg, pools, epochs, kind=kind, batches_per_epoch=batches_per_epoch, clock=clock,
+                   progress=progress)
+    json_path = Path(out) if out is not None else rd.file(rundir.CENTRALIZED_JSON)
+    json_path.parent.mkdir(parents=True, exist_ok=True)
+    rundir.write_centralized(json_path, result.summary)
+    rundir.write_model(json_path.with_name(_model_name(json_path)), result.model)
+    return result
+
+
+def _model_name(json_path: Path) -> str:
+    """centralized.json -> centralized_model.npz; X.json -> X_model.npz."""
+    if json_path.name == rundir.CENTRALIZED_JSON:
+        return rundir.CENTRALIZED_MODEL
+    return f"{json_path.stem}_model.npz"
+
+
+def format_progress(epoch: int, epochs: int, r: training.EpochResult, elapsed: float) -> str:
+    """One progress line: epoch i/N, losses, elapsed time and ETA."""
+    eta = elapsed / epoch * (epochs - epoch)
+    return (f"centralized: epoch {epoch}/{epochs}  train {r.train_loss:.5f}  val {r.val_loss:.5f}  "
+            f"{elapsed:.0f} s, ETA {eta:.0f} s")
+
