@@ -158,6 +158,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("centralized", help="train the centralized baseline on a run's training-period samples")
     p.add_argument("run_dir", type=Path)
+    p.add_argument("more_run_dirs", type=Path, nargs="*", metavar="RUN_DIR",
+                   help="more run directories over the same samples (a sweep's cells): trained once, "
+                        "each gets the baseline of its own completed rounds")
     p.add_argument("--epochs", type=int, help="epochs (default: the run's completed rounds in rounds.csv)")
     p.add_argument("--model", choices=("paper", "delta"), help="forecaster (default: the run's [learning] model)")
     p.add_argument("--out", type=Path, metavar="FILE",
@@ -341,6 +344,17 @@ def _centralized(args: argparse.Namespace) -> int:
         sys.stderr.write(("\r" + line + "\x1b[K" if tty else line + "\n") + ("\n" if tty and epoch == epochs else ""))
         sys.stderr.flush()
 
+    if args.more_run_dirs:
+        if args.epochs is not None or args.out is not None:
+            raise FlowflError("flowfl centralized: with several run directories, each trains for its own completed "
+                              "rounds and writes into itself: drop --epochs and --out")
+        results = centralized.main_many([args.run_dir, *args.more_run_dirs], args.model,
+                                        batches_per_epoch=args.batches_per_epoch, clock=time.perf_counter,
+                                        progress=None if args.no_progress else progress)
+        for path, r in results.items():
+            log.info("centralized %s model: %d epochs, final val loss %.5f -> %s", r.summary.model,
+                     r.summary.epochs, r.summary.val_loss[-1], path / "centralized.json")
+        return 0
     result = centralized.main(args.run_dir, args.epochs, args.model, args.out,
                               batches_per_epoch=args.batches_per_epoch, clock=time.perf_counter,
                               progress=None if args.no_progress else progress)

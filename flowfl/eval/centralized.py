@@ -77,6 +77,8 @@ class Result:
 
     summary: rundir.CentralizedSummary
     model: rundir.ModelFile
+    snapshots: dict[int, Result] = dataclasses.field(default_factory=dict)
+    """Epoch count -> the account and model after that many epochs (see `train`)."""
 
 
 def train(
@@ -88,8 +90,13 @@ def train(
     batches_per_epoch: int = 0,
     clock: Callable[[], float] | None = None,
     progress: Progress | None = None,
+    snapshots: Sequence[int] = (),
 ) -> Result:
     """Train the centralized model of run `cfg` for `epochs` epochs on `pools`.
+
+    `snapshots`: epoch counts at which to keep the model too (`Result.snapshots`); training for
+    N epochs is a prefix of training for more (epoch seed = epoch number), so one training
+    serves every cell of a sweep that needs a different epoch count.
 
     `kind` overrides the run's `[learning] model`; `batches_per_epoch` follows the
     `[learning] batches_per_epoch` rule (0: one pass). Raise ValueError without training samples.
@@ -109,16 +116,23 @@ def train(
     t0 = now()
     weights = recipe.initial_weights(lc.seed)
     train_loss, val_loss = [], []
+    kept: dict[int, Result] = {}
+    wanted = set(snapshots)
     for epoch in range(1, epochs + 1):
         r = learner.run_windows(weights, x, y, vx, vy, epoch)
         weights = r.weights
         train_loss.append(r.train_loss)
         val_loss.append(r.val_loss)
+        if epoch in wanted:
+            kept[epoch] = Result(
+                rundir.CentralizedSummary(epoch, tuple(val_loss), tuple(train_loss), len(x), len(vx), recipe.kind,
+                                          now() - t0, batches_per_epoch),
+                rundir.ModelFile(weights, epoch, recipe.hidden, recipe.kind))
         if progress is not None:
             progress(epoch, epochs, r, now() - t0)
     summary = rundir.CentralizedSummary(epochs, tuple(val_loss), tuple(train_loss), len(x), len(vx),
                                         recipe.kind, now() - t0, batches_per_epoch)
-    return Result(summary, rundir.ModelFile(weights, epochs, recipe.hidden, recipe.kind))
+    return Result(summary, rundir.ModelFile(weights, epochs, recipe.hidden, recipe.kind), kept)
 
 
 def run_steps(rd: rundir.RunDir, cfg: Config) -> int:
@@ -193,3 +207,35 @@ def format_progress(epoch: int, epochs: int, r: training.EpochResult, elapsed: f
     return (f"centralized: epoch {epoch}/{epochs}  train {r.train_loss:.5f}  val {r.val_loss:.5f}  "
             f"{elapsed:.0f} s, ETA {eta:.0f} s")
 
+
+
+def main_many(run_dirs: Sequence[Path | str], kind: str | None = None, *, batches_per_epoch: int = 0,
+              clock: Callable[[], float] | None = None, progress: Progress | None = None) -> dict[Path, Result]:
+    """The baseline of several run directories over the same samples (a sweep's cells), trained once.
+
+    Each directory gets the centralized.json and centralized_model.npz of its own epoch count
+    (its completed rounds), exactly what `main` would write for it alone. RunDirError if the
+    directories do not hold the same samples (trajectories.dat) or one has no completed round.
+    """
+    opened = [load(d) for d in run_dirs]
+    if not opened:
+        raise RunDirError("no run directory given")
+    first = opened[0][0].path / rundir.TRAJECTORIES
+    epochs: dict[Path, int] = {}
+    for rd, _cfg, _pools in opened:
+        if (rd.path / rundir.TRAJECTORIES).resolve() != first.resolve():
+            raise RunDirError(f"{rd.path} does not share the samples of {opened[0][0].path}: train them separately")
+        n = default_epochs(rd)
+        if n is None:
+            raise RunDirError(f"{rd.path} has no completed learning round in {rundir.ROUNDS}: give --epochs N")
+        epochs[rd.path] = n
+    _rd, cfg, pools = opened[0]
+    result = train(cfg, pools, max(epochs.values()), kind=kind, batches_per_epoch=batches_per_epoch, clock=clock,
+                   progress=progress, snapshots=sorted(set(epochs.values())))
+    out: dict[Path, Result] = {}
+    for rd, _cfg, _pools in opened:
+        r = result.snapshots[epochs[rd.path]]
+        rundir.write_centralized(rd.file(rundir.CENTRALIZED_JSON), r.summary)
+        rundir.write_model(rd.file(rundir.CENTRALIZED_MODEL), r.model)
+        out[rd.path] = r
+    return out

@@ -108,8 +108,8 @@ class Runner:
         self.skipped = 0
         self.t0 = time.monotonic()
 
-    def _step(self, what: str, done: Path, cmd: list[str], index: int, total: int) -> bool:
-        if done.exists():
+    def _step(self, what: str, done: list[Path], cmd: list[str], index: int, total: int) -> bool:
+        if all(d.exists() for d in done):
             self.skipped += 1
             return True
         self.log_dir.mkdir(parents=True, exist_ok=True)
@@ -124,7 +124,7 @@ class Runner:
         with open(logfile, "w") as f:
             p = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT)
         self.ran += 1
-        if p.returncode != 0 or not done.exists():
+        if p.returncode != 0 or not all(d.exists() for d in done):
             tail = logfile.read_text(errors="replace").strip().splitlines()[-1:] or ["(no output)"]
             self.failed.append(f"{what}: exit {p.returncode}: {tail[0]} (log: {logfile})")
             self.stream.write(f"sweep: FAILED {what}: {tail[0]}\n")
@@ -143,32 +143,47 @@ class Runner:
             self.stream.write(f"  failed: {line}\n")
         return 1 if self.failed else 0
 
-    def steps(self) -> list[tuple[str, Path, list[str]]]:
-        """Every step of the plan: (label, the file that says it is done, command)."""
+    def steps(self) -> list[tuple[str, list[Path], list[str]]]:
+        """Every step of the plan: (label, the files that say it is done, command).
+
+        Per dataset and model: the Flow-FL replays of every (q_F, quota), then one centralized
+        training for all of them (each cell gets the baseline of its own round count: a
+        prefix of the longest), then the evaluations, then the FL replays and theirs.
+        """
         plan = self.plan
-        out: list[tuple[str, Path, list[str]]] = []
-        recorded: set[str] = set()
-        for cell in plan.cells:
-            ds = plan.dataset_dir(cell)
-            if cell.dataset not in recorded:
-                recorded.add(cell.dataset)
-                if plan.record:
-                    cmd = ["up", str(_compose(cell)), "--out", str(ds), "--no-progress",
-                           "--set", 'learning.mode="none"']
-                    if plan.steps:
-                        cmd += ["--steps", str(plan.steps)]
-                    out.append((f"record {cell.dataset}", ds / rundir.WORLD_JSON, _flowfl(*cmd)))
-            for mode in ("flowfl", "fl"):
-                d = plan.cell_dir(cell, mode)
-                out.append((f"{cell.dataset}/{cell.name(mode)} replay", d / "replay.json",
-                            _flowfl("replay", str(ds), "--mode", mode, "--q-f", f"{cell.q_f:g}",
-                                    "--quota", str(cell.quota), "--model", cell.model, "--out", str(d),
-                                    "--no-progress")))
-                if mode == "flowfl":
-                    out.append((f"{cell.dataset}/{cell.name('centralized')}", d / "centralized.json",
-                                _flowfl("centralized", str(d), "--model", cell.model, "--no-progress")))
-                out.append((f"{cell.dataset}/{cell.name(mode)} evaluate", d / "eval" / "eval.json",
-                            _flowfl("evaluate", str(d), "--out", str(d / "eval"))))
+        out: list[tuple[str, list[Path], list[str]]] = []
+        datasets = list(dict.fromkeys((c.behavior, c.robots) for c in plan.cells))
+        for behavior, k in datasets:
+            cells = [c for c in plan.cells if (c.behavior, c.robots) == (behavior, k)]
+            ds = plan.dataset_dir(cells[0])
+            if plan.record:
+                cmd = ["up", str(_compose(cells[0])), "--out", str(ds), "--no-progress",
+                       "--set", 'learning.mode="none"']
+                if plan.steps:
+                    cmd += ["--steps", str(plan.steps)]
+                out.append((f"record {cells[0].dataset}", [ds / rundir.WORLD_JSON], _flowfl(*cmd)))
+            for m in dict.fromkeys(c.model for c in cells):
+                group = [c for c in cells if c.model == m]
+
+                def replay(c: Cell, mode: str, ds: Path = ds) -> tuple[str, list[Path], list[str]]:
+                    d = plan.cell_dir(c, mode)
+                    return (f"{c.dataset}/{c.name(mode)} replay", [d / "replay.json"],
+                            _flowfl("replay", str(ds), "--mode", mode, "--q-f", f"{c.q_f:g}", "--quota",
+                                    str(c.quota), "--model", c.model, "--out", str(d), "--no-progress"))
+
+                def evaluate(c: Cell, mode: str) -> tuple[str, list[Path], list[str]]:
+                    d = plan.cell_dir(c, mode)
+                    return (f"{c.dataset}/{c.name(mode)} evaluate", [d / "eval" / "eval.json"],
+                            _flowfl("evaluate", str(d), "--out", str(d / "eval")))
+
+                out += [replay(c, "flowfl") for c in group]
+                dirs = [plan.cell_dir(c, "flowfl") for c in group]
+                out.append((f"{group[0].dataset}/centralized-{m} ({len(group)} cells)",
+                            [d / "centralized.json" for d in dirs],
+                            _flowfl("centralized", *map(str, dirs), "--model", m, "--no-progress")))
+                out += [evaluate(c, "flowfl") for c in group]
+                for c in group:
+                    out += [replay(c, "fl"), evaluate(c, "fl")]
         return out
 
 
