@@ -178,8 +178,12 @@ class FlockingParams:
     """Distance at which the interaction is zero, cm."""
     gain: float = 1000.0
     exponent: float = 2.0
-    range_factor: float = 1.8
-    """Neighbours farther than range_factor * target_distance are ignored."""
+    range_factor: float = math.inf
+    """Neighbours farther than range_factor * target_distance are ignored (the authors'
+    khepera_flocking counts every range-and-bearing neighbour)."""
+    max_interaction: float = 0.2
+    """Longest flocking interaction vector, cm/s (the authors' flocking experiment files:
+    max_interaction = 0.2, against a 2.5 cm/s phototaxis vector)."""
     light_share: float = 0.25
     """Length of the phototaxis vector as a fraction of max speed."""
 
@@ -205,7 +209,7 @@ class Flocking:
         self.steering = Steering(max_speed)
 
     def flocking_vector(self, view: View) -> tuple[float, float]:
-        """Return the mean Lennard-Jones vector over near neighbours, m/s, at most max speed."""
+        """Return the mean Lennard-Jones vector over the neighbours, m/s, at most max_interaction."""
         p = self.params
         ax = ay = 0.0
         n = 0
@@ -221,8 +225,9 @@ class Flocking:
             return 0.0, 0.0
         ax, ay = ax / n / 100.0, ay / n / 100.0  # cm/s -> m/s
         length = math.hypot(ax, ay)
-        if length > self.max_speed:
-            ax, ay = ax / length * self.max_speed, ay / length * self.max_speed
+        cap = min(p.max_interaction / 100.0, self.max_speed)
+        if length > cap:
+            ax, ay = ax / length * cap, ay / length * cap
         return ax, ay
 
     def step(self, view: View) -> Wheels:

@@ -148,11 +148,14 @@ def test_flocking_vector_points_away_from_close_and_toward_far_neighbours() -> N
     assert vx < 0 and vy == pytest.approx(0.0)
     vx, vy = f.flocking_vector(view(neighbours=[Neighbour(1, 0.0, 1.0)]))
     assert vy > 0 and vx == pytest.approx(0.0)
-    assert f.flocking_vector(view(neighbours=[Neighbour(1, 1.5, 0.0)])) == (0.0, 0.0)  # > 1.8 T
+    # Every range-and-bearing neighbour counts, as in the authors' khepera_flocking.
+    assert f.flocking_vector(view(neighbours=[Neighbour(1, 1.9, 0.0)]))[0] > 0
     assert f.flocking_vector(view(neighbours=[Neighbour(1, 0.75, 0.0)]))[0] == pytest.approx(0.0)
-    # Averaged over neighbours and capped at max speed.
+    # Averaged over neighbours and capped at max_interaction (0.2 cm/s).
     vx, vy = f.flocking_vector(view(neighbours=[Neighbour(1, 0.05, 0.0)]))
-    assert math.hypot(vx, vy) == pytest.approx(0.10)
+    assert math.hypot(vx, vy) == pytest.approx(0.002)
+    vx, vy = f.flocking_vector(view(neighbours=[Neighbour(1, 0.7, 0.0), Neighbour(2, -0.7, 0.0)]))
+    assert (vx, vy) == pytest.approx((0.0, 0.0), abs=1e-12)  # opposite pushes cancel
 
 
 def test_flocking_follows_the_light_when_alone_and_avoids_first() -> None:
@@ -269,8 +272,9 @@ def test_flocking_swarm_is_cohesive_and_goes_to_the_light() -> None:
     run_swarm(sim, "flocking", seed=6, steps=1000, each=each)
     assert d0 > 1.5
     assert min(closest) < d0 - 1.5 or sim.light_reached >= 1, (d0, min(closest))
-    # Lattice spacing near the 0.75 m target distance, no collapse, no dispersal.
-    assert 0.45 < min(nn) and max(nn) < 0.95, nn
+    # The interaction is weak next to phototaxis (0.2 cm/s against 2.5 cm/s), so the swarm
+    # gathers closer than the 0.75 m target distance; still no pile-up and no dispersal.
+    assert 0.2 < min(nn) and max(nn) < 0.95, nn
 
 
 def test_mixed_swarm_runs_every_behaviour() -> None:
