@@ -12,6 +12,7 @@ import pytest
 import torch
 
 from flowfl.core.model import (
+    FIT_STEPS,
     MODELS,
     DeltaForecaster,
     Forecaster,
@@ -241,16 +242,20 @@ def test_kinds_have_different_sizes_and_refuse_each_other() -> None:
         Predictor(16)  # type: ignore[arg-type]
 
 
-def test_untrained_delta_model_is_constant_velocity() -> None:
-    """The delta model's dense layer starts at zero: its forecast is the observed mean velocity."""
+def test_untrained_delta_model_is_a_fitted_straight_line() -> None:
+    """The delta model's dense layer starts at zero: it extrapolates a least-squares line."""
     X, Y = windows(_line_samples(5, seed=6))
     rng = np.random.default_rng(0)
     X = X + rng.normal(scale=0.005, size=X.shape).astype(np.float32)  # noisy observations
     w = initial_weights(3, kind="delta")
     pred = Predictor("delta").predict(w, X)
-    velocity = (X[:, -1] - X[:, 0]) / 31
-    cv = X[:, -1:, :] + np.arange(1, 49)[None, :, None] * velocity[:, None, :]
-    np.testing.assert_allclose(pred, cv, atol=1e-5)
+    t = np.arange(32 - FIT_STEPS, 32)
+    line = np.empty((5, 48, 2))
+    for i in range(5):
+        for c in range(2):
+            slope, intercept = np.polyfit(t, X[i, -FIT_STEPS:, c].astype(np.float64), 1)
+            line[i, :, c] = intercept + slope * np.arange(32, 80)
+    np.testing.assert_allclose(pred, line, atol=1e-5)
     # Straight lines: constant velocity is almost exact, the paper's untrained model is not.
     clean, truth = windows(_line_samples(5, seed=6))
     err = np.abs(Predictor("delta").predict(w, clean) - truth).max()

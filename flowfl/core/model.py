@@ -120,19 +120,24 @@ DISPLACEMENT_SCALE = 0.02
 POSITION_SCALE = 0.2
 #: DeltaForecaster: metres per unit of its dense outputs (corrections on constant velocity).
 CORRECTION_SCALE = 0.1
+#: DeltaForecaster: observed steps its straight-line fit uses (chosen on avoidance training data:
+#: ADE of the bare line 0.0446 m over 12 steps, 0.0366 over 24, 0.0380 over 32).
+FIT_STEPS = 24
 
 
 class DeltaForecaster(Forecaster):
-    """Our forecaster: displacements in, a correction on constant velocity out.
+    """Our forecaster: displacements in, a correction on a fitted constant velocity out.
 
     The inputs are, per observed step after the first, the step's displacement and the position
     relative to the last observed one, each scaled to O(1) (`DISPLACEMENT_SCALE`,
     `POSITION_SCALE`): translation-free, so the LSTM learns motion rather than where in the
-    frame the neighbour happens to be. The output is the constant-velocity extrapolation (the
-    mean displacement over all observed steps, which the recorded data favours over shorter
-    windows because observations are noisy) plus the dense layer's correction times
-    `CORRECTION_SCALE` at each predicted step. The dense layer starts at zero, so the untrained
-    model is exactly constant velocity, and the loss stays the MSE on absolute positions.
+    frame the neighbour happens to be. The output is a constant-velocity extrapolation plus the
+    dense layer's correction times `CORRECTION_SCALE` at each predicted step. The extrapolation
+    is a least-squares straight line through the last `FIT_STEPS` observed positions (a fixed
+    linear smoother, no weights): observations are noisy, and on the avoidance training data
+    this line forecasts better than any mean-displacement velocity anchored at the noisy last
+    position. The dense layer starts at zero, so the untrained model is that line, and the loss
+    stays the MSE on absolute positions (metres^2).
 
     4 inputs instead of 2: 3,040 weights for hidden 16 (the paper's model has 2,912).
     """
@@ -146,9 +151,21 @@ class DeltaForecaster(Forecaster):
         step = x[:, 1:] - x[:, :-1]
         features = torch.cat([step / DISPLACEMENT_SCALE, (x[:, 1:] - last) / POSITION_SCALE], dim=2)
         correction = self.dense(self._encode(features, generator)).reshape(-1, self.predicted, 2)
-        velocity = (x[:, -1] - x[:, 0]) / (self.observed - 1)
+        anchor_w, velocity_w = _line_fit(min(FIT_STEPS, self.observed), x.dtype)
+        tail = x[:, -anchor_w.shape[0]:, :]
+        anchor = torch.einsum("t,ntc->nc", anchor_w, tail)
+        velocity = torch.einsum("t,ntc->nc", velocity_w, tail)
         ahead = torch.arange(1, self.predicted + 1, dtype=x.dtype).reshape(1, -1, 1)
-        return last + ahead * velocity[:, None, :] + CORRECTION_SCALE * correction
+        return anchor[:, None, :] + ahead * velocity[:, None, :] + CORRECTION_SCALE * correction
+
+
+def _line_fit(n: int, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
+    """Weights giving a least-squares line's value at the last of `n` points, and its slope."""
+    t = torch.arange(n, dtype=torch.float64)
+    centred = t - t.mean()
+    slope = centred / (centred**2).sum()
+    at_last = 1.0 / n + centred[-1] * slope
+    return at_last.to(dtype), slope.to(dtype)
 
 
 _CLASSES: dict[str, type[Forecaster]] = {"paper": Forecaster, "delta": DeltaForecaster}
