@@ -15,9 +15,11 @@ What the swarm could learn if all its samples sat on one machine:
   the last robot's) with one exception: an epoch is one pass over the pooled samples
   (`batches_per_epoch` 0) unless told otherwise. The learners' default rule (-1: as many
   minibatch steps as samples, the authors' scripts) means 16 passes over a learner's 16
-  training samples, but 32 passes over the pooled ~27,000 samples of a 50,000-step K=15 run
-  (EPOCH_COST), which a sweep of 16+ cells cannot afford; one pass is the ordinary meaning of
-  an epoch.
+  training samples, but 19,726 steps (32 passes) over the pooled 19,726 training samples of a
+  50,000-step avoidance K=15 run (4,932 validation samples). Measured there (CPU time of one process, one
+  thread): one pass + validation 2.5 s (paper) / 2.9 s (delta) per epoch, so 100 epochs take
+  4-5 minutes; the learners' rule would take ~60 s / ~95 s per epoch, hours per sweep cell.
+  One pass is also the ordinary meaning of an epoch.
 
 Pure apart from reading and writing the run directory; the wall clock and the progress report
 are injected.
