@@ -49,7 +49,8 @@ def test_still_neighbour_gives_constant_trajectory_in_start_frame() -> None:
     assert (s.observer, s.neighbour, s.start) == (0, 5, 0)
     assert s.xy.shape == (100, 2) and s.xy.dtype == np.float64
     expected = local(poses[0], target)
-    np.testing.assert_allclose(s.xy, np.tile(expected, (100, 1)), rtol=0, atol=1e-12)
+    # Coordinates are kept at the file's precision (micrometres): 5e-7 m of rounding at most.
+    np.testing.assert_allclose(s.xy, np.tile(expected, (100, 1)), rtol=0, atol=5e-7 + 1e-12)
     # The observer really moved and turned: the raw local readings are far from constant.
     readings = [local(p, target) for p in poses]
     assert max(math.dist(readings[0], r) for r in readings) > 0.5
@@ -160,5 +161,21 @@ def test_sample_maps_back_to_the_arena_with_the_start_pose(rows: list[tuple[floa
     x0, y0, th0 = rows[0][:3]
     ax = x0 + math.cos(th0) * s.xy[:, 0] - math.sin(th0) * s.xy[:, 1]
     ay = y0 + math.sin(th0) * s.xy[:, 0] + math.cos(th0) * s.xy[:, 1]
-    np.testing.assert_allclose(ax, [r[3] for r in rows], atol=1e-9)
-    np.testing.assert_allclose(ay, [r[4] for r in rows], atol=1e-9)
+    np.testing.assert_allclose(ax, [r[3] for r in rows], atol=1e-6)  # samples at micrometre precision
+    np.testing.assert_allclose(ay, [r[4] for r in rows], atol=1e-6)
+
+
+def test_samples_hold_exactly_what_trajectories_dat_reads_back(tmp_path) -> None:
+    from flowfl import rundir
+
+    rec = Recorder(observer=2, length=100)
+    rng = np.random.default_rng(3)
+    out = []
+    for step, pose in enumerate(driving_poses(100)):
+        out += rec.observe(step, pose, [seen(7, pose, (1.0 + rng.normal(0, 0.01), -0.3 + rng.normal(0, 0.01)))])
+    (s,) = out
+    path = tmp_path / "trajectories.dat"
+    with rundir.TrajectoryWriter(path) as w:
+        w.write(s)
+    (back,) = rundir.read_trajectories(path)
+    assert back.xy.tobytes() == s.xy.tobytes(), "a replay must train on the very values the robot trained on"
