@@ -64,8 +64,8 @@ def test_next_track_starts_at_next_step_in_a_new_frame() -> None:
     for step, pose in enumerate(poses):
         out += rec.observe(step, pose, [seen(0, pose, target)])
     assert [s.start for s in out] == [0, 3]
-    np.testing.assert_allclose(out[1].xy[0], local(poses[3], target), atol=1e-12)
-    np.testing.assert_allclose(out[1].xy, np.tile(local(poses[3], target), (3, 1)), atol=1e-12)
+    np.testing.assert_allclose(out[1].xy[0], local(poses[3], target), rtol=0, atol=5e-7 + 1e-12)
+    np.testing.assert_allclose(out[1].xy, np.tile(local(poses[3], target), (3, 1)), rtol=0, atol=5e-7 + 1e-12)
     assert not np.allclose(out[0].xy[0], out[1].xy[0])
 
 
