@@ -191,3 +191,25 @@ def test_constant_velocity_hand_values_and_bad_k() -> None:
 def test_intervals() -> None:
     np.testing.assert_array_equal(intervals([500, 948, 1305]), [500, 448, 357])
     assert intervals([]).size == 0
+
+
+def test_linear_fit_is_exact_on_straight_lines_and_averages_noise_out():
+    from flowfl.core.metrics import best_line_window, constant_velocity, linear_fit
+
+    rng = np.random.default_rng(0)
+    t = np.arange(80, dtype=np.float64)
+    v = rng.normal(0, 0.01, (200, 1, 2))
+    x0 = rng.normal(0, 1, (200, 1, 2))
+    track = x0 + v * t[None, :, None]
+    obs, true = track[:, :32], track[:, 32:]
+    for k in (2, 10, 32):
+        np.testing.assert_allclose(linear_fit(obs, k, 48), true, atol=1e-12)
+    noisy = obs + rng.normal(0, 0.01, obs.shape)
+    # With sensing noise a 31-point line beats the velocity of the last displacement by far.
+    line = ade(linear_fit(noisy, 31, 48), true).mean
+    cv1 = ade(constant_velocity(noisy, 1, 48), true).mean
+    assert line < cv1 / 5
+    k, ades = best_line_window(noisy, true)
+    assert k >= 20 and ades.shape == (31,)
+    with pytest.raises(ValueError):
+        linear_fit(obs, 1, 48)

@@ -6,8 +6,8 @@ import subprocess
 
 import numpy as np
 import pytest
-
 from conftest import flowfl
+
 from flowfl import rundir
 from flowfl.eval import replay
 

@@ -6,7 +6,6 @@ import json
 import subprocess
 
 import pytest
-
 from conftest import flowfl
 
 pytestmark = pytest.mark.e2e

@@ -134,6 +134,40 @@ def best_velocity_window(observed: np.ndarray, true: np.ndarray) -> tuple[int, n
     return int(np.flatnonzero(ades <= ades.min() + 1e-12)[0]) + 1, ades
 
 
+def linear_fit(observed: np.ndarray, k: int, predicted: int) -> np.ndarray:
+    """Extrapolate the least-squares straight line through the last `k` observed positions.
+
+    Constant velocity from one displacement is as noisy as the sensing (N(0, 0.01) m per
+    coordinate); a line fitted to k points averages that noise out both in the velocity and in
+    the starting point (the fitted position at the last observed step, not the noisy reading).
+    Prediction t = 1..predicted is a + b * t with (a, b) the fit over t = -(k-1)..0.
+    """
+    x = _observed(observed)
+    if not 2 <= k <= x.shape[1]:
+        raise ValueError(f"k must be in 2..{x.shape[1]} for {x.shape[1]} observed steps, got {k}")
+    ts = np.arange(-(k - 1), 1, dtype=np.float64)
+    tc = ts - ts.mean()
+    pts = x[:, -k:, :]
+    mean = pts.mean(axis=1)
+    slope = np.einsum("t,ntc->nc", tc, pts) / (tc @ tc)
+    at_last = mean + slope * (0.0 - ts.mean())
+    t = np.arange(1, predicted + 1, dtype=np.float64)[None, :, None]
+    return at_last[:, None, :] + t * slope[:, None, :]
+
+
+def best_line_window(observed: np.ndarray, true: np.ndarray) -> tuple[int, np.ndarray]:
+    """Choose k of `linear_fit` by minimum ADE on (observed, true); return (k, ADE per k from k = 2).
+
+    Ties (within 1e-12 m) go to the smaller k. Use training samples only.
+    """
+    x = _observed(observed)
+    y = np.asarray(true, dtype=np.float64)
+    if x.shape[0] == 0:
+        raise ValueError("no sample to choose k on")
+    ades = np.array([ade(linear_fit(x, k, y.shape[1]), y).mean for k in range(2, x.shape[1] + 1)])
+    return int(np.flatnonzero(ades <= ades.min() + 1e-12)[0]) + 2, ades
+
+
 def intervals(steps: Sequence[int]) -> np.ndarray:
     """Steps between consecutive events, the first from step 0: (len(steps),) int64."""
     s = np.asarray(steps, dtype=np.int64)

@@ -38,6 +38,8 @@ STEPS_PER_S = 10
 #: Names of the kinematic baselines in eval.json and predictions.npz.
 CONSTANT_VELOCITY = "constant_velocity"
 ZERO_VELOCITY = "zero_velocity"
+LINEAR_FIT = "linear_fit"
+"""Least-squares line through the last k observed positions, extrapolated (k chosen on training data)."""
 
 
 @dataclass(frozen=True)
@@ -186,6 +188,8 @@ def evaluate(run_dir: Path, test_dir: Path | None = None, out: Path | None = Non
         scored.append(score(name, predict_with(m, x), y, kind="model", model=m.model, round=m.round,
                             hidden=m.hidden))
     scored.append(score(CONSTANT_VELOCITY, metrics.constant_velocity(x, k, PREDICTED), y, kind="baseline", k=k))
+    line_k, _line_ades = metrics.best_line_window(tx, ty)
+    scored.append(score(LINEAR_FIT, metrics.linear_fit(x, line_k, PREDICTED), y, kind="baseline", k=line_k))
     scored.append(score(ZERO_VELOCITY, metrics.zero_velocity(x, PREDICTED), y, kind="baseline"))
 
     no_model = None

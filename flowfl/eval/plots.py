@@ -25,7 +25,7 @@ BARRIER_PNG = "barrier.png"
 TRAJECTORIES_PNG = "trajectories.png"
 
 _COLOURS = {"final_model": "tab:blue", "centralized_model": "tab:green", "constant_velocity": "tab:orange",
-            "zero_velocity": "tab:purple"}
+            "zero_velocity": "tab:purple", "linear_fit": "tab:brown"}
 _OTHER = ["tab:red", "tab:brown", "tab:pink", "tab:olive", "tab:cyan"]
 
 

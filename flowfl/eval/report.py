@@ -182,7 +182,8 @@ def table4(plan, res: Results, behavior: str, k: int, model: str) -> str:
                     i = _paper_index(c.q_f, c.quota)
                     refs.append("{:.2f} ± {:.2f}".format(*ref[metric][mode][i]) if i is not None else "-")
                 rows.append(f"| *paper* | *{MODE_NAMES[mode]}* | " + " | ".join(f"*{v}*" for v in refs) + " |")
-        for name, label in (("constant_velocity", "constant velocity"), ("zero_velocity", "zero velocity")):
+        for name, label in (("constant_velocity", "constant velocity"), ("linear_fit", "least-squares line"),
+                            ("zero_velocity", "zero velocity")):
             rows.append(f"| {metric.upper()} (m) | {label} | "
                         + " | ".join(_pm(res.baseline(c, name), metric) for c in cells) + " |")
     return "\n".join(rows)
@@ -190,18 +191,22 @@ def table4(plan, res: Results, behavior: str, k: int, model: str) -> str:
 
 def targets(plan, res: Results) -> str:
     """The issue's targets, per dataset: better model vs constant velocity, Flow-FL vs centralized."""
-    lines = ["| dataset | model | (q_F, quota) | Flow-FL ADE | C ADE | Flow-FL / C | CV ADE | model / CV |",
-             "|---|---|---|---|---|---|---|---|"]
+    lines = ["| dataset | model | (q_F, quota) | Flow-FL ADE | C ADE | Flow-FL / C | CV ADE | model / CV "
+             "| line ADE | model / line |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for c in plan.cells:
         f = res.predictor(c, "flowfl")
         ce = res.predictor(c, "centralized")
         cv = res.baseline(c, "constant_velocity")
+        line = res.baseline(c, "linear_fit")
         if not f:
             continue
         ratio_c = f"{f['ade'] / ce['ade']:.2f}" if ce else "-"
         ratio_cv = f"{f['ade'] / cv['ade']:.2f}" if cv else "-"
+        ratio_line = f"{f['ade'] / line['ade']:.2f}" if line else "-"
         lines.append(f"| {c.dataset} | {c.model} | ({c.q_f:g}, {c.quota}) | {f['ade']:.3f} | "
-                     f"{_f(ce['ade'] if ce else None)} | {ratio_c} | {_f(cv['ade'] if cv else None)} | {ratio_cv} |")
+                     f"{_f(ce['ade'] if ce else None)} | {ratio_c} | {_f(cv['ade'] if cv else None)} | {ratio_cv} "
+                     f"| {_f(line['ade'] if line else None)} | {ratio_line} |")
     return "\n".join(lines)
 
 
