@@ -61,7 +61,7 @@ def test_evaluate_a_learning_run(runs, tmp_path) -> None:
     test, start = _test_samples(learn)
     assert report["test_period"]["start_step"] == start == math.ceil(0.8 * STEPS)
     assert report["n_test"] == len(test) > 0 and report["no_model"] is None
-    assert set(report["predictors"]) == {"final_model", "constant_velocity", "zero_velocity"}
+    assert set(report["predictors"]) == {"final_model", "constant_velocity", "linear_fit", "zero_velocity"}
     for e in report["predictors"].values():
         assert e["n"] == len(test)
         assert all(math.isfinite(e[f]) and e[f] >= 0 for f in ("ade", "ade_std", "fde", "fde_std"))
@@ -110,7 +110,7 @@ def test_evaluate_on_another_runs_test_period_and_a_run_without_model(runs, tmp_
     assert cli.main(["evaluate", str(plain), "--out", str(tmp_path / "plain")]) == 0
     assert "no model: the run did not learn" in capsys.readouterr().out
     report = json.loads((tmp_path / "plain" / rundir.EVAL_JSON).read_text())
-    assert set(report["predictors"]) == {"constant_velocity", "zero_velocity"}
+    assert set(report["predictors"]) == {"constant_velocity", "linear_fit", "zero_velocity"}
     assert report["rounds"] == [] and report["stopping"] is None
     for png in PNGS:
         assert (tmp_path / "plain" / png).exists()
