@@ -229,3 +229,71 @@ def test_rounds_follow_each_other_on_a_line():
         exchange(replicas)
     assert {b.current_round(quorum) for b in barriers} == {2}
     assert all(b.ready(2) == frozenset({2, 3, 4}) for b in barriers)
+
+
+# -- cached reads equal recomputed ones -----------------------------------------------------
+
+cache_keys = st.sampled_from(
+    [barrier_key(r, j) for r in (1, 2, 3, 4) for j in (0, 1, 2, 3)]
+    + [weights_key(r, j) for r in (1, 2, 3) for j in (0, 1, 2, 3)]
+    + ["barrier/01/1", "barrier/2/x", "barrier/2/3/4", "barrier/5", "other/1"])
+cache_ops = st.lists(
+    st.one_of(
+        st.tuples(st.just("put"), cache_keys, st.sampled_from([READY, b"0"])),
+        st.tuples(st.just("receive"), cache_keys, st.sampled_from([READY, b"0"]), st.integers(1, 4),
+                  st.integers(0, 3)),
+        st.tuples(st.just("mark"), st.integers(1, 5)),
+        st.tuples(st.just("prune"), st.integers(1, 5)),
+        st.tuples(st.just("forget"), cache_keys),
+    ),
+    max_size=50,
+)
+
+
+def _recomputed(vs: Stigmergy, quorum: int) -> tuple:
+    """Ready lists, known rounds, current round and complete rounds from a scan of every entry."""
+    snap = vs.snapshot()
+    ready: dict[int, set[int]] = {}
+    known: set[int] = set()
+    for key, entry in snap.items():
+        under = parse_barrier_key(key[: key.rfind("/") + 1] + "0")  # any key right under barrier/r/
+        if under is not None:
+            known.add(under[0])
+        parsed = parse_barrier_key(key)
+        if parsed is not None:
+            if entry.value == READY:
+                ready.setdefault(parsed[0], set()).add(parsed[1])
+    current = max((r for r, robots in ready.items() if len(robots) >= quorum), default=NO_ROUND)
+    complete = {r: all(weights_key(r, j) in snap for j in ready.get(r, ())) for r in range(1, 6)}
+    return ({r: frozenset(ready.get(r, ())) for r in range(1, 6)}, sorted(known), current, complete)
+
+
+@given(cache_ops, st.integers(1, 3))
+@settings(max_examples=300, deadline=None)
+def test_cached_barrier_reads_equal_a_scan_under_any_operations(operations, quorum):
+    from flowfl.core.vs_board import StigmergyBoard
+
+    board = StigmergyBoard(2, 4, quorum / 4, 1)
+    vs, b = board.vs, board.barrier
+    for op in operations:
+        if op[0] == "put":
+            vs.put(op[1], op[2])
+        elif op[0] == "receive":
+            vs.receive(Put(op[1], op[2], op[3], op[4]))
+        elif op[0] == "mark":
+            b.mark_ready(op[1])
+        elif op[0] == "prune":
+            b.prune_before(op[1])
+        else:
+            vs.forget(lambda k, key=op[1]: k == key)
+        ready, known, current, complete = _recomputed(vs, board.quorum)
+        assert {r: b.ready(r) for r in range(1, 6)} == ready
+        assert b.known_rounds() == known
+        assert b.last_known_round() == (known[-1] if known else NO_ROUND)
+        assert b.current_round(board.quorum) == current
+        assert b.next_round(board.quorum) == current + 1
+        assert {r: board.complete(r) for r in range(1, 6)} == complete
+        assert all(board.started(r) == (len(ready[r]) >= board.quorum) for r in range(1, 6))
+        # A fresh reader over the same replica (no cache) agrees too.
+        fresh = Barrier(vs)
+        assert {r: fresh.ready(r) for r in range(1, 6)} == ready

@@ -304,3 +304,41 @@ def test_trainer_rejects_bad_input() -> None:
     with pytest.raises(ValueError):
         trainer.train_epoch(w[:-1], X, Y, 0)
     assert torch.get_num_threads() == 1
+
+
+def _torch_optim_epoch(trainer: Trainer, weights, X, Y, epoch_seed: int, steps: int | None, foreach: bool):
+    """The local epoch written with torch.optim.RMSprop and numpy indexing (the reference)."""
+    from flowfl.core.model import RMSPROP_EPSILON, RMSPROP_RHO, flatten, load_flat
+
+    net = trainer.model
+    opt = torch.optim.RMSprop(net.parameters(), lr=trainer.lr, alpha=RMSPROP_RHO, eps=RMSPROP_EPSILON,
+                              foreach=foreach)
+    x, y = torch.from_numpy(X), torch.from_numpy(Y)
+    load_flat(net, weights)
+    rng = np.random.default_rng([trainer.seed, epoch_seed])
+    generator = torch.Generator().manual_seed(int(rng.integers(2**62)))
+    net.train()
+    total, seen = 0.0, 0
+    for idx in trainer._batches(rng, len(X), steps):
+        opt.zero_grad(set_to_none=True)
+        loss = torch.nn.MSELoss()(net(x[idx], generator=generator), y[idx])
+        loss.backward()
+        opt.step()
+        total += loss.item() * len(idx)
+        seen += len(idx)
+    return flatten(net), total / seen
+
+
+@pytest.mark.parametrize("kind", ["paper", "delta"])
+def test_the_epoch_equals_torch_rmsprop_bit_for_bit(kind: str) -> None:
+    """The hand-written RMSProp step is torch.optim.RMSprop's, in both of its implementations."""
+    X, Y = windows(_line_samples(23, seed=5))
+    w = initial_weights(3, kind=kind)
+    for foreach in (False, True):
+        ours, ref = Trainer(kind, 16, 1e-2, 8, seed=6), Trainer(kind, 16, 1e-2, 8, seed=6)
+        a = b = w
+        for epoch, steps in enumerate((None, 23, 7, 40)):
+            a, loss_a = ours.train_epoch(a, X, Y, epoch_seed=epoch, steps=steps)
+            b, loss_b = _torch_optim_epoch(ref, b, X, Y, epoch, steps, foreach)
+            assert a.tobytes() == b.tobytes() and loss_a == loss_b, (foreach, epoch)
+        assert a.tobytes() != w.tobytes()

@@ -399,3 +399,57 @@ def test_prefix_reads_equal_a_scan_of_every_key(keys_, prefix, forgotten):
     alive = sorted({k for k in keys_ if not (forgotten and k.startswith(forgotten))})
     assert list(vs.items(prefix)) == [k for k in alive if k.startswith(prefix)]
     assert list(vs.snapshot()) == alive
+
+
+# -- change stamps and the parent index (what the barrier's caches rely on) ---------------
+
+stamp_keys = st.sampled_from(["a/1", "a/2", "a/b/1", "b/1", "b/2", "ab/1", "c", "a/", "/x"])
+stamp_ops = st.lists(
+    st.one_of(
+        st.tuples(st.just("put"), stamp_keys, st.sampled_from([b"x", b"y"])),
+        st.tuples(st.just("receive"), stamp_keys, st.integers(1, 6), st.integers(0, 3)),
+        st.tuples(st.just("prune"), st.sampled_from(["a/", "b/", "a/b", "c", "", "zz"])),
+        st.tuples(st.just("read"), st.sampled_from(["", "a/", "a/b/", "b/", "a", "ab/", "zz/"])),
+    ),
+    max_size=40,
+)
+
+
+@given(stamp_ops)
+@settings(max_examples=300, deadline=None)
+def test_change_stamps_move_exactly_when_entries_under_a_parent_change(operations):
+    vs = Stigmergy(1)
+    parents_of = ("", "a/", "a/b/", "b/", "ab/", "/", "zz/")
+
+    def state():
+        snap = vs.snapshot()
+        return ({p: {k: e for k, e in snap.items() if k[: k.rfind("/") + 1] == p} for p in parents_of},
+                sorted({k[: k.rfind("/") + 1] for k in snap}))
+
+    for op in operations:
+        before, parents_before = state()
+        stamps = {p: vs.changed(p) for p in parents_of}
+        layout = vs.layout()
+        if op[0] == "put":
+            vs.put(op[1], op[2])
+        elif op[0] == "receive":
+            vs.receive(Put(op[1], b"r", op[2], op[3]))
+        elif op[0] == "prune":
+            vs.prune(op[1])
+        else:
+            prefix = op[1]
+            snap = vs.snapshot()
+            held = {k[: k.rfind("/") + 1] for k in snap}
+            assert vs.parents(prefix) == sorted(p for p in held if p.startswith(prefix))
+            assert list(vs.items(prefix)) == [k for k in snap if k.startswith(prefix)]
+            assert vs.announce(prefix) == len([k for k in snap if k.startswith(prefix)])
+        after, parents_after = state()
+        for p in parents_of:
+            if after[p] != before[p]:
+                assert vs.changed(p) != stamps[p], p
+            else:
+                assert vs.changed(p) == stamps[p], p
+            assert set(vs.keys_under(p)) == set(after[p])
+        if parents_after != parents_before:
+            assert vs.layout() != layout
+        assert vs.parents() == parents_after

@@ -14,6 +14,11 @@ its replica holds at least `quorum` ready robots.
   for `next_round` = current round + 1. Rounds are numbered from 1.
 
 Every stigmergy key flowfl uses (barrier and model weights) is built and parsed here.
+
+The barrier is read every control step (has the round started, which round is current), so it
+caches each round's ready list and the known rounds against the replica's change stamps
+(`Stigmergy.changed`, `Stigmergy.layout`): a read costs O(1) until a key under the round's prefix
+changes, and the ready list is then recomputed from that round's keys only.
 """
 
 from __future__ import annotations
@@ -139,6 +144,10 @@ class Barrier:
 
     def __init__(self, stigmergy: Stigmergy) -> None:
         self.stigmergy = stigmergy
+        # round -> (its prefix, `changed` stamp of the prefix, ready robots at that stamp)
+        self._ready: dict[int, tuple[str, int, frozenset[RobotId]]] = {}
+        # (`layout` stamp, known rounds ascending at that stamp)
+        self._known: tuple[int, tuple[int, ...]] = (-1, ())
 
     @property
     def robot(self) -> RobotId:
@@ -156,13 +165,25 @@ class Barrier:
 
     def ready(self, round: int) -> frozenset[RobotId]:
         """Return the robots the local replica holds as ready for `round` (the learners)."""
-        prefix = barrier_prefix(round)
-        robots = set()
-        for key, entry in self.stigmergy.items(prefix).items():
+        cached = self._ready.get(round) if type(round) is int else None
+        if cached is not None:
+            prefix, stamp, robots = cached
+            if self.stigmergy.changed(prefix) == stamp:
+                return robots
+        else:
+            prefix = barrier_prefix(round)
+        vs = self.stigmergy
+        stamp = vs.changed(prefix)
+        found = set()
+        for key in vs.keys_under(prefix):
             parsed = parse_barrier_key(key)
-            if parsed is not None and entry.value == READY:
-                robots.add(parsed[1])
-        return frozenset(robots)
+            if parsed is not None:
+                entry = vs.peek(key)
+                if entry is not None and entry.value == READY:
+                    found.add(parsed[1])
+        robots = frozenset(found)
+        self._ready[round] = (prefix, stamp, robots)
+        return robots
 
     def reached(self, round: int, quorum: int) -> bool:
         """Tell whether the local replica holds at least `quorum` robots ready for `round`."""
@@ -179,16 +200,27 @@ class Barrier:
 
     def known_rounds(self) -> list[int]:
         """The rounds the local replica holds barrier keys for, ascending (cheap: no entry read)."""
-        out = []
-        for parent in self.stigmergy.parents(f"{BARRIER}/"):
-            parsed = parse_barrier_key(parent + "0")
-            if parsed is not None:
-                out.append(parsed[0])
-        return sorted(out)
+        return list(self._known_rounds())
+
+    def last_known_round(self) -> int:
+        """The highest round the local replica holds barrier keys for, or NO_ROUND."""
+        rounds = self._known_rounds()
+        return rounds[-1] if rounds else NO_ROUND
+
+    def _known_rounds(self) -> tuple[int, ...]:
+        layout = self.stigmergy.layout()
+        if self._known[0] != layout:
+            out = []
+            for parent in self.stigmergy.parents(f"{BARRIER}/"):
+                parsed = parse_barrier_key(parent + "0")
+                if parsed is not None:
+                    out.append(parsed[0])
+            self._known = (layout, tuple(sorted(out)))
+        return self._known[1]
 
     def current_round(self, quorum: int) -> int:
         """Return the highest round whose quorum the local replica holds, or NO_ROUND."""
-        for r in reversed(self.known_rounds()):
+        for r in reversed(self._known_rounds()):
             if len(self.ready(r)) >= quorum:
                 return r
         return NO_ROUND
@@ -202,6 +234,8 @@ class Barrier:
 
         Keep `round` at most the current round, or the current round is lost with its keys.
         """
+        for r in [r for r in self._ready if r < round]:
+            del self._ready[r]
         return self.stigmergy.forget(lambda key: _older(key, round))
 
 

@@ -40,6 +40,7 @@ from functools import cache
 import numpy as np
 import torch
 from torch import nn
+from torch.nn import functional as F
 
 from flowfl.config import LEARNING_MODELS
 from flowfl.wire.messages import Sample
@@ -224,10 +225,13 @@ def flatten(model: nn.Module) -> np.ndarray:
     return np.concatenate(parts).astype(np.float32, copy=False)
 
 
-def load_flat(model: nn.Module, flat: np.ndarray) -> None:
-    """Copy a flat vector into a model's parameters; raise ValueError if its size is wrong."""
+def load_flat(model: nn.Module, flat: np.ndarray, spec: WeightSpec | None = None) -> None:
+    """Copy a flat vector into a model's parameters; raise ValueError if its size is wrong.
+
+    `spec` is the model's `WeightSpec` if the caller holds it (read from the model otherwise).
+    """
     flat = np.asarray(flat)
-    WeightSpec.of(model).check(flat)
+    (spec or WeightSpec.of(model)).check(flat)
     source = torch.from_numpy(np.ascontiguousarray(flat, dtype=np.float32))
     offset = 0
     with torch.no_grad():
@@ -365,10 +369,8 @@ class Trainer:
         self.steps = steps
         self.model = build(kind, hidden=hidden, dropout=dropout)
         self.spec = WeightSpec.of(self.model)
-        self._optimizer = torch.optim.RMSprop(
-            self.model.parameters(), lr=lr, alpha=RMSPROP_RHO, eps=RMSPROP_EPSILON
-        )
-        self._loss = nn.MSELoss()
+        self._params = list(self.model.parameters())
+        self._square_avg = [torch.zeros_like(p) for p in self._params]
 
     def train_epoch(
         self, weights_flat: np.ndarray, train_X: np.ndarray, train_Y: np.ndarray, epoch_seed: int,
@@ -387,22 +389,30 @@ class Trainer:
             raise ValueError("cannot train on zero samples")
         if epoch_seed < 0:
             raise ValueError(f"epoch_seed must be non-negative, got {epoch_seed}")
-        load_flat(self.model, weights_flat)
-        self._optimizer.state.clear()
+        load_flat(self.model, weights_flat, self.spec)
+        params, square_avg = self._params, self._square_avg
+        for s in square_avg:  # a fresh optimizer state every epoch
+            s.zero_()
         rng = np.random.default_rng([self.seed, epoch_seed])
         generator = torch.Generator().manual_seed(int(rng.integers(2**62)))
         self.model.train()
-        total, seen = 0.0, 0
         if steps is not None and steps < 1:
             raise ValueError(f"steps must be positive or None, got {steps}")
+        losses, sizes = [], []
         for idx in self._batches(rng, n, self.steps if steps is None else steps):
-            xb, yb = x[idx], y[idx]
-            self._optimizer.zero_grad(set_to_none=True)
-            loss = self._loss(self.model(xb, generator=generator), yb)
+            batch = torch.from_numpy(idx)
+            xb, yb = x.index_select(0, batch), y.index_select(0, batch)
+            for p in params:
+                p.grad = None
+            loss = F.mse_loss(self.model(xb, generator=generator), yb)
             loss.backward()
-            self._optimizer.step()
-            total += loss.item() * len(idx)
-            seen += len(idx)
+            _rmsprop_step(params, square_avg, self.lr)
+            losses.append(loss.detach())
+            sizes.append(len(idx))
+        total, seen = 0.0, 0
+        for value, size in zip(torch.stack(losses).tolist(), sizes, strict=True):
+            total += value * size
+            seen += size
         return flatten(self.model), total / seen
 
     def evaluate(self, weights_flat: np.ndarray, X: np.ndarray, Y: np.ndarray) -> float:
@@ -410,10 +420,10 @@ class Trainer:
         x, y = self._tensors(X, Y)
         if x.shape[0] == 0:
             return float("nan")
-        load_flat(self.model, weights_flat)
+        load_flat(self.model, weights_flat, self.spec)
         self.model.eval()
         with torch.inference_mode():
-            return float(self._loss(self.model(x), y).item())
+            return float(F.mse_loss(self.model(x), y).item())
 
     def _batches(self, rng: np.random.Generator, n: int, steps: int | None) -> list[np.ndarray]:
         """Index batches of one epoch: seeded shuffled passes, cut to `steps` if set."""
@@ -437,6 +447,23 @@ class Trainer:
         if y.shape != expected:
             raise ValueError(f"Y must have shape {expected}, got {y.shape}")
         return x, torch.from_numpy(np.ascontiguousarray(y))
+
+
+def _rmsprop_step(params: list[nn.Parameter], square_avg: list[torch.Tensor], lr: float) -> None:
+    """One RMSProp step (rho `RMSPROP_RHO`, epsilon `RMSPROP_EPSILON`, no momentum, not centred).
+
+    torch.optim.RMSprop's update, the same tensor operations in the same order (its foreach
+    implementation; the per-tensor one runs the same kernels), without the optimizer's per-step
+    Python bookkeeping: s = rho * s + (1 - rho) * g * g; p -= lr * g / (sqrt(s) + epsilon).
+    The weights are bit-identical (tests/test_model.py compares them with torch's).
+    """
+    with torch.no_grad():
+        grads = [p.grad for p in params]
+        torch._foreach_mul_(square_avg, RMSPROP_RHO)
+        torch._foreach_addcmul_(square_avg, grads, grads, value=1 - RMSPROP_RHO)
+        avg = torch._foreach_sqrt(square_avg)
+        torch._foreach_add_(avg, RMSPROP_EPSILON)
+        torch._foreach_addcdiv_(params, grads, avg, value=-lr)
 
 
 class Predictor:

@@ -25,10 +25,15 @@ neighbours answer what they hold newer.
 
 Pruning (`forget`, `prune`) is local: it does not propagate, and a forgotten key comes back if a
 neighbour sends it again.
+
+Readers that derive something from the entries under a parent (the barrier's ready list of a
+round) cache it against `changed(parent)`, a stamp that moves whenever an entry under that parent
+is stored or dropped, and against `layout()`, which moves whenever a parent appears or vanishes.
 """
 
 from __future__ import annotations
 
+from bisect import bisect_left
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 
@@ -195,6 +200,13 @@ class Stigmergy:
         # Keys grouped by their parent ("barrier/3/" for "barrier/3/7"): prefix reads in
         # O(keys under it), not O(all keys) — a replica holds thousands after a long run.
         self._by_parent: dict[str, set[str]] = {}
+        # Change stamps (one counter for the replica): the last change under each parent, and
+        # the last time a parent appeared or vanished; `_sorted_parents` is valid at `_layout`.
+        self._stamp = 0
+        self._changed: dict[str, int] = {}
+        self._layout = 0
+        self._sorted_parents: list[str] = []
+        self._sorted_at = 0
         for key, entry in (entries or {}).items():
             self._store(key, entry)
         self._queue: dict[str, Message] = {}
@@ -230,9 +242,10 @@ class Stigmergy:
 
     def announce(self, prefix: str = "") -> int:
         """Queue a `Put` of every local entry under `prefix` (e.g. on meeting new neighbours)."""
-        keys = [k for k in self._entries if k.startswith(prefix)]
+        keys = self._keys(prefix)
+        entries = self._entries
         for key in keys:
-            self._queue_put(key, self._entries[key])
+            self._queue_put(key, entries[key])
         return len(keys)
 
     # -- network ----------------------------------------------------------------------------
@@ -282,20 +295,59 @@ class Stigmergy:
 
     def items(self, prefix: str = "") -> dict[str, Entry]:
         """Return the local entries whose key starts with `prefix`, ordered by key."""
-        if not prefix or prefix.endswith("/"):
-            keys = [k for parent in self.parents(prefix) for k in self._by_parent[parent]]
-        else:
-            keys = [k for k in self._entries if k.startswith(prefix)]
-        return {k: self._entries[k] for k in sorted(keys)}
+        entries = self._entries
+        return {k: entries[k] for k in sorted(self._keys(prefix))}
 
     def parents(self, prefix: str = "") -> list[str]:
         """The parents ("a/b/" of "a/b/c") of local keys that start with `prefix`, sorted."""
-        return sorted(p for p in self._by_parent if p.startswith(prefix))
+        ordered = self._parents_sorted()
+        out = []
+        for i in range(bisect_left(ordered, prefix), len(ordered)):
+            parent = ordered[i]
+            if not parent.startswith(prefix):
+                break
+            out.append(parent)
+        return out
+
+    def keys_under(self, parent: str) -> frozenset[str] | set[str]:
+        """The local keys whose parent is exactly `parent` ("a/b/"), unordered; do not modify."""
+        return self._by_parent.get(parent, _NO_KEYS)
+
+    def changed(self, parent: str) -> int:
+        """A stamp of the entries under `parent`: it moves whenever one is stored or dropped.
+
+        Equal stamps at two reads mean no entry whose parent is `parent` changed in between.
+        """
+        return self._changed.get(parent, 0)
+
+    def layout(self) -> int:
+        """A stamp of the set of parents: it moves whenever a parent appears or vanishes."""
+        return self._layout
+
+    def _keys(self, prefix: str) -> list[str]:
+        """The local keys that start with `prefix`, unordered (through the parent index)."""
+        if not prefix or prefix.endswith("/"):
+            by_parent = self._by_parent
+            return [k for parent in self.parents(prefix) for k in by_parent[parent]]
+        return [k for k in self._entries if k.startswith(prefix)]
+
+    def _parents_sorted(self) -> list[str]:
+        if self._sorted_at != self._layout:
+            self._sorted_parents = sorted(self._by_parent)
+            self._sorted_at = self._layout
+        return self._sorted_parents
 
     def _store(self, key: str, entry: Entry) -> None:
+        parent = _parent(key)
+        self._stamp += 1
         if key not in self._entries:
-            self._by_parent.setdefault(_parent(key), set()).add(key)
+            siblings = self._by_parent.get(parent)
+            if siblings is None:
+                self._by_parent[parent] = siblings = set()
+                self._layout = self._stamp
+            siblings.add(key)
         self._entries[key] = entry
+        self._changed[parent] = self._stamp
 
     def forget(self, predicate: Callable[[str], bool]) -> int:
         """Drop the local entries (and queued messages) whose key satisfies `predicate`.
@@ -309,8 +361,12 @@ class Stigmergy:
             parent = _parent(key)
             siblings = self._by_parent[parent]
             siblings.discard(key)
+            self._stamp += 1
+            self._changed[parent] = self._stamp
             if not siblings:
                 del self._by_parent[parent]
+                del self._changed[parent]  # `changed` answers 0 for it, as before it existed
+                self._layout = self._stamp
         for key in [k for k in self._queue if predicate(k)]:
             del self._queue[key]
         return len(dropped)
@@ -343,6 +399,9 @@ class Stigmergy:
         if hook is None:
             return higher_writer
         return lambda local, remote: hook(key, local, remote)
+
+
+_NO_KEYS: frozenset[str] = frozenset()
 
 
 def _parent(key: str) -> str:

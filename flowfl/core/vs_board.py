@@ -58,6 +58,10 @@ class StigmergyBoard:
         self.vs = Stigmergy(robot)
         self.barrier = Barrier(self.vs)
         self._neighbours: frozenset[int] = frozenset()
+        self._neighbour_views: tuple = ()
+        """The `view.neighbours` that `_neighbours` was read from (a replay passes the same one)."""
+        self._complete: tuple[int, int, int, bool] = (0, -1, -1, False)
+        """(round, barrier stamp, weights stamp, complete) of the last `complete` answer."""
         self.malformed = 0
         self.rejected_updates = 0
         self.rejections: dict[str, int] = {}
@@ -65,19 +69,24 @@ class StigmergyBoard:
     # ---------------------------------------------------------------- radio
 
     def receive(self, step: Step, view: View, inbox: list[Packet], completed: int) -> None:
-        seen: set[bytes] = set()
-        for p in inbox:
-            if p.payload in seen:
-                continue  # the same entry from another neighbour: receiving it again is a no-op
-            seen.add(p.payload)
-            try:
-                msg = codec.decode_vs(p.payload)
-            except MessageError as exc:
-                self.malformed += 1
-                log.warning("dropped a malformed stigmergy payload from robot %d: %s", p.sender, exc)
-                continue
-            self.vs.receive(msg)
-        neighbours = frozenset(n.id for n in view.neighbours)
+        if inbox:
+            seen: set[bytes] = set()
+            for p in inbox:
+                if p.payload in seen:
+                    continue  # the same entry from another neighbour: receiving it again is a no-op
+                seen.add(p.payload)
+                try:
+                    msg = codec.decode_vs(p.payload)
+                except MessageError as exc:
+                    self.malformed += 1
+                    log.warning("dropped a malformed stigmergy payload from robot %d: %s", p.sender, exc)
+                    continue
+                self.vs.receive(msg)
+        if view.neighbours is self._neighbour_views:
+            neighbours = self._neighbours
+        else:
+            neighbours = frozenset(n.id for n in view.neighbours)
+            self._neighbour_views = view.neighbours
         if neighbours - self._neighbours:
             self.vs.announce(barrier_prefix(completed + 1))
         if step % ANNOUNCE_PERIOD == 0:
@@ -99,9 +108,8 @@ class StigmergyBoard:
                 for j in sorted(ready_q):
                     if self.vs.peek(weights_key(q, j)) is None:
                         self.vs.get(weights_key(q, j))
-        ready = self.barrier.ready(r)
-        rounds = self.barrier.known_rounds()
-        if rounds and rounds[-1] > r:
+        if self.barrier.last_known_round() > r:
+            ready = self.barrier.ready(r)
             for j in range(self.k):
                 if j not in ready:
                     self.vs.get(barrier_key(r, j))
@@ -135,7 +143,15 @@ class StigmergyBoard:
 
     def complete(self, r: int) -> bool:
         ready = self.barrier.ready(r)
-        return all(self.vs.peek(weights_key(r, j)) is not None for j in ready)
+        wprefix = weights_prefix(r)
+        stamps = (self.vs.changed(barrier_prefix(r)), self.vs.changed(wprefix))
+        last = self._complete
+        if last[0] == r and last[1:3] == stamps:
+            return last[3]
+        held = self.vs.keys_under(wprefix)
+        done = all(weights_key(r, j) in held for j in ready)
+        self._complete = (r, *stamps, done)
+        return done
 
     def updates(self, r: int) -> dict[RobotId, Update]:
         """The decodable updates of round r in this replica (validity is checked by `aggregate`)."""

@@ -33,7 +33,7 @@ from flowfl.core.radio import Radio
 from flowfl.core.scheduling import InlineJob, RoundScheduler, digest
 from flowfl.errors import ConfigError, RunDirError
 from flowfl.wire import codec
-from flowfl.wire.messages import Neighbour, RoundRecord, Sample, View
+from flowfl.wire.messages import Neighbour, RoundRecord, Sample, Sensors, View
 
 log = logging.getLogger("flowfl.replay")
 
@@ -190,6 +190,14 @@ def run(rec: Recording, cfg: Config, train_factory: TrainFactory = _default_trai
         fl = _FLSide(cfg, initial)
     records: list[RoundRecord] = []
     completed = 0
+    # What a tier reads of its view is the step, its neighbours' ids and its packets. The
+    # neighbour tuples (ids, positions 0) are rebuilt only when the recorded graph changes, and a
+    # robot whose neighbours did not change gets the same tuple object again.
+    neighbours: list[tuple[Neighbour, ...]] = [()] * k
+    neighbour_ids: list[list[int]] = [[] for _ in range(k)]
+    last_pairs = None
+    pose = (0.0, 0.0, 0.0)
+    sensors = Sensors()
     for step in range(rec.steps):
         pairs = rec.graph.get(step, _NO_PAIRS)
         inbox = radio.deliver(step)
@@ -197,12 +205,19 @@ def run(rec: Recording, cfg: Config, train_factory: TrainFactory = _default_trai
         if fl is not None:
             fl.server_step(step)
         by_robot = rec.samples.get(step, {})
-        heard: dict[int, list[int]] = defaultdict(list)
-        for a, b in pairs.tolist():
-            heard[a].append(b)
+        if last_pairs is None or not np.array_equal(pairs, last_pairs):
+            heard: dict[int, list[int]] = defaultdict(list)
+            for a, b in pairs.tolist():
+                heard[a].append(b)
+            for i in range(k):
+                ids = heard.get(i, [])
+                if ids != neighbour_ids[i]:
+                    neighbours[i] = tuple(Neighbour(j, 0.0, 0.0) for j in ids)
+                    neighbour_ids[i] = ids
+            last_pairs = pairs
         for i in range(k):
-            view = View(step, i, (0.0, 0.0, 0.0), tuple(Neighbour(j, 0.0, 0.0) for j in heard.get(i, ())),
-                        inbox=tuple(inbox.get(i, ())), downlink=down.get(i, ()))
+            view = View(step, i, pose, neighbours[i], sensors, inbox=tuple(inbox.get(i, ())),
+                        downlink=down.get(i, ()))
             packets = [p for p in inbox.get(i, ()) if codec.payload_tag(p.payload) == codec.TAG_VS]
             out = tiers[i].on_step(view, packets, by_robot.get(i, []))
             if out.radio:
