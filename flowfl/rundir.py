@@ -160,11 +160,63 @@ def read_trajectories(path: PathArg) -> list[Sample]:
     A vectorised pass reads a well-formed file; anything it does not accept is read again line
     by line (`iter_trajectories`), which names the first malformed line.
     """
+    cached = _read_trajectory_cache(path)
+    if cached is not None:
+        return cached
     fast = _read_trajectories_fast(path)
-    return fast if fast is not None else list(iter_trajectories(path))
+    if fast is None:
+        return list(iter_trajectories(path))
+    _write_trajectory_cache(path, fast)
+    return fast
 
 
-_WHITESPACE = np.array([9, 10, 11, 12, 13, 32], dtype=np.uint8)
+#: Beside a trajectories.dat, a binary copy of what it parsed to (valid while the .dat keeps its
+#: size and modification time): a sweep reads the same 50,000-step dataset dozens of times.
+TRAJECTORY_CACHE_SUFFIX = ".parsed.npz"
+
+
+def _cache_path(path: PathArg) -> Path:
+    real = Path(path).resolve()
+    return real.with_name(real.name + TRAJECTORY_CACHE_SUFFIX)
+
+
+def _stamp(path: PathArg) -> np.ndarray:
+    st = Path(path).resolve().stat()
+    return np.array([st.st_size, st.st_mtime_ns], dtype=np.int64)
+
+
+def _read_trajectory_cache(path: PathArg) -> list[Sample] | None:
+    cache = _cache_path(path)
+    try:
+        with np.load(cache) as z:
+            if not np.array_equal(z["stamp"], _stamp(path)):
+                return None
+            head, xy = z["head"], z["xy"]
+    except (OSError, KeyError, ValueError):
+        return None
+    lengths = head[:, 3]
+    if head.ndim != 2 or head.shape[1] != 4 or int(lengths.sum()) != len(xy):
+        return None
+    parts = np.split(xy, np.cumsum(lengths)[:-1]) if len(head) else []
+    return [Sample(int(o), int(n), int(s), x) for (o, n, s, _), x in zip(head.tolist(), parts, strict=True)]
+
+
+def _write_trajectory_cache(path: PathArg, samples: list[Sample]) -> None:
+    """Write the cache if the directory is writable; a failure only costs the next read its speed."""
+    cache = _cache_path(path)
+    head = np.array([(s.observer, s.neighbour, s.start, len(s.xy)) for s in samples], dtype=np.int64).reshape(-1, 4)
+    xy = np.concatenate([np.asarray(s.xy, dtype=np.float64) for s in samples]) if samples else np.zeros((0, 2))
+    tmp = cache.with_name(cache.name + f".{os.getpid()}.tmp.npz")
+    try:
+        np.savez(tmp, stamp=_stamp(path), head=head, xy=xy)
+        os.replace(tmp, cache)
+    except OSError:
+        try:
+            tmp.unlink()
+        except OSError:
+            pass
+
+
 
 
 def _read_trajectories_fast(path: PathArg) -> list[Sample] | None:
@@ -173,8 +225,9 @@ def _read_trajectories_fast(path: PathArg) -> list[Sample] | None:
     newlines = np.flatnonzero(buf == 10)
     starts = np.concatenate(([0], newlines + 1))
     ends = np.append(newlines, buf.size)
-    ink = np.concatenate(([0], np.cumsum(~np.isin(buf, _WHITESPACE))))
-    filled = ink[ends] - ink[starts] > 0
+    # A line is filled if it has any byte; a line of only whitespace other than "\n" makes
+    # loadtxt's row count disagree below, and the careful reader takes over.
+    filled = ends > starts
     if not filled.any():
         return []
     block = np.cumsum(~filled)[filled]  # a new sample after every blank line

@@ -189,3 +189,30 @@ def test_fast_and_line_by_line_readers_agree(tmp_path) -> None:
         (1, 2, 7, 1),
         (3, 0, 0, 1),
     ]
+
+
+def test_trajectories_are_cached_beside_the_file_and_the_cache_follows_edits(tmp_path):
+    import os
+
+    from flowfl import rundir
+
+    path = tmp_path / "trajectories.dat"
+    a = Sample(0, 1, 5, np.round(np.random.default_rng(1).normal(size=(4, 2)), 6))
+    b = Sample(2, 0, 9, np.round(np.random.default_rng(2).normal(size=(3, 2)), 6))
+    with rundir.TrajectoryWriter(path) as w:
+        w.write(a)
+    first = rundir.read_trajectories(path)
+    cache = path.with_name(path.name + rundir.TRAJECTORY_CACHE_SUFFIX)
+    assert cache.exists()
+    again = rundir.read_trajectories(path)
+    assert [(s.observer, s.neighbour, s.start, s.xy.tobytes()) for s in again] == \
+        [(s.observer, s.neighbour, s.start, s.xy.tobytes()) for s in first]
+    with rundir.TrajectoryWriter(path) as w:  # a new file: the cache must not answer for it
+        w.write(a)
+        w.write(b)
+    os.utime(path, ns=(1, 1))
+    assert [(s.observer, s.start) for s in rundir.read_trajectories(path)] == [(0, 5), (2, 9)]
+    link = tmp_path / "link.dat"  # a replay directory links the dataset: one cache, beside the real file
+    link.symlink_to(path)
+    assert len(rundir.read_trajectories(link)) == 2
+    assert not (tmp_path / ("link.dat" + rundir.TRAJECTORY_CACHE_SUFFIX)).exists()
