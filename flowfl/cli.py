@@ -180,6 +180,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--report-dir", type=Path, help="reports go to REPORT_DIR/NAME (default reports)")
     p.add_argument("--steps", type=int, help="steps of datasets recorded now (default the compose file's 50,000)")
     p.add_argument("--no-record", action="store_true", help="never record a missing dataset")
+    p.add_argument("--report-only", action="store_true",
+                   help="run nothing: write the report of what the cells hold now")
 
     p = sub.add_parser("dataset", help="federated dataset tools")
     dsub = p.add_subparsers(dest="dataset_cmd", required=True)
@@ -317,7 +319,7 @@ def _dispatch(args: argparse.Namespace) -> int:
             raise FlowflError(f"--robots: expected comma-separated integers, got {args.robots!r}") from None
         return sweep.main(args.name, args.out, args.datasets, args.behaviors.split(","), robots,
                           sweep.parse_settings(args.settings), args.models.split(","), args.steps,
-                          not args.no_record, args.report_dir)
+                          not args.no_record, args.report_dir, report_only=args.report_only)
     if args.cmd == "dataset":
         from flowfl import rundir
         from flowfl.core import dataset

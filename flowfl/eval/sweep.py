@@ -194,7 +194,7 @@ def _compose(cell: Cell) -> Path:
 
 def main(name: str, out: Path | None, datasets: Path | None, behaviors: Sequence[str], robots: Sequence[int],
          settings: Sequence[tuple[float, int]], models: Sequence[str], steps: int | None, record: bool,
-         report_dir: Path | None) -> int:
+         report_dir: Path | None, report_only: bool = False) -> int:
     """`flowfl sweep`: run (or resume) the grid, then write reports/<name>/report.md."""
     from flowfl.eval import report
 
@@ -208,7 +208,7 @@ def main(name: str, out: Path | None, datasets: Path | None, behaviors: Sequence
     plan = Plan(out=out or root / "runs" / "sweeps" / name, datasets=datasets or root / "runs" / "datasets",
                 behaviors=behaviors, robots=robots, settings=settings, models=models, steps=steps, record=record)
     plan.out.mkdir(parents=True, exist_ok=True)
-    code = Runner(plan).run()
+    code = 0 if report_only else Runner(plan).run()
     dest = (report_dir or root / "reports") / name
     command = " ".join(["flowfl", "sweep", *sys.argv[2:]]) if len(sys.argv) > 1 else "flowfl sweep"
     path = report.write(plan, dest, command)
