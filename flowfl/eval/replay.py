@@ -334,7 +334,8 @@ def main(run_dir: str, out: str | None = None, mode: str | None = None, q_f: flo
         return 2
     dest = Path(out) if out else default_out(rec.path, cfg)
     # K tiers in one process: their per-round lines are the live robots' logs, not the replay's.
-    logging.getLogger("flowfl.learning").setLevel(max(logging.WARNING, log.getEffectiveLevel()))
+    for name in ("flowfl.learning", "flowfl.server"):
+        logging.getLogger(name).setLevel(max(logging.WARNING, log.getEffectiveLevel()))
     lc = cfg.learning
     log.info("replaying %s (%d robots, %d steps) in mode %s, q_F %g, quota %d -> %s", rec.path, cfg.run.robots,
              rec.steps, lc.mode, lc.q_f, lc.quota, dest)
