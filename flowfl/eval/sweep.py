@@ -109,7 +109,7 @@ class Runner:
         self.t0 = time.monotonic()
 
     def _step(self, what: str, done: list[Path], cmd: list[str], index: int, total: int) -> bool:
-        if all(d.exists() for d in done):
+        if _fresh(done):
             self.skipped += 1
             return True
         self.log_dir.mkdir(parents=True, exist_ok=True)
@@ -124,7 +124,7 @@ class Runner:
         with open(logfile, "w") as f:
             p = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT)
         self.ran += 1
-        if p.returncode != 0 or not all(d.exists() for d in done):
+        if p.returncode != 0 or not _fresh(done):
             tail = logfile.read_text(errors="replace").strip().splitlines()[-1:] or ["(no output)"]
             self.failed.append(f"{what}: exit {p.returncode}: {tail[0]} (log: {logfile})")
             self.stream.write(f"sweep: FAILED {what}: {tail[0]}\n")
@@ -185,6 +185,24 @@ class Runner:
                 for c in group:
                     out += [replay(c, "fl"), evaluate(c, "fl")]
         return out
+
+
+def _fresh(done: list[Path]) -> bool:
+    """A step is done when its files exist; an evaluation also when it is newer than its inputs.
+
+    An evaluation made before the cell's centralized baseline was trained (by hand, or by an
+    older sweep) is stale: it lacks the centralized model, so it runs again.
+    """
+    if not all(d.exists() for d in done):
+        return False
+    for d in done:
+        if d.name == "eval.json":
+            cell = d.parent.parent
+            inputs = [cell / n for n in ("centralized.json", "replay.json", "final_model.npz")]
+            newest = max((i.stat().st_mtime for i in inputs if i.exists()), default=0.0)
+            if d.stat().st_mtime < newest:
+                return False
+    return True
 
 
 def _compose(cell: Cell) -> Path:
