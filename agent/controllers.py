@@ -11,7 +11,8 @@ original experiments used (`scenarios.md`):
   `footbot_flocking`), plus phototaxis toward the light; proximity avoidance takes priority.
 - foraging: rest/explore state machine with probability deltas 0.01 and energy bookkeeping
   (ARGoS `footbot_foraging`).
-- mixed: one of the three above, chosen each step by `Sensors.zone`.
+- mixed: the authors' mixed-by-location robot (NESTLab TrajectoryCollection `khepera_mixed.cpp`):
+  by `Sensors.zone`, flocking toward a fixed goal point, avoidance (diffusion) or foraging.
 """
 
 from __future__ import annotations
@@ -49,9 +50,17 @@ class Controller(Protocol):
 
 
 def make_controller(
-    behavior: str, robot_id: int, seed: int, max_speed: float | None = None
+    behavior: str,
+    robot_id: int,
+    seed: int,
+    max_speed: float | None = None,
+    arena_size: float | None = None,
 ) -> Controller:
-    """Build the controller for `behavior`, seeded from (seed, robot_id)."""
+    """Build the controller for `behavior`, seeded from (seed, robot_id).
+
+    `arena_size` is the side of the arena, m (None: the default arena); only the mixed
+    controller uses it, to scale its goal points.
+    """
     rng = np.random.default_rng([int(seed), int(robot_id)])
     if behavior == "avoidance":
         return Avoidance(rng, 0.05 if max_speed is None else max_speed)
@@ -61,7 +70,7 @@ def make_controller(
     if behavior == "foraging":
         return Foraging(rng, speed)
     if behavior == "mixed":
-        return Mixed(rng, speed)
+        return Mixed(rng, speed, arena_size)
     raise ValueError(f"unknown behavior {behavior!r}: expected one of {', '.join(BEHAVIORS)}")
 
 
@@ -231,14 +240,19 @@ class Flocking:
         return ax, ay
 
     def step(self, view: View) -> Wheels:
-        """Return the wheel speeds for this step."""
+        """Return the wheel speeds for this step: phototaxis plus the flocking interaction."""
+        lx, ly = light_vector(view.sensors, self.params.light_share * self.max_speed)
+        return self.drive(view, lx, ly)
+
+    def drive(self, view: View, gx: float, gy: float) -> Wheels:
+        """Return the wheel speeds steering by (gx, gy) (robot frame, m/s) plus the flocking
+        interaction vector, or away from an obstacle the front rays see (that comes first)."""
         turn = self.avoider.step(view.sensors, self.max_speed)
         if turn is not None:
             self.steering.state = TurnState.NO_TURN
             return turn
         fx, fy = self.flocking_vector(view)
-        lx, ly = light_vector(view.sensors, self.params.light_share * self.max_speed)
-        return self.steering.wheels(fx + lx, fy + ly)
+        return self.steering.wheels(fx + gx, fy + gy)
 
 
 # -- foraging ------------------------------------------------------------------------------------
@@ -383,19 +397,65 @@ class Foraging:
 # -- mixed ---------------------------------------------------------------------------------------
 
 
-class Mixed:
-    """Run avoidance, flocking or foraging depending on the zone the robot is in."""
+#: Side of the authors' mixed arena, m, for which their goal points below are given; also our
+#: default mixed arena (`world.arenas`).
+MIXED_AUTHORS_SIZE = 6.0
+#: The flocking zones' goal points in the authors' arena (`khepera_mixed.cpp` FLOCKING_GOAL_1,
+#: FLOCKING_GOAL_2): robots in the west zone (x < -2 m) drive to the first, in the east zone
+#: (x > 2 m) to the second. Both lie in the middle band: the flocking zones are crossed, not
+#: lived in.
+MIXED_WEST_GOAL = (-0.95, -2.5)
+MIXED_EAST_GOAL = (1.05, 2.5)
 
-    def __init__(self, rng: np.random.Generator, max_speed: float) -> None:
+
+class Mixed:
+    """The authors' mixed-by-location robot: the behaviour of the zone it is in (`Sensors.zone`).
+
+    - flocking zone: drive by the vector to the zone's goal point, of length
+      `FlockingParams.light_share` x max speed (the authors' 0.25 x MaxSpeed in `VectorToGoal`),
+      plus the flocking interaction (`Flocking.drive`, capped at `max_interaction` as in the
+      authors' mixed batch file). Our flocking's proximity avoidance is kept here too (the
+      authors' has none), as in the flocking arena.
+    - avoidance zone: `Avoidance` (the authors' diffusion).
+    - foraging zone: the `Foraging` state machine; its state persists while the robot is in
+      another zone, as the authors' does.
+
+    The goal vector comes from the robot's own pose (`View.pose`, the positioning sensor) and the
+    goal points as constants, as the authors' controller computes it, rather than from the world
+    through `Sensors`: a robot that knows its goals a priori is the authors' design, and it leaves
+    the wire format and the other arenas' sensors untouched. The world only tells the zone; the
+    side (west or east) follows from the sign of x. The goal points scale with the arena side
+    (`arena_size`, default the authors' 6 m) as the world scales the zones.
+    """
+
+    def __init__(
+        self, rng: np.random.Generator, max_speed: float, arena_size: float | None = None
+    ) -> None:
         self.avoidance = Avoidance(rng, max_speed)
         self.flocking = Flocking(rng, max_speed)
         self.foraging = Foraging(rng, max_speed)
+        k = (MIXED_AUTHORS_SIZE if arena_size is None else arena_size) / MIXED_AUTHORS_SIZE
+        self.west_goal = (MIXED_WEST_GOAL[0] * k, MIXED_WEST_GOAL[1] * k)
+        self.east_goal = (MIXED_EAST_GOAL[0] * k, MIXED_EAST_GOAL[1] * k)
+
+    def goal_vector(self, pose: tuple[float, float, float]) -> tuple[float, float]:
+        """Return the vector to the goal of the robot's side, in its frame (zero at the goal)."""
+        x, y, theta = pose
+        gx, gy = self.west_goal if x < 0 else self.east_goal
+        dx, dy = gx - x, gy - y
+        d = math.hypot(dx, dy)
+        if d < 1e-12:
+            return 0.0, 0.0
+        length = self.flocking.params.light_share * self.flocking.max_speed / d
+        c, s = math.cos(theta), math.sin(theta)
+        return (c * dx + s * dy) * length, (-s * dx + c * dy) * length
 
     def step(self, view: View) -> Wheels:
         """Return the wheel speeds of the behaviour of the robot's current zone."""
         zone = view.sensors.zone
         if zone == ZONE_FLOCKING:
-            return self.flocking.step(view)
+            gx, gy = self.goal_vector(view.pose)
+            return self.flocking.drive(view, gx, gy)
         if zone == ZONE_FORAGING:
             return self.foraging.step(view)
         return self.avoidance.step(view)

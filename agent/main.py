@@ -82,7 +82,9 @@ class Robot:
     def __init__(self, rid: int, cfg: Config) -> None:
         self.rid = rid
         self.cfg = cfg
-        self.controller = make_controller(cfg.run.behavior, rid, cfg.run.seed, cfg.robot.max_speed or None)
+        self.controller = make_controller(
+            cfg.run.behavior, rid, cfg.run.seed, cfg.robot.max_speed or None, cfg.arena.size or None
+        )
         self.recorder = Recorder(rid, cfg.robot.sample_length)
         self.beacon = Beacon(rid, cfg.radio.beacon_period)
         self.tiers: list[tuple[str | None, RadioTier]] = [(codec.TAG_BEACON, self.beacon)]

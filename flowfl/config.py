@@ -85,7 +85,7 @@ class ArenaSection:
     cylinders: int = -1
     """Number of 0.15 m-radius cylinders; -1 keeps the behaviour's default."""
     food: int = -1
-    """Number of food items (foraging, mixed); -1 keeps the default (30)."""
+    """Number of food items (foraging, mixed); -1 keeps the default (30 foraging, 20 mixed)."""
     placement: tuple = ()
     """Explicit start poses [[x, y, theta], ...], one per robot; empty = the behaviour's placement."""
     box_placement: tuple = ()

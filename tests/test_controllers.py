@@ -236,7 +236,11 @@ def test_p_explore_stays_within_bounds() -> None:
 def test_mixed_dispatches_by_zone() -> None:
     c = make_controller("mixed", 0, 0)
     assert c.step(view(zone=ZONE_AVOIDANCE)) == (0.1, 0.1)
-    assert c.step(view(zone=ZONE_FLOCKING, light=(0.2, 0.0))) == pytest.approx((0.025, 0.025))
+    # Flocking: a robot in the east zone facing the east goal (1.05, 2.5) drives straight at it
+    # (2.5 cm/s), whatever the light says.
+    pose = (2.5, 1.5, math.atan2(2.5 - 1.5, 1.05 - 2.5))
+    at = View(0, 0, pose, (), Sensors(light=(-0.2, 0.0), zone=ZONE_FLOCKING))
+    assert c.step(at) == pytest.approx((0.025, 0.025))
     assert c.step(view(zone=ZONE_FORAGING, on_nest=True)) == (0.0, 0.0)  # resting at first
 
 

@@ -104,11 +104,12 @@ def _pymunk_blocked(sim: Sim, i: int, j: int, robots_block: bool) -> bool:
 @pytest.mark.parametrize("seed", [0, 1, 2])
 @pytest.mark.parametrize("robots_block", [False, True])
 def test_agrees_with_pymunk_segment_queries_on_random_arenas(seed: int, robots_block: bool) -> None:
-    # The mixed arena has its obstacles in one zone; avoidance everywhere. 40 robots, 10 obstacles.
-    for behavior in ("avoidance", "mixed"):
-        sim = Sim(behavior, 40, seed=seed, line_of_sight=True, robots_block=robots_block)
+    # The 4 m avoidance arena and a sparser 6 m one. 40 robots, 10 obstacles.
+    for params in (None, ArenaParams(size_m=6.0)):
+        sim = Sim("avoidance", 40, seed=seed, params=params, line_of_sight=True,
+                  robots_block=robots_block)
         pairs = sim.pairs(2.0)
-        ref = Sim(behavior, 40, seed=seed)  # same arena, line of sight off
+        ref = Sim("avoidance", 40, seed=seed, params=params)  # same arena, line of sight off
         got = {tuple(p) for p in pairs.tolist()}
         expected = {
             (i, j) for i, j in ref.pairs(2.0).tolist()

@@ -194,7 +194,7 @@ def test_proximity_sees_boxes() -> None:
 def test_light_points_to_the_light_in_robot_frame() -> None:
     params = ArenaParams(size_m=10.0, placement=((0.0, 0.0, math.pi / 2),))
     sim = Sim("flocking", 1, seed=0, params=params)
-    sim.lights[0] = Light(2.0, 0.0, NO_ZONE, movable=True)  # east of a robot facing north
+    sim.lights[0] = Light(2.0, 0.0, movable=True)  # east of a robot facing north
     lx, ly = sim.sensors()[0].light
     assert lx == pytest.approx(0.0, abs=1e-12)
     assert ly == pytest.approx(-1 / (1 + 4.0))  # to the robot's right, intensity 1/(1+d^2)
@@ -225,13 +225,14 @@ def test_neighbours_are_in_the_observer_frame() -> None:
 
 
 def test_mixed_zones() -> None:
-    placement = ((-2.0, 0.0, 0.0), (0.0, 0.0, 0.0), (2.0, 0.0, 0.0))
-    sim = Sim("mixed", 3, seed=0, params=ArenaParams(placement=placement))
-    assert [s.zone for s in sim.sensors()] == [ZONE_AVOIDANCE, ZONE_FLOCKING, ZONE_FORAGING]
+    placement = ((-2.5, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, -1.0, 0.0), (2.5, 0.0, 0.0))
+    sim = Sim("mixed", 4, seed=0, params=ArenaParams(placement=placement))
+    assert [s.zone for s in sim.sensors()] == [
+        ZONE_FLOCKING, ZONE_AVOIDANCE, ZONE_FORAGING, ZONE_FLOCKING
+    ]
     assert all(s.zone == NO_ZONE for s in Sim("foraging", 3, seed=0).sensors())
-    # Each zone sees only its own lights: nothing in the avoidance zone.
-    s = sim.sensors()
-    assert s[0].light == (0.0, 0.0) and s[1].light != (0.0, 0.0) and s[2].light != (0.0, 0.0)
+    # Every light is seen from every zone.
+    assert all(s.light != (0.0, 0.0) for s in sim.sensors())
 
 
 # -- food and lights ------------------------------------------------------------------------------
@@ -260,7 +261,7 @@ def test_flocking_light_moves_when_the_swarm_reaches_it() -> None:
     cx, cy = p[:, 0].mean(), p[:, 1].mean()
     sim.step(np.zeros((6, 2)))
     assert sim.light_moves == 0
-    sim.lights[0] = Light(cx + 0.1, cy, NO_ZONE, movable=True)
+    sim.lights[0] = Light(cx + 0.1, cy, movable=True)
     sim.step(np.zeros((6, 2)))
     assert (sim.light_moves, sim.light_reached) == (1, 1)
     new = sim.lights[0]
@@ -278,10 +279,10 @@ def test_every_arena_builds_with_default_params(behavior: str, k: int) -> None:
     g = sim.geometry()
     size = {"avoidance": 4.0, "flocking": 5.0, "foraging": 4.0, "mixed": 6.0}[behavior]
     assert g["size"] == size and len(g["walls"]) == 4
-    assert len(g["boxes"]) == (5 if behavior in ("avoidance", "mixed") else 0)
-    assert len(g["cylinders"]) == (5 if behavior in ("avoidance", "mixed") else 0)
+    assert len(g["boxes"]) == (5 if behavior == "avoidance" else 0)
+    assert len(g["cylinders"]) == (5 if behavior == "avoidance" else 0)
     assert len(g["food"]) == {"foraging": 30, "mixed": 20}.get(behavior, 0)
-    assert len(g["lights"]) == {"avoidance": 0, "flocking": 1, "foraging": 4, "mixed": 5}[behavior]
+    assert len(g["lights"]) == {"avoidance": 0, "flocking": 1, "foraging": 4, "mixed": 3}[behavior]
     assert (g["nest"] is not None) == (behavior in ("foraging", "mixed"))
     p = sim.poses()
     assert np.all(np.abs(p[:, :2]) <= sim.half - ROBOT_RADIUS)

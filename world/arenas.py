@@ -11,9 +11,14 @@ All arenas are squares centred at the origin, walls on x = +-half and y = +-half
 - flocking: 5 m; one movable light; robots start in a 2 m x 2 m square in the (-x, -y) corner.
 - foraging: 4 m; nest = the strip x < -half + 1 (x < -1 m); 4 lights on the nest wall (x = -half)
   mark it; 30 food items r = 0.1 m scattered outside the nest; robots start inside the nest.
-- mixed: 6 m, split by x into three equal zones: avoidance (x < -1, obstacles), flocking
-  (-1 <= x < 1, one movable light) and foraging (x >= 1, nest = strip x > half - 0.75 with 4
-  lights on the east wall, 20 food items); robots uniform over the whole arena.
+- mixed: 6 m, the authors' mixed-by-location arena (NESTLab TrajectoryCollection,
+  `khepera_mixed.cpp`, `mixed_loop_functions.cpp`, `mixed_by_location_batch.argos`); no
+  obstacles; robots uniform over the whole arena. Zones by position: flocking where x < -2 or
+  x > 2 (the robots drive to a goal point, `agent.controllers.Mixed`), and between them
+  avoidance (the authors' diffusion) where y > 0, foraging where y <= 0. Nest = the strip
+  x < -1; 20 food items with centres uniform in (-0.9, 1.7) x (-1.7, 1.7); three fixed lights
+  seen from everywhere at (0, -2.5), (-0.95, -2.5) and (1.05, 2.5). The authors' numbers are
+  for their 6 m arena: another size_m scales every coordinate by half / 3 (object sizes stay).
 """
 
 from __future__ import annotations
@@ -34,15 +39,31 @@ CYLINDER_RADIUS = 0.15
 FOOD_RADIUS = 0.1
 #: Clearance kept between placed objects (robots, obstacles, walls), m.
 CLEARANCE = 0.03
-#: Width of the foraging nest strip in the foraging arena / in the mixed arena's foraging zone.
+#: Width of the foraging nest strip in the foraging arena.
 NEST_WIDTH = 1.0
-MIXED_NEST_WIDTH = 0.75
 #: Side of the flocking start square in the corner.
 FLOCK_START_SIDE = 2.0
 #: A new light position is at least this far from the swarm centroid.
 LIGHT_MIN_JUMP = 1.5
 #: Fraction of a region's area robots may cover before placement is declared impossible.
 MAX_PACKING = 0.45
+
+# The mixed arena in the authors' coordinates (6 m arena, half = MIXED_AUTHORS_HALF); the layout
+# scales them by half / MIXED_AUTHORS_HALF.
+MIXED_AUTHORS_HALF = 3.0
+#: Robots beyond |x| > MIXED_FLOCK_X flock (khepera_mixed.cpp FLOCKING_1, FLOCKING_2).
+MIXED_FLOCK_X = 2.0
+#: Between the flocking zones, robots above y = MIXED_SPLIT_Y diffuse, the others forage
+#: (khepera_mixed.cpp DIFFUSION_Y).
+MIXED_SPLIT_Y = 0.0
+#: The nest (gray floor) is x < MIXED_NEST_X (mixed_loop_functions.cpp GetFloorColor).
+MIXED_NEST_X = -1.0
+#: Range of the food items' centres, xmin, ymin, xmax, ymax (mixed_loop_functions.cpp
+#: m_cForagingArenaSideX, m_cForagingArenaSideY).
+MIXED_FOOD_CENTRES = (-0.9, -1.7, 1.7, 1.7)
+#: The three fixed lights (mixed_by_location_batch.argos light_1, light_2, light_3); light_2 and
+#: light_3 stand on the flocking zones' goal points.
+MIXED_LIGHTS = ((0.0, -2.5), (-0.95, -2.5), (1.05, 2.5))
 
 Rect = tuple[float, float, float, float]
 """xmin, ymin, xmax, ymax."""
@@ -56,9 +77,10 @@ class ArenaParams:
     size_m: float | None = None
     """Side of the square arena (inner wall faces), m."""
     n_boxes: int | None = None
-    """Number of 0.3 m x 0.3 m boxes (avoidance and mixed arenas)."""
+    """Number of 0.3 m x 0.3 m boxes (avoidance arena; the mixed arena has none by default and
+    puts asked-for ones anywhere)."""
     n_cylinders: int | None = None
-    """Number of r = 0.15 m cylinders (avoidance and mixed arenas)."""
+    """Number of r = 0.15 m cylinders (as n_boxes)."""
     n_food: int | None = None
     """Number of food items (foraging and mixed arenas)."""
     placement: tuple[Pose, ...] | None = None
@@ -74,7 +96,7 @@ _DEFAULTS: dict[str, tuple[float, int, int, int]] = {
     "avoidance": (4.0, 5, 5, 0),
     "flocking": (5.0, 0, 0, 0),
     "foraging": (4.0, 0, 0, 30),
-    "mixed": (6.0, 5, 5, 20),
+    "mixed": (6.0, 0, 0, 20),
 }
 
 
@@ -99,21 +121,30 @@ class Box:
 
 @dataclass(frozen=True)
 class Light:
-    """A light source; `zone` is the mixed-arena zone it is visible in (NO_ZONE: everywhere)."""
+    """A light source, seen from everywhere; the flocking arena's one light is movable."""
 
     x: float
     y: float
-    zone: int
     movable: bool
 
 
 @dataclass(frozen=True)
 class Zone:
-    """A behaviour zone of the mixed arena: the band xmin <= x < xmax."""
+    """A behaviour zone of the mixed arena: the closed rectangle [xmin, xmax] x [ymin, ymax].
+
+    Neighbouring zones share their border; a point on it belongs to the zone listed first in
+    `Layout.zones` (`zone_of`), which is how the authors' if/else chain assigns borders.
+    """
 
     xmin: float
+    ymin: float
     xmax: float
+    ymax: float
     zone: int
+
+    def contains(self, x: float, y: float) -> bool:
+        """Return whether (x, y) is in the rectangle, borders included."""
+        return self.xmin <= x <= self.xmax and self.ymin <= y <= self.ymax
 
 
 @dataclass(frozen=True)
@@ -132,6 +163,7 @@ class Layout:
     food_region: Rect | None
     """Where food items are (re)spawned: outside the nest."""
     zones: tuple[Zone, ...]
+    """The mixed arena's zones, in priority order for shared borders; empty elsewhere."""
     robots: tuple[Pose, ...]
 
 
@@ -151,7 +183,7 @@ def resolve(behavior: str, params: ArenaParams | None) -> tuple[float, int, int,
         if int(n) != n or n < 0:
             raise ValueError(f"{name} must be a non-negative integer, got {n}")
     if behavior == "mixed" and size < 3.0:
-        raise ValueError(f"the mixed arena needs size_m >= 3.0 m for its three zones, got {size}")
+        raise ValueError(f"the mixed arena needs size_m >= 3.0 m for its zones, got {size}")
     return size, int(nb), int(nc), int(nf)
 
 
@@ -183,22 +215,18 @@ def build_layout(
     elif behavior == "foraging":
         nest = (-half, -half, -half + NEST_WIDTH, half)
         food_region = (-half + NEST_WIDTH, -half, half, half)
-        lights = _nest_lights(x=-half, half=half, zone=NO_ZONE)
+        lights = _nest_lights(x=-half, half=half)
         start = nest
     else:  # mixed
-        third = size / 3.0
-        x1, x2 = -half + third, -half + 2 * third
-        zones = (
-            Zone(-math.inf, x1, ZONE_AVOIDANCE),
-            Zone(x1, x2, ZONE_FLOCKING),
-            Zone(x2, math.inf, ZONE_FORAGING),
-        )
-        obstacle_region = (-half, -half, x1, half)
-        light_region = (x1, -half, x2, half)
-        nest_width = min(MIXED_NEST_WIDTH, third / 2)
-        nest = (half - nest_width, -half, half, half)
-        food_region = (x2, -half, half - nest_width, half)
-        lights = _nest_lights(x=half, half=half, zone=ZONE_FORAGING)
+        zones = mixed_zones(half)
+        obstacle_region = arena  # none by default (ArenaParams.n_boxes, n_cylinders)
+        k = half / MIXED_AUTHORS_HALF
+        nest = (-half, -half, MIXED_NEST_X * k, half)
+        # The authors draw the items' centres in MIXED_FOOD_CENTRES; `draw_food` keeps an item
+        # fully inside its region, so the region is that range grown by the item's radius.
+        fx0, fy0, fx1, fy1 = (v * k for v in MIXED_FOOD_CENTRES)
+        food_region = (fx0 - FOOD_RADIUS, fy0 - FOOD_RADIUS, fx1 + FOOD_RADIUS, fy1 + FOOD_RADIUS)
+        lights = [Light(x * k, y * k, movable=False) for x, y in MIXED_LIGHTS]
         start = arena
 
     robots = _place_robots(n_robots, rng, start, half, placement)
@@ -210,10 +238,8 @@ def build_layout(
     fixed = (fixed_boxes or ()), (fixed_cyl or ())
     boxes, cylinders = _place_obstacles(rng, obstacle_region, n_boxes, n_cyl, robots, fixed)
     if light_region is not None:
-        zone = ZONE_FLOCKING if behavior == "mixed" else NO_ZONE
-        centroid = _centroid(robots, zones, zone)
-        lx, ly = draw_light(rng, light_region, centroid)
-        lights.insert(0, Light(lx, ly, zone, movable=True))
+        lx, ly = draw_light(rng, light_region, _centroid(robots))
+        lights.insert(0, Light(lx, ly, movable=True))
     food: tuple[tuple[float, float], ...] = ()
     if food_region is not None:
         food = _place_food(rng, food_region, n_food)
@@ -232,10 +258,27 @@ def build_layout(
     )
 
 
-def zone_of(zones: tuple[Zone, ...], x: float) -> int:
-    """Return the mixed-arena zone containing abscissa `x`, or NO_ZONE."""
+def mixed_zones(half: float) -> tuple[Zone, ...]:
+    """Return the mixed arena's zones for an arena of half side `half`, in priority order.
+
+    As `khepera_mixed.cpp` decides: flocking if x < -2 or x > 2; otherwise avoidance
+    (diffusion) if y > 0, else foraging. So the middle band owns its x borders and foraging owns
+    y = 0: they come first.
+    """
+    k = half / MIXED_AUTHORS_HALF
+    fx, sy = MIXED_FLOCK_X * k, MIXED_SPLIT_Y * k
+    return (
+        Zone(-fx, -half, fx, sy, ZONE_FORAGING),
+        Zone(-fx, sy, fx, half, ZONE_AVOIDANCE),
+        Zone(-half, -half, -fx, half, ZONE_FLOCKING),
+        Zone(fx, -half, half, half, ZONE_FLOCKING),
+    )
+
+
+def zone_of(zones: tuple[Zone, ...], x: float, y: float) -> int:
+    """Return the zone containing the point (x, y) (the first listed on a border), or NO_ZONE."""
     for z in zones:
-        if z.xmin <= x < z.xmax:
+        if z.contains(x, y):
             return z.zone
     return NO_ZONE
 
@@ -264,9 +307,9 @@ def draw_food(rng: np.random.Generator, region: Rect) -> tuple[float, float]:
     return float(rng.uniform(xmin, xmax)), float(rng.uniform(ymin, ymax))
 
 
-def _nest_lights(x: float, half: float, zone: int) -> list[Light]:
+def _nest_lights(x: float, half: float) -> list[Light]:
     step = 2 * half / 4
-    return [Light(x, -half + (k + 0.5) * step, zone, movable=False) for k in range(4)]
+    return [Light(x, -half + (k + 0.5) * step, movable=False) for k in range(4)]
 
 
 def _shrink(r: Rect, m: float) -> Rect:
@@ -276,13 +319,8 @@ def _shrink(r: Rect, m: float) -> Rect:
     return xmin + m, ymin + m, xmax - m, ymax - m
 
 
-def _centroid(
-    robots: tuple[Pose, ...], zones: tuple[Zone, ...], zone: int
-) -> tuple[float, float] | None:
-    pts = [(x, y) for x, y, _ in robots if zone == NO_ZONE or zone_of(zones, x) == zone]
-    if not pts:
-        return None
-    a = np.asarray(pts)
+def _centroid(robots: tuple[Pose, ...]) -> tuple[float, float]:
+    a = np.asarray([(x, y) for x, y, _ in robots])
     return float(a[:, 0].mean()), float(a[:, 1].mean())
 
 

@@ -19,15 +19,16 @@ same engine through pymunk (paper Sec. V, `scenarios.md`).
 - Range-and-bearing (neighbour sensing and the radio): `Sim.pairs`, the robots within range
   and, with line of sight on, with no box or cylinder (optionally no robot) between their
   centres, as ARGoS's range-and-bearing medium (`world.sight`).
-- Light: sum over the lights a robot can see of 1 / (1 + d^2) times the unit vector to the
-  light, in the robot's frame. In the mixed arena a light is only seen from its own zone.
+- Light: sum over the lights of 1 / (1 + d^2) times the unit vector to the light, in the
+  robot's frame; every light is seen from everywhere (also the mixed arena's three).
 - Flocking light: it is moved (to a random spot >= 1.5 m from the swarm centroid) when the
-  centroid of the robots that see it comes within 0.5 m of it, or when 1500 steps passed since
-  the last move.
+  swarm centroid comes within 0.5 m of it, or when 1500 steps passed since the last move.
 - Food: a robot not carrying whose centre is over an item (closer than its 0.1 m radius) picks it
-  up, and the item respawns at a random spot outside the nest; a carrying robot whose centre is
-  in the nest drops it, which counts as a delivery for that robot. Food, nest and lights are not
-  physical.
+  up, whatever it is doing, and the item respawns at a random spot of the food region (outside
+  the nest); a carrying robot whose centre is in the nest drops it, which counts as a delivery
+  for that robot. Food, nest and lights are not physical.
+- Zones (mixed arena): a robot's zone is the first of `Layout.zones` whose rectangle holds its
+  centre (`Sensors.zone`).
 """
 
 from __future__ import annotations
@@ -192,7 +193,7 @@ class Sim:
         self._cyl = np.asarray(self.layout.cylinders, dtype=np.float64).reshape(-1, 3)
         nest = self.layout.nest
         self._nest = None if nest is None else np.asarray(nest, dtype=np.float64)
-        self._zone_edges = [(z.xmin, z.xmax, z.zone) for z in self.layout.zones]
+        self._zone_rects = [(z.xmin, z.ymin, z.xmax, z.ymax, z.zone) for z in self.layout.zones]
 
     # -- state --------------------------------------------------------------------------------
 
@@ -202,11 +203,13 @@ class Sim:
         return np.column_stack([rec[:, 1], rec[:, 2], wrap_angle(rec[:, 0])])
 
     def zones(self, poses: np.ndarray | None = None) -> np.ndarray:
-        """Return each robot's mixed-arena zone (NO_ZONE elsewhere)."""
+        """Return each robot's mixed-arena zone (NO_ZONE elsewhere), as `arenas.zone_of`."""
         p = self.poses() if poses is None else poses
-        z = np.full(self.n_robots, NO_ZONE, dtype=np.int64)
-        for xmin, xmax, zone in self._zone_edges:
-            z[(p[:, 0] >= xmin) & (p[:, 0] < xmax)] = zone
+        z = np.full(len(p), NO_ZONE, dtype=np.int64)
+        x, y = p[:, 0], p[:, 1]
+        for xmin, ymin, xmax, ymax, zone in self._zone_rects:
+            inside = (x >= xmin) & (x <= xmax) & (y >= ymin) & (y <= ymax)
+            z[inside & (z == NO_ZONE)] = zone  # the first zone listed owns a shared border
         return z
 
     def on_nest(self, poses: np.ndarray | None = None) -> np.ndarray:
@@ -267,13 +270,11 @@ class Sim:
         out = np.zeros((self.n_robots, 2))
         if not self.lights:
             return out
-        zones = self.zones(p)
         c, s = np.cos(p[:, 2]), np.sin(p[:, 2])
         for lt in self.lights:
             dx, dy = lt.x - p[:, 0], lt.y - p[:, 1]
             d = np.hypot(dx, dy)
-            seen = np.ones(self.n_robots, dtype=bool) if lt.zone == NO_ZONE else zones == lt.zone
-            w = np.where(seen & (d > 1e-9), 1.0 / (1.0 + d * d) / np.maximum(d, 1e-9), 0.0)
+            w = np.where(d > 1e-9, 1.0 / (1.0 + d * d) / np.maximum(d, 1e-9), 0.0)
             out[:, 0] += w * (c * dx + s * dy)
             out[:, 1] += w * (-s * dx + c * dy)
         return out
@@ -363,17 +364,11 @@ class Sim:
             return
         idx = next(i for i, lt in enumerate(self.lights) if lt.movable)
         lt = self.lights[idx]
-        seen = (
-            np.ones(self.n_robots, dtype=bool) if lt.zone == NO_ZONE else self.zones(p) == lt.zone
-        )
-        centroid = (float(p[seen, 0].mean()), float(p[seen, 1].mean())) if seen.any() else None
-        reached = (
-            centroid is not None
-            and math.hypot(centroid[0] - lt.x, centroid[1] - lt.y) < LIGHT_REACHED
-        )
+        centroid = (float(p[:, 0].mean()), float(p[:, 1].mean()))
+        reached = math.hypot(centroid[0] - lt.x, centroid[1] - lt.y) < LIGHT_REACHED
         if reached or self.step_count - self._last_light_move >= LIGHT_TIMEOUT:
             x, y = draw_light(self._events, region, centroid)
-            self.lights[idx] = Light(x, y, lt.zone, movable=True)
+            self.lights[idx] = Light(x, y, movable=True)
             self.light_moves += 1
             self.light_reached += int(reached)
             self._last_light_move = self.step_count
@@ -400,7 +395,7 @@ class Sim:
             "lights": [[lt.x, lt.y] for lt in self.lights],
             "food": self.food.tolist(),
             "food_radius": FOOD_RADIUS,
-            "zones": [[z.xmin, z.xmax, z.zone] for z in lay.zones],
+            "zones": [[z.xmin, z.ymin, z.xmax, z.ymax, z.zone] for z in lay.zones],
         }
 
 

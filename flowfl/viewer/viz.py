@@ -293,7 +293,6 @@ def log_arena(rec: Stream, geometry: Mapping[str, Any], step: int = 0) -> None:
     shadow any later update, so they are logged on "step" at `step` (see `log_items`).
     """
     stream = _stream(rec)
-    half = float(geometry.get("size", 4.0)) / 2.0
     # Rerun's 2D views draw y down; flip the arena and forecast roots so y points up.
     flip = rr.Transform3D(scale=[1.0, -1.0, 1.0])
     stream.log(entities.ARENA, flip, static=True)
@@ -314,11 +313,11 @@ def log_arena(rec: Stream, geometry: Mapping[str, Any], step: int = 0) -> None:
         stream.log(entities.NEST, rr.Boxes2D(mins=[[xmin, ymin]], sizes=[[xmax - xmin, ymax - ymin]],
                                              colors=NEST_COLOR, labels=["nest"], radii=0.015,
                                              draw_order=1.0), static=True)
-    zones = geometry.get("zones", [])
+    zones = geometry.get("zones", [])  # [xmin, ymin, xmax, ymax, zone] rectangles (mixed arena)
     if zones:
-        mins = [[float(z[0]), -half] for z in zones]
-        sizes = [[float(z[1]) - float(z[0]), 2 * half] for z in zones]
-        labels = [ZONE_NAMES.get(int(z[2]), str(z[2])) for z in zones]
+        mins = [[float(z[0]), float(z[1])] for z in zones]
+        sizes = [[float(z[2]) - float(z[0]), float(z[3]) - float(z[1])] for z in zones]
+        labels = [ZONE_NAMES.get(int(z[4]), str(z[4])) for z in zones]
         stream.log(entities.ZONES, rr.Boxes2D(mins=mins, sizes=sizes, labels=labels,
                                               colors=_rgba(0, 0, 0, 60), radii=0.005, draw_order=0.5),
                    static=True)
