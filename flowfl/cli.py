@@ -167,6 +167,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="centralized.json path (default RUN_DIR/centralized.json; the model goes beside it)")
     p.add_argument("--batches-per-epoch", type=int, default=0, metavar="N",
                    help="0: one pass over the pooled samples (default); -1: as many steps as samples; N: N steps")
+    p.add_argument("--max-steps", type=int, metavar="N",
+                   help="cap the round-matched epochs at N minibatch steps in all (default: no cap)")
     p.add_argument("--no-progress", action="store_true")
 
     p = sub.add_parser("sweep", help="the paper's Section V grid on recorded datasets (resumable) and its report")
@@ -351,15 +353,16 @@ def _centralized(args: argparse.Namespace) -> int:
             raise FlowflError("flowfl centralized: with several run directories, each trains for its own completed "
                               "rounds and writes into itself: drop --epochs and --out")
         results = centralized.main_many([args.run_dir, *args.more_run_dirs], args.model,
-                                        batches_per_epoch=args.batches_per_epoch, clock=time.perf_counter,
+                                        batches_per_epoch=args.batches_per_epoch, max_steps=args.max_steps,
+                                        clock=time.perf_counter,
                                         progress=None if args.no_progress else progress)
         for path, r in results.items():
             log.info("centralized %s model: %d epochs, final val loss %.5f -> %s", r.summary.model,
                      r.summary.epochs, r.summary.val_loss[-1], path / "centralized.json")
         return 0
     result = centralized.main(args.run_dir, args.epochs, args.model, args.out,
-                              batches_per_epoch=args.batches_per_epoch, clock=time.perf_counter,
-                              progress=None if args.no_progress else progress)
+                              batches_per_epoch=args.batches_per_epoch, max_steps=args.max_steps,
+                              clock=time.perf_counter, progress=None if args.no_progress else progress)
     s = result.summary
     where = args.out or args.run_dir / "centralized.json"
     log.info("centralized %s model: %d epochs on %d samples (%d validation), final val loss %.5f, %.1f s -> %s",

@@ -771,6 +771,16 @@ class CentralizedSummary:
     """Wall time of the training, seconds."""
     batches_per_epoch: int = 0
     """Minibatch steps per epoch (0: one pass over the training samples)."""
+    rounds: int = 0
+    """Completed rounds of the federated run this baseline stands beside (0: not known). The
+    epochs equal them unless the minibatch-step budget `max_steps` cut them short."""
+    max_steps: int = 0
+    """Minibatch-step budget the epochs were capped by (0: none)."""
+
+    @property
+    def capped(self) -> bool:
+        """True if the step budget stopped training before `rounds` epochs."""
+        return 0 < self.epochs < self.rounds
 
 
 def write_centralized(path: PathArg, c: CentralizedSummary) -> None:
@@ -780,7 +790,7 @@ def write_centralized(path: PathArg, c: CentralizedSummary) -> None:
 
     _write_json(path, {"epochs": c.epochs, "val_loss": nums(c.val_loss), "train_loss": nums(c.train_loss),
                        "n_train": c.n_train, "n_val": c.n_val, "model": c.model, "wall_s": c.wall_s,
-                       "batches_per_epoch": c.batches_per_epoch})
+                       "batches_per_epoch": c.batches_per_epoch, "rounds": c.rounds, "max_steps": c.max_steps})
 
 
 def read_centralized(path: PathArg) -> CentralizedSummary:
@@ -796,7 +806,8 @@ def read_centralized(path: PathArg) -> CentralizedSummary:
 
     return CentralizedSummary(_field(path, d, "epochs", int), nums("val_loss", True), nums("train_loss", False),
                               int(d.get("n_train", 0)), int(d.get("n_val", 0)), str(d.get("model", "paper")),
-                              float(d.get("wall_s", 0.0)), int(d.get("batches_per_epoch", 0)))
+                              float(d.get("wall_s", 0.0)), int(d.get("batches_per_epoch", 0)),
+                              int(d.get("rounds", 0)), int(d.get("max_steps", 0)))
 
 
 # ---------------------------------------------------------------------------------------------

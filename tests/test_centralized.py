@@ -93,6 +93,38 @@ def test_epochs_equal_the_runs_rounds_and_val_loss_falls(tmp_path: Path) -> None
     assert s.val_loss[-1] < s.val_loss[0]
 
 
+def test_epochs_within_a_step_budget() -> None:
+    # 96 samples in batches of 32: 3 steps per epoch; one pass is the default rule.
+    assert centralized.steps_per_epoch(96, 0) == 3 and centralized.steps_per_epoch(97, 0) == 4
+    assert centralized.steps_per_epoch(96, -1) == 96 and centralized.steps_per_epoch(96, 5) == 5
+    assert centralized.epochs_within(10, 96, 0, None) == 10  # no budget: the rounds
+    assert centralized.epochs_within(10, 96, 0, 30) == 10  # 30 steps are exactly 10 epochs
+    assert centralized.epochs_within(10, 96, 0, 29) == 9
+    assert centralized.epochs_within(10, 96, 0, 1) == 1  # never below one epoch
+    with pytest.raises(ValueError, match="max_steps must be positive"):
+        centralized.epochs_within(10, 96, 0, -5)
+
+
+def test_the_budget_caps_each_cell_and_the_account_says_so(tmp_path: Path) -> None:
+    """Two cells over the same samples, 5 and 3 rounds, a budget of 4 epochs: 4 and 3 epochs."""
+    samples = _braking(robots=3, per_robot=40, seed=1)  # 96 training samples: 3 steps per epoch
+    long = _run_dir(tmp_path / "long", samples, steps=1000,
+                    rounds=[_record(r, 0, 100 * r) for r in range(1, 6)])
+    short = _run_dir(tmp_path / "short", [], steps=1000, rounds=[_record(r, 0, 100 * r) for r in range(1, 4)])
+    (short / rundir.TRAJECTORIES).unlink()
+    (short / rundir.TRAJECTORIES).symlink_to(long / rundir.TRAJECTORIES)
+    out = centralized.main_many([long, short], max_steps=12)
+    a, b = rundir.read_centralized(long / rundir.CENTRALIZED_JSON), rundir.read_centralized(short / rundir.CENTRALIZED_JSON)
+    assert (a.epochs, a.rounds, a.max_steps, a.capped) == (4, 5, 12, True)
+    assert (b.epochs, b.rounds, b.max_steps, b.capped) == (3, 3, 12, False)
+    assert rundir.read_model(long / rundir.CENTRALIZED_MODEL).round == 4
+    # The capped cell's training is a prefix of the uncapped one's: same weights as 4 epochs alone.
+    alone = centralized.main(long, epochs=4, out=tmp_path / "alone.json")
+    assert alone.model.weights.tobytes() == list(out.values())[0].model.weights.tobytes()
+    single = centralized.main(long, max_steps=6, out=tmp_path / "single.json")
+    assert (single.summary.epochs, single.summary.rounds, single.summary.capped) == (2, 5, True)
+
+
 def test_same_inputs_same_model_and_the_paper_kind(tmp_path: Path) -> None:
     d = _run_dir(tmp_path / "run", _braking(3, 20, seed=2), steps=1000, lr=1e-2)
     a = centralized.main(d, epochs=3, out=tmp_path / "a" / "centralized.json")

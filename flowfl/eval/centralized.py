@@ -8,7 +8,13 @@ What the swarm could learn if all its samples sat on one machine:
   (`model.split`); the pooled first 80%s train, the pooled last 20%s validate, so the per-epoch
   validation MSE is comparable with the federated loss of Eq. 2 (metres^2).
 - Epochs: as many as the Flow-FL (or FL) run had rounds (the rounds some robot saw complete in
-  its `rounds.csv`), unless given.
+  its `rounds.csv`), unless given, and at most what a budget of minibatch steps allows
+  (`max_steps`, `epochs_within`; none by default). At K = 60 a round-matched baseline is out
+  of reach here: a 50,000-step avoidance K=60 run has ~129,000 training samples (~4,000
+  minibatch steps, ~10 CPU s per epoch) and ~800 Flow-FL rounds at (0.2, 20), over two CPU
+  hours per model, so `flowfl sweep` caps the baseline at 400,000 steps (100 epochs there;
+  every K = 15 cell stays below the cap). The account records the rounds and the cap, and
+  the report marks a capped baseline.
 - Recipe: the local epoch of `flowfl.core.training` (same model kind, hidden size, dropout,
   RMSProp settings, batch size; RMSProp state reset each epoch; initial weights from the run's
   `[learning] seed`; epoch seed = epoch number; stream `robot_seed(run seed, K)`, the id after
@@ -142,6 +148,24 @@ def run_steps(rd: rundir.RunDir, cfg: Config) -> int:
     return rd.steps() if rd.has(rundir.WORLD_JSON) else cfg.run.steps
 
 
+def steps_per_epoch(n_train: int, batches_per_epoch: int) -> int:
+    """Minibatch steps of one epoch over `n_train` samples under the `batches_per_epoch` rule."""
+    if batches_per_epoch == 0:
+        return max(1, -(-n_train // model.BATCH_SIZE))
+    if batches_per_epoch < 0:
+        return max(1, n_train)
+    return batches_per_epoch
+
+
+def epochs_within(rounds: int, n_train: int, batches_per_epoch: int, max_steps: int | None) -> int:
+    """`rounds` epochs, or fewer (at least 1) if they would take more than `max_steps` steps."""
+    if not max_steps:
+        return rounds
+    if max_steps < 1:
+        raise ValueError(f"max_steps must be positive, got {max_steps}")
+    return max(1, min(rounds, max_steps // steps_per_epoch(n_train, batches_per_epoch)))
+
+
 def load(run_dir: Path | str) -> tuple[rundir.RunDir, Config, Pools]:
     """Open a run directory and pool its training-period samples; RunDirError says what is wrong."""
     rd = rundir.RunDir(run_dir)
@@ -172,28 +196,41 @@ def main(
     out: Path | str | None = None,
     *,
     batches_per_epoch: int = 0,
+    max_steps: int | None = None,
     clock: Callable[[], float] | None = None,
     progress: Progress | None = None,
 ) -> Result:
     """Train the baseline of `run_dir`; write centralized.json and centralized_model.npz.
 
     `out` is where centralized.json goes (default: in the run directory); the model file goes
-    beside it. Raise RunDirError for a missing or empty run directory or an unknown epoch count.
+    beside it. Without `epochs`, the run's completed rounds, capped by `max_steps` minibatch
+    steps if given. Raise RunDirError for a missing or empty run directory or an unknown epoch
+    count.
     """
     rd, cfg, pools = load(run_dir)
+    rounds = default_epochs(rd) or 0
     if epochs is None:
-        epochs = default_epochs(rd)
-        if epochs is None:
+        if not rounds:
             raise RunDirError(f"{rd.path} has no completed learning round in {rundir.ROUNDS}: give --epochs N")
+        epochs = _capped(rounds, pools, batches_per_epoch, max_steps)
     if epochs < 1:
         raise RunDirError(f"epochs must be >= 1, got {epochs}")
     result = train(cfg, pools, epochs, kind=kind, batches_per_epoch=batches_per_epoch, clock=clock,
                    progress=progress)
+    result = dataclasses.replace(result, summary=dataclasses.replace(
+        result.summary, rounds=rounds, max_steps=max_steps or 0))
     json_path = Path(out) if out is not None else rd.file(rundir.CENTRALIZED_JSON)
     json_path.parent.mkdir(parents=True, exist_ok=True)
     rundir.write_centralized(json_path, result.summary)
     rundir.write_model(json_path.with_name(_model_name(json_path)), result.model)
     return result
+
+
+def _capped(rounds: int, pools: Pools, batches_per_epoch: int, max_steps: int | None) -> int:
+    try:
+        return epochs_within(rounds, len(pools.train), batches_per_epoch, max_steps)
+    except ValueError as e:
+        raise RunDirError(f"--max-steps: {e}") from None
 
 
 def _model_name(json_path: Path) -> str:
@@ -212,11 +249,13 @@ def format_progress(epoch: int, epochs: int, r: training.EpochResult, elapsed: f
 
 
 def main_many(run_dirs: Sequence[Path | str], kind: str | None = None, *, batches_per_epoch: int = 0,
-              clock: Callable[[], float] | None = None, progress: Progress | None = None) -> dict[Path, Result]:
+              max_steps: int | None = None, clock: Callable[[], float] | None = None,
+              progress: Progress | None = None) -> dict[Path, Result]:
     """The baseline of several run directories over the same samples (a sweep's cells), trained once.
 
     Each directory gets the centralized.json and centralized_model.npz of its own epoch count
-    (its completed rounds), exactly what `main` would write for it alone. RunDirError if the
+    (its completed rounds, capped by `max_steps`), exactly what `main` would write for it
+    alone. RunDirError if the
     directories do not hold the same samples (trajectories.dat) or one has no completed round.
     """
     opened = [load(d) for d in run_dirs]
@@ -232,11 +271,15 @@ def main_many(run_dirs: Sequence[Path | str], kind: str | None = None, *, batche
             raise RunDirError(f"{rd.path} has no completed learning round in {rundir.ROUNDS}: give --epochs N")
         epochs[rd.path] = n
     _rd, cfg, pools = opened[0]
+    rounds = dict(epochs)
+    epochs = {p: _capped(n, pools, batches_per_epoch, max_steps) for p, n in rounds.items()}
     result = train(cfg, pools, max(epochs.values()), kind=kind, batches_per_epoch=batches_per_epoch, clock=clock,
                    progress=progress, snapshots=sorted(set(epochs.values())))
     out: dict[Path, Result] = {}
     for rd, _cfg, _pools in opened:
         r = result.snapshots[epochs[rd.path]]
+        r = dataclasses.replace(r, summary=dataclasses.replace(r.summary, rounds=rounds[rd.path],
+                                                               max_steps=max_steps or 0))
         rundir.write_centralized(rd.file(rundir.CENTRALIZED_JSON), r.summary)
         rundir.write_model(rd.file(rundir.CENTRALIZED_MODEL), r.model)
         out[rd.path] = r

@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from flowfl import rundir
-from flowfl.eval import paper
+from flowfl.eval import paper, sweep
 
 MODES = ("centralized", "fl", "flowfl")
 MODE_NAMES = {"centralized": "C", "fl": "FL", "flowfl": "Flow-FL"}
@@ -157,6 +157,7 @@ def table3(plan, res: Results, behavior: str, k: int, model: str) -> str:
             "stopping_time_s")
     for m in ("fl", "flowfl"):
         row("rounds", m, [_f(len((e or {}).get("rounds") or []) or None, "{}") for e in evs[m]])
+    row("epochs", "centralized", [_epochs(c) for c in cents])
     row("time between rounds (s)", "flowfl",
         [_f(((e or {}).get("round_timing") or {}).get("interval_mean_s"), "{:.1f}") for e in evs["flowfl"]])
     row("time between rounds (s)", "fl",
@@ -164,6 +165,16 @@ def table3(plan, res: Results, behavior: str, k: int, model: str) -> str:
     row("barrier time (steps)", "flowfl",
         [_f(((e or {}).get("round_timing") or {}).get("barrier_mean_steps"), "{:.1f}") for e in evs["flowfl"]])
     return "\n".join(rows)
+
+
+def _epochs(central: dict | None) -> str:
+    """The baseline's epochs; with a star and the rounds when the step budget capped them."""
+    if not central:
+        return "-"
+    epochs, rounds = central.get("epochs"), central.get("rounds") or 0
+    if rounds and epochs < rounds:
+        return f"{epochs}* (of {rounds})"
+    return f"{epochs}"
 
 
 def table4(plan, res: Results, behavior: str, k: int, model: str) -> str:
@@ -287,7 +298,9 @@ def write(plan, dest: Path, command: str) -> Path:
         "",
     ]
     groups = sorted({(c.behavior, c.robots, c.model) for c in plan.cells})
-    parts += ["## Table III: convergence", ""]
+    parts += ["## Table III: convergence", "",
+              "C's epochs equal the Flow-FL cell's rounds; `N* (of R)` marks a baseline cut at N epochs by "
+              f"the sweep's budget of {sweep.CENTRALIZED_MAX_STEPS:,} minibatch steps.", ""]
     for behavior, k, model in groups:
         parts += [f"### {behavior}, K = {k}, {model} model", "", table3(plan, res, behavior, k, model), ""]
     parts += ["## Table IV: prediction quality on the test period", ""]

@@ -2,8 +2,8 @@
 
 Grid: behaviours x K x (q_F, quota) x models, and for each cell three modes: serverless Flow-FL
 and FL with a server (replays of the recorded dataset, `flowfl.eval.replay`), and the
-centralized baseline trained for as many epochs as the Flow-FL cell had rounds
-(`flowfl.eval.centralized`). Every cell is then scored on the dataset's test period by
+centralized baseline trained for as many epochs as the Flow-FL cell had rounds, within a budget
+of minibatch steps (`CENTRALIZED_MAX_STEPS`, `flowfl.eval.centralized`). Every cell is then scored on the dataset's test period by
 `flowfl evaluate`. Live runs happen only to record a dataset that is missing.
 
 Each step runs as its own `flowfl` command (a crash or a full disk costs one cell, memory is
@@ -34,6 +34,11 @@ log = logging.getLogger("flowfl.sweep")
 
 BEHAVIORS = ("avoidance", "flocking", "foraging", "mixed")
 MODELS = ("paper", "delta")
+#: Minibatch-step budget of a centralized baseline (`flowfl centralized --max-steps`). Below it
+#: at every K = 15 cell (avoidance-15: 280 epochs x 616 steps = 172,000; flocking-15: 264,000);
+#: at K = 60 it caps the ~800 round-matched epochs of ~4,000 steps at 100 (~17 CPU minutes
+#: instead of over two hours per model and dataset). See `flowfl.eval.centralized`.
+CENTRALIZED_MAX_STEPS = 400_000
 
 
 @dataclass(frozen=True)
@@ -169,7 +174,7 @@ class Runner:
                     d = plan.cell_dir(c, mode)
                     return (f"{c.dataset}/{c.name(mode)} replay", [d / "replay.json"],
                             _flowfl("replay", str(ds), "--mode", mode, "--q-f", f"{c.q_f:g}", "--quota",
-                                    str(c.quota), "--model", c.model, "--out", str(d), "--no-progress"))
+                                    str(c.quota), "--model", c.model, "--out", str(d)))
 
                 def evaluate(c: Cell, mode: str) -> tuple[str, list[Path], list[str]]:
                     d = plan.cell_dir(c, mode)
@@ -180,7 +185,8 @@ class Runner:
                 dirs = [plan.cell_dir(c, "flowfl") for c in group]
                 out.append((f"{group[0].dataset}/centralized-{m} ({len(group)} cells)",
                             [d / "centralized.json" for d in dirs],
-                            _flowfl("centralized", *map(str, dirs), "--model", m, "--no-progress")))
+                            _flowfl("centralized", *map(str, dirs), "--model", m,
+                                    "--max-steps", str(CENTRALIZED_MAX_STEPS))))
                 out += [evaluate(c, "flowfl") for c in group]
                 for c in group:
                     out += [replay(c, "fl"), evaluate(c, "fl")]
