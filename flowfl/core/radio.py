@@ -170,11 +170,13 @@ class Radio:
             self._seq += 1
 
     def _receivers(self, step: Step, pairs: np.ndarray) -> dict[RobotId, np.ndarray]:
-        """Return sender -> sorted receivers (self excluded) of `pairs`, cached for the step.
+        """Return sender -> sorted receivers (self excluded) of `pairs`, cached per array.
 
-        The world passes the same array for every sender of a step: it is split once.
+        The world passes the same array for every sender of a step: it is split once. A replay
+        passes the same array again on the following steps while the recorded graph does not
+        change, and the split is reused; so a caller never mutates an array it has passed.
         """
-        if self._links_step == step and self._links_key is pairs:
+        if self._links_key is pairs:
             return self._links
         links = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
         senders = links[:, 0]

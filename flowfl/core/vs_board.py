@@ -16,6 +16,7 @@ a recent round, or behind on a round, asks for the keys it lacks (stigmergy `get
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 
 import numpy as np
 
@@ -30,7 +31,7 @@ from flowfl.core.barrier import (
 )
 from flowfl.core.fedavg import aggregate
 from flowfl.core.scheduling import Outgoing, Update, digest
-from flowfl.core.stigmergy import Stigmergy
+from flowfl.core.stigmergy import Put, Query, Stigmergy
 from flowfl.errors import MessageError
 from flowfl.wire import codec
 from flowfl.wire.messages import Packet, RobotId, Step, View
@@ -62,6 +63,8 @@ class StigmergyBoard:
         """The `view.neighbours` that `_neighbours` was read from (a replay passes the same one)."""
         self._complete: tuple[int, int, int, bool] = (0, -1, -1, False)
         """(round, barrier stamp, weights stamp, complete) of the last `complete` answer."""
+        self.decode: Callable[[bytes], Put | Query] = codec.decode_vs
+        """Payload -> message; a replay shares one cached decoder among all K boards."""
         self.malformed = 0
         self.rejected_updates = 0
         self.rejections: dict[str, int] = {}
@@ -76,7 +79,7 @@ class StigmergyBoard:
                     continue  # the same entry from another neighbour: receiving it again is a no-op
                 seen.add(p.payload)
                 try:
-                    msg = codec.decode_vs(p.payload)
+                    msg = self.decode(p.payload)
                 except MessageError as exc:
                     self.malformed += 1
                     log.warning("dropped a malformed stigmergy payload from robot %d: %s", p.sender, exc)

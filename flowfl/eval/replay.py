@@ -17,6 +17,7 @@ step t; the radio links of step t are comm_graph.dat's rows of step t.
 
 from __future__ import annotations
 
+import functools
 import logging
 import sys
 import time
@@ -31,6 +32,7 @@ from flowfl import rundir
 from flowfl.config import Config, from_dict
 from flowfl.core.radio import Radio
 from flowfl.core.scheduling import InlineJob, RoundScheduler, digest
+from flowfl.core.vs_board import StigmergyBoard
 from flowfl.errors import ConfigError, RunDirError
 from flowfl.wire import codec
 from flowfl.wire.messages import Neighbour, RoundRecord, Sample, Sensors, View
@@ -38,6 +40,8 @@ from flowfl.wire.messages import Neighbour, RoundRecord, Sample, Sensors, View
 log = logging.getLogger("flowfl.replay")
 
 _NO_PAIRS = np.empty((0, 2), dtype=np.int64)
+#: Decoded stigmergy payloads a replay keeps (a K = 60 step has a few hundred in flight).
+DECODE_CACHE = 4096
 
 
 @dataclass
@@ -184,6 +188,12 @@ def run(rec: Recording, cfg: Config, train_factory: TrainFactory = _default_trai
     k = cfg.run.robots
     initial = _initial(cfg)
     tiers: list[RoundScheduler] = [make_tier(i, cfg, train_factory(i, cfg), InlineJob, initial) for i in range(k)]
+    # A packet reaches all its receivers as one shared payload object: decode it once for all.
+    # Safe because decoding is a pure function of the bytes into frozen messages.
+    decode = functools.lru_cache(maxsize=DECODE_CACHE)(codec.decode_vs)
+    for t in tiers:
+        if isinstance(t.board, StigmergyBoard):
+            t.board.decode = decode
     radio = Radio(cfg.radio.range, 0.0, cfg.radio.delay_steps, classify=codec.payload_tag)
     fl = None
     if cfg.learning.mode == "fl":
@@ -205,7 +215,9 @@ def run(rec: Recording, cfg: Config, train_factory: TrainFactory = _default_trai
         if fl is not None:
             fl.server_step(step)
         by_robot = rec.samples.get(step, {})
-        if last_pairs is None or not np.array_equal(pairs, last_pairs):
+        if last_pairs is not None and np.array_equal(pairs, last_pairs):
+            pairs = last_pairs  # the radio reuses its split of the same array object
+        else:
             heard: dict[int, list[int]] = defaultdict(list)
             for a, b in pairs.tolist():
                 heard[a].append(b)
