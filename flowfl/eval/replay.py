@@ -191,10 +191,11 @@ def run(rec: Recording, cfg: Config, train_factory: TrainFactory = _default_trai
     # A packet reaches all its receivers as one shared payload object: decode it once for all.
     # Safe because decoding is a pure function of the bytes into frozen messages.
     decode = functools.lru_cache(maxsize=DECODE_CACHE)(codec.decode_vs)
+    tag_of = functools.lru_cache(maxsize=DECODE_CACHE)(codec.payload_tag)
     for t in tiers:
         if isinstance(t.board, StigmergyBoard):
             t.board.decode = decode
-    radio = Radio(cfg.radio.range, 0.0, cfg.radio.delay_steps, classify=codec.payload_tag)
+    radio = Radio(cfg.radio.range, 0.0, cfg.radio.delay_steps, classify=tag_of)
     fl = None
     if cfg.learning.mode == "fl":
         fl = _FLSide(cfg, initial)
@@ -230,7 +231,7 @@ def run(rec: Recording, cfg: Config, train_factory: TrainFactory = _default_trai
         for i in range(k):
             view = View(step, i, pose, neighbours[i], sensors, inbox=tuple(inbox.get(i, ())),
                         downlink=down.get(i, ()))
-            packets = [p for p in inbox.get(i, ()) if codec.payload_tag(p.payload) == codec.TAG_VS]
+            packets = [p for p in inbox.get(i, ()) if tag_of(p.payload) == codec.TAG_VS]
             out = tiers[i].on_step(view, packets, by_robot.get(i, []))
             if out.radio:
                 radio.send(step, i, list(out.radio), pairs)
