@@ -16,6 +16,14 @@
   disabled stream instead (every log call is then a no-op).
 - `view(run_dir)` serves a saved run.rrd in the web viewer on loopback.
 
+Cleanup: the `rerun` child runs in a session of its own (a terminal's Ctrl-C reaches only its
+parent), so nothing stops it but its parent. Its stop is registered from the moment it exists:
+SIGINT is held back from just before the fork until the child is in its `Viewer` and that
+Viewer's `close` is registered with `atexit`; a failure or a KeyboardInterrupt while waiting for
+its ports closes it on the spot, and a KeyboardInterrupt that lands anywhere later in a caller
+that does not catch it still closes it when the interpreter exits. (A parent killed outright,
+SIGKILL or an unhandled SIGTERM, still leaves it: the rerun CLI has no exit-with-parent option.)
+
 Usage analytics: the CLI and the SDK read their analytics switch from `$XDG_CONFIG_HOME/rerun`.
 The server runs with XDG_CONFIG_HOME / XDG_DATA_HOME under RUN_DIR/rerun/, after `rerun
 analytics disable` there; `Viewer.env` holds those variables for the launcher to hand to every
@@ -24,14 +32,18 @@ process that logs.
 
 from __future__ import annotations
 
+import atexit
+import contextlib
 import logging
 import os
 import shutil
 import signal
 import socket
 import subprocess
+import threading
 import time
 import uuid
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import TracebackType
@@ -144,12 +156,17 @@ class Viewer:
         return self.proc is not None and self.proc.poll() is None
 
     def wait(self) -> int:
-        """Block until the server exits (e.g. `flowfl view` until Ctrl-C); return its code."""
+        """Block until the server exits or Ctrl-C / SIGTERM (e.g. `flowfl view`); return its code.
+
+        On the main thread a SIGTERM ends the wait as Ctrl-C does, so that the caller's cleanup
+        runs instead of the process dying with its server still up.
+        """
         assert self.proc is not None
-        try:
-            return self.proc.wait()
-        except KeyboardInterrupt:
-            return 0
+        with _sigterm_interrupts():
+            try:
+                return self.proc.wait()
+            except KeyboardInterrupt:
+                return 0
 
     def close(self, timeout: float = 5.0) -> None:
         """Stop the server; in save mode, then give the .rrd its footer (`rerun rrd optimize`).
@@ -158,16 +175,28 @@ class Viewer:
         """
         if self._closed:
             return
-        self._closed = True
-        if self.proc is not None and self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(timeout)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(timeout)
+        self.stop(timeout)
         if self.mode == "save" and self.rrd_path is not None:
             finalize_rrd(self.rrd_path, self.env)
+
+    def stop(self, timeout: float = 5.0) -> None:
+        """Stop the server process (SIGTERM, then SIGKILL after `timeout`), without finalizing.
+
+        A second interrupt while waiting kills it outright: no way out leaves it running.
+        """
+        self._closed = True
+        atexit.unregister(self.close)
+        if self.proc is None or self.proc.poll() is not None:
+            return
+        self.proc.send_signal(signal.SIGTERM)
+        try:
+            self.proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait(timeout)
+        except BaseException:
+            self.proc.kill()
+            raise
 
     def __enter__(self) -> Viewer:
         return self
@@ -199,14 +228,63 @@ def finalize_rrd(path: Path, env: dict[str, str] | None = None) -> bool:
     return True
 
 
-def _spawn(args: list[str], run_dir: Path, env: dict[str, str], name: str) -> tuple[subprocess.Popen, Path]:
-    logs = Path(run_dir) / "logs"
+@contextlib.contextmanager
+def _interrupts_held() -> Iterator[None]:
+    """Hold SIGINT back inside the block and deliver it on leaving it.
+
+    Used around "start a child and register its cleanup": a KeyboardInterrupt raised in between
+    (inside `Popen`, or before its result is stored) would leave a running child that nobody
+    stops. Only the main thread runs Python signal handlers, so elsewhere this does nothing.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    held: list[int] = []
+    previous = signal.signal(signal.SIGINT, lambda signum, _frame: held.append(signum))
+    try:
+        yield
+    finally:
+        if previous is not None:  # None: a handler not installed from Python, cannot be restored
+            signal.signal(signal.SIGINT, previous)
+        if held:
+            signal.raise_signal(signal.SIGINT)
+
+
+@contextlib.contextmanager
+def _sigterm_interrupts() -> Iterator[None]:
+    """Inside the block, a SIGTERM raises KeyboardInterrupt (main thread, default SIGTERM only)."""
+    if (threading.current_thread() is not threading.main_thread()
+            or signal.getsignal(signal.SIGTERM) is not signal.SIG_DFL):
+        yield
+        return
+    signal.signal(signal.SIGTERM, signal.default_int_handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+
+def _start(viewer: Viewer, args: list[str], home: Path, name: str, ports: list[int], timeout: float) -> Viewer:
+    """Start `viewer`'s server process and wait for its `ports`; stop it on any failure or interrupt.
+
+    The child is stored in `viewer` and `viewer.close` registered with `atexit` before a SIGINT
+    can land (`_interrupts_held`); from then on every way out of here either returns `viewer`
+    to the caller or closes it.
+    """
+    logs = Path(home) / "logs"
     logs.mkdir(parents=True, exist_ok=True)
-    log_path = logs / f"{name}.log"
-    with open(log_path, "ab") as out:
-        proc = subprocess.Popen(args, env={**os.environ, **env}, stdin=subprocess.DEVNULL, stdout=out,
-                                stderr=subprocess.STDOUT, start_new_session=True)
-    return proc, log_path
+    viewer.log_path = logs / f"{name}.log"
+    try:
+        with _interrupts_held():
+            with open(viewer.log_path, "ab") as out:
+                viewer.proc = subprocess.Popen(args, env={**os.environ, **viewer.env}, stdin=subprocess.DEVNULL,
+                                               stdout=out, stderr=subprocess.STDOUT, start_new_session=True)
+            atexit.register(viewer.close)
+        _wait_ports(viewer.proc, ports, viewer.log_path, timeout)
+    except BaseException:
+        viewer.stop()
+        raise
+    return viewer
 
 
 def _wait_ports(proc: subprocess.Popen, ports: list[int], log_path: Path, timeout: float) -> None:
@@ -220,8 +298,6 @@ def _wait_ports(proc: subprocess.Popen, ports: list[int], log_path: Path, timeou
             pending.pop(0)
             continue
         if time.monotonic() > deadline:
-            proc.kill()
-            proc.wait()
             raise TransportError(f"the rerun server did not answer on port(s) {pending} within {timeout:.0f} s")
         time.sleep(0.05)
 
@@ -246,17 +322,15 @@ def start_server(run_dir: str | os.PathLike[str], mode: str, grpc_port: int | No
         wport = web_port or free_port()
         args = [binary, "--serve-web", "--bind", HOST, "--port", str(gport), "--web-viewer-port", str(wport),
                 "--hide-welcome-screen"]
-        proc, log_path = _spawn(args, run_dir, env, "viewer")
-        _wait_ports(proc, [gport, wport], log_path, timeout)
-        url, rrd = web_url_for(wport, grpc_url), None
+        ports, url, rrd = [gport, wport], web_url_for(wport, grpc_url), None
     else:
         rrd = run_dir / RRD
         args = [binary, "--serve-grpc", "--bind", HOST, "--port", str(gport), "--save", str(rrd)]
-        proc, log_path = _spawn(args, run_dir, env, "viewer")
-        _wait_ports(proc, [gport], log_path, timeout)
-        url = None
+        ports, url = [gport], None
+    v = _start(Viewer(mode=mode, grpc_url=grpc_url, url=url, rrd_path=rrd, env=env), args, run_dir, "viewer",
+               ports, timeout)
     log.info("rerun %s server on %s%s", mode, grpc_url, f", web viewer {url}" if url else f", saving {rrd}")
-    return Viewer(mode=mode, grpc_url=grpc_url, url=url, rrd_path=rrd, env=env, proc=proc, log_path=log_path)
+    return v
 
 
 def view(run_dir: str | os.PathLike[str], grpc_port: int | None = None, web_port: int | None = None,
@@ -280,12 +354,11 @@ def view(run_dir: str | os.PathLike[str], grpc_port: int | None = None, web_port
     grpc_url = grpc_url_for(gport)
     args = [binary, "--serve-web", "--bind", HOST, "--port", str(gport), "--web-viewer-port", str(wport),
             "--hide-welcome-screen", *map(str, rrds)]
-    proc, log_path = _spawn(args, home, env, "view")
-    _wait_ports(proc, [gport, wport], log_path, timeout)
     url = web_url_for(wport, grpc_url)
+    v = _start(Viewer(mode="view", grpc_url=grpc_url, url=url, rrd_path=rrds[0], env=env), args, home, "view",
+               [gport, wport], timeout)
     log.info("serving %s at %s", ", ".join(map(str, rrds)), url)
-    return Viewer(mode="view", grpc_url=grpc_url, url=url, rrd_path=rrds[0], env=env, proc=proc,
-                  log_path=log_path)
+    return v
 
 
 def new_recording_id() -> str:
