@@ -379,12 +379,14 @@ def up(
     except FlowflError as exc:
         log.error("%s", exc)
     finally:
-        world_code = launch.stop_all()
-        if cfg.learning.mode == "flowfl":  # in mode fl the server wrote it
-            write_final_model(out)
-        launch.close_viewer(stop, keep=sys.stdin.isatty())
-        for s, h in old.items():
-            signal.signal(s, h)
+        try:
+            world_code = launch.stop_all()
+            if cfg.learning.mode == "flowfl":  # in mode fl the server wrote it
+                write_final_model(out)
+        finally:  # whatever failed above, the viewer's rerun child is stopped
+            launch.close_viewer(stop, keep=sys.stdin.isatty())
+            for s, h in old.items():
+                signal.signal(s, h)
     if code == 0 and world_code == 0:
         log.info("run finished: %s", out)
         return 0
