@@ -125,12 +125,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lease-ms", type=int, default=1000)
     _add_exit_with(p)
 
-    p = sub.add_parser("viewer-feed", help=argparse.SUPPRESS)
+    p = _add_hidden_parser(sub, "viewer-feed")
     p.add_argument("--config", type=Path, required=True)
     _add_zenoh(p)
     _add_exit_with(p)
 
-    p = sub.add_parser("template", help=argparse.SUPPRESS)
+    p = _add_hidden_parser(sub, "template")
     p.add_argument("--config", type=Path, required=True)
     _add_zenoh(p)
     p.add_argument("--out", type=Path, required=True)
@@ -189,7 +189,20 @@ def build_parser() -> argparse.ArgumentParser:
     dsub = p.add_subparsers(dest="dataset_cmd", required=True)
     s = dsub.add_parser("stats", help="print the paper's Table II for a run directory")
     s.add_argument("run_dir", type=Path)
+    sub.metavar = "{" + ",".join(a.dest for a in sub._choices_actions) + "}"
     return ap
+
+
+def _add_hidden_parser(sub: argparse._SubParsersAction, name: str) -> argparse.ArgumentParser:
+    """A subcommand the launcher starts but a user never types: it parses, but `--help` omits it.
+
+    `help=argparse.SUPPRESS` does not hide a subparser (argparse prints the literal
+    "==SUPPRESS==" in its list), so the parser is added without help, its entry is taken out of
+    the list `--help` prints, and `build_parser` writes the usage's `{...}` from what is left.
+    """
+    p = sub.add_parser(name)
+    sub._choices_actions[:] = [a for a in sub._choices_actions if a.dest != name]
+    return p
 
 
 #: One compute thread per process (robots are processes): set before torch is imported. With

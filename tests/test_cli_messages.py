@@ -1,0 +1,42 @@
+"""What a user sees when a command goes wrong: one line naming what is at fault, an exit code,
+never a traceback nor internals (issue 10). Every check runs the real command in a subprocess
+(`python -m flowfl.cli ...` of this venv), because the point is its output and exit code."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+SMOKE = ROOT / "compose" / "smoke.toml"
+
+
+def cli(*args: str | Path, timeout: float = 120) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "flowfl.cli", *map(str, args)], capture_output=True, text=True,
+                          cwd=ROOT, timeout=timeout)
+
+
+def one_line(p: subprocess.CompletedProcess, stream: str = "stderr") -> str:
+    """The only non-empty line of the process's `stream`; fails on a traceback or more lines."""
+    text = getattr(p, stream)
+    assert "Traceback" not in p.stdout + p.stderr, p.stdout + p.stderr
+    lines = [line for line in text.splitlines() if line.strip()]
+    assert len(lines) == 1, f"expected one line on {stream}, got:\n{text}"
+    return lines[0]
+
+
+# ------------------------------------------------------------------------------- flowfl --help
+
+
+def test_help_hides_the_internal_subcommands_that_still_work():
+    """viewer-feed and template are started by the launcher: --help must not list them (it printed
+    "==SUPPRESS==" beside them), yet they must still parse."""
+    p = cli("--help")
+    assert p.returncode == 0
+    assert "SUPPRESS" not in p.stdout
+    for hidden in ("viewer-feed", "template"):
+        assert hidden not in p.stdout, p.stdout
+        assert cli(hidden, "--help").returncode == 0
+    for shown in ("up", "agent", "rounds", "replay", "evaluate", "centralized", "sweep", "dataset"):
+        assert f"\n    {shown} " in p.stdout, shown
