@@ -231,7 +231,7 @@ def _dispatch(args: argparse.Namespace) -> int:
         from flowfl.procs import launch
 
         flog.setup("flowfl", args.log_level)
-        overrides = list(args.set)
+        overrides: list[config.Override] = list(args.set)
         for name, field in (
             ("steps", "run.steps"),
             ("seed", "run.seed"),
@@ -240,10 +240,9 @@ def _dispatch(args: argparse.Namespace) -> int:
             ("viewer", "viewer.mode"),
         ):
             value = getattr(args, name)
-            if value is not None:
-                overrides.append(
-                    f"{field}={value!r}" if isinstance(value, str) else f"{field}={value}"
-                )
+            if value is not None:  # errors about it name the option: "--steps 0: [run] steps: ..."
+                overrides.append((f"--{name} {value}",
+                                  f"{field}={value!r}" if isinstance(value, str) else f"{field}={value}"))
         cfg = config.load(args.config, overrides)
         return launch.up(cfg, args.out, args.agents, progress=not args.no_progress)
     if args.cmd == "agent":

@@ -11,6 +11,7 @@ import dataclasses
 import math
 import tomllib
 import typing
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -204,6 +205,22 @@ def _plain(v: Any) -> Any:
     return v
 
 
+class _Origins:
+    """Where each field's value came from: the file, or the override that set it.
+
+    An error about a field names its origin, so a typo in `--set run.robts=3` is reported as
+    `--set run.robts=3: [run] robts: unknown field`, not as a fault of the compose file.
+    """
+
+    def __init__(self, source: str, fields: Mapping[tuple[str, str | None], str] | None = None) -> None:
+        self.source = source
+        self.fields = dict(fields or {})
+        """(section, field) -> origin of the value; (section, None) -> origin of a whole section."""
+
+    def __call__(self, section: str, name: str | None = None) -> str:
+        return self.fields.get((section, name), self.source)
+
+
 def _check(source: str, section: str, name: str, typ: Any, value: Any) -> Any:
     where = f"{source}: [{section}] {name}"
     if typ is bool:
@@ -229,10 +246,10 @@ def _check(source: str, section: str, name: str, typ: Any, value: Any) -> Any:
     raise AssertionError(typ)
 
 
-def _validate(cfg: Config, source: str) -> None:
+def _validate(cfg: Config, origin: _Origins) -> None:
     def bad(section: str, name: str, why: str) -> ConfigError:
         return ConfigError(
-            f"{source}: [{section}] {name}: {why}, got {getattr(getattr(cfg, section), name)!r}"
+            f"{origin(section, name)}: [{section}] {name}: {why}, got {getattr(getattr(cfg, section), name)!r}"
         )
 
     r = cfg.run
@@ -346,17 +363,23 @@ def _validate(cfg: Config, source: str) -> None:
         raise bad("zenoh", "lease_ms", "expected >= 100")
 
 
-def from_dict(data: dict[str, Any], source: str = "<config>") -> Config:
-    """Build and validate a Config from parsed TOML data."""
+def from_dict(data: dict[str, Any], source: str = "<config>",
+              origins: Mapping[tuple[str, str | None], str] | None = None) -> Config:
+    """Build and validate a Config from parsed TOML data.
+
+    `origins` maps (section, field) (or (section, None) for a whole section) to where that value
+    came from when it was not `source`, e.g. `--set run.steps=5`: errors name that instead.
+    """
+    origin = _Origins(source, origins)
     if not isinstance(data, dict):
         raise ConfigError(f"{source}: expected a table of sections")
     sections: dict[str, Any] = {}
     fields = {f.name: f for f in dataclasses.fields(Config)}
     for sec_name, values in data.items():
         if sec_name not in fields:
-            raise ConfigError(f"{source}: unknown section [{sec_name}]; known: {', '.join(fields)}")
+            raise ConfigError(f"{origin(sec_name)}: unknown section [{sec_name}]; known: {', '.join(fields)}")
         if not isinstance(values, dict):
-            raise ConfigError(f"{source}: [{sec_name}] must be a table")
+            raise ConfigError(f"{origin(sec_name)}: [{sec_name}] must be a table")
         cls = fields[sec_name].default_factory  # type: ignore[misc]
         hints = typing.get_type_hints(cls)
         known = {f.name for f in dataclasses.fields(cls)}
@@ -364,17 +387,26 @@ def from_dict(data: dict[str, Any], source: str = "<config>") -> Config:
         for k, v in values.items():
             if k not in known:
                 raise ConfigError(
-                    f"{source}: [{sec_name}] {k}: unknown field; known: {', '.join(sorted(known))}"
+                    f"{origin(sec_name, k)}: [{sec_name}] {k}: unknown field; known: {', '.join(sorted(known))}"
                 )
-            kwargs[k] = _check(source, sec_name, k, hints[k], v)
+            kwargs[k] = _check(origin(sec_name, k), sec_name, k, hints[k], v)
         sections[sec_name] = cls(**kwargs)
     cfg = Config(**sections)
-    _validate(cfg, source)
+    _validate(cfg, origin)
     return cfg
 
 
-def load(path: str | Path, overrides: typing.Iterable[str] = ()) -> Config:
-    """Load a TOML config file, apply `section.field=value` overrides, validate."""
+Override = str | tuple[str, str]
+"""`section.field=value`, or (origin, `section.field=value`) to name the origin in errors
+(default `--set section.field=value`; the CLI's `--steps 5` passes ("--steps 5", "run.steps=5"))."""
+
+
+def load(path: str | Path, overrides: typing.Iterable[Override] = ()) -> Config:
+    """Load a TOML config file, apply `section.field=value` overrides, validate.
+
+    An error about an overridden field names the override (`--set run.robts=3: [run] robts:
+    unknown field`), one about any other field names the file.
+    """
     path = Path(path)
     try:
         text = path.read_text()
@@ -384,22 +416,32 @@ def load(path: str | Path, overrides: typing.Iterable[str] = ()) -> Config:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML ({exc})") from None
+    in_file = set(data)
+    origins: dict[tuple[str, str | None], str] = {}
     for ov in overrides:
-        apply_override(data, ov, str(path))
-    return from_dict(data, str(path))
+        label, ov = ov if isinstance(ov, tuple) else (f"--set {ov}", ov)
+        sec, name = apply_override(data, ov, label)
+        origins[(sec, name)] = label
+        if sec not in in_file:  # a section only overrides brought in (e.g. a misspelt one)
+            origins.setdefault((sec, None), label)
+    return from_dict(data, str(path), origins)
 
 
-def apply_override(data: dict[str, Any], override: str, source: str = "<override>") -> None:
-    """Apply one `section.field=value` override (value parsed as TOML, else a string)."""
+def apply_override(data: dict[str, Any], override: str, source: str = "<override>") -> tuple[str, str]:
+    """Apply one `section.field=value` override (value parsed as TOML, else a string).
+
+    Returns (section, field). `source` names the override in errors (e.g. `--set run.x=1`).
+    """
     key, sep, raw = override.partition("=")
     sec, dot, name = key.strip().partition(".")
     if not sep or not dot or not sec or not name:
-        raise ConfigError(f"override {override!r}: expected section.field=value")
+        raise ConfigError(f"{source}: expected section.field=value")
     try:
         value = tomllib.loads(f"v = {raw.strip()}")["v"]
     except tomllib.TOMLDecodeError:
         value = raw.strip()
     data.setdefault(sec, {})
     if not isinstance(data[sec], dict):
-        raise ConfigError(f"{source}: [{sec}] must be a table")
+        raise ConfigError(f"{source}: [{sec}] is not a table in the config file")
     data[sec][name] = value
+    return sec, name

@@ -8,6 +8,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 SMOKE = ROOT / "compose" / "smoke.toml"
 
@@ -40,3 +42,30 @@ def test_help_hides_the_internal_subcommands_that_still_work():
         assert cli(hidden, "--help").returncode == 0
     for shown in ("up", "agent", "rounds", "replay", "evaluate", "centralized", "sweep", "dataset"):
         assert f"\n    {shown} " in p.stdout, shown
+
+
+# ------------------------------------------------------------------------------- --set
+
+
+@pytest.mark.parametrize("args, expect", [
+    (("--set", "run.robts=3"), "--set run.robts=3: [run] robts: unknown field"),
+    (("--set", "run.robots=0"), "--set run.robots=0: [run] robots: expected 1..1000, got 0"),
+    (("--set", "rnu.robots=3"), "--set rnu.robots=3: unknown section [rnu]"),
+    (("--set", "robots=3"), "--set robots=3: expected section.field=value"),
+    (("--steps", "0"), "--steps 0: [run] steps: expected >= 1, got 0"),
+])
+def test_a_bad_override_is_named_not_the_compose_file(tmp_path, args, expect):
+    out = tmp_path / "run"
+    p = cli("up", SMOKE, "--out", out, *args)
+    line = one_line(p)
+    assert p.returncode == 2 and expect in line, line
+    assert "smoke.toml" not in line
+    assert not out.exists(), "nothing starts on a bad override"
+
+
+def test_a_bad_field_in_the_file_still_names_the_file(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[run]\nrobts = 3\n")
+    p = cli("up", bad, "--out", tmp_path / "run", "--set", "run.steps=5")
+    line = one_line(p)
+    assert p.returncode == 2 and f"{bad}: [run] robts: unknown field" in line

@@ -71,3 +71,23 @@ def test_overrides(tmp_path):
 def test_missing_file_is_a_config_error(tmp_path):
     with pytest.raises(ConfigError, match="cannot read config"):
         config.load(tmp_path / "missing.toml")
+
+
+def test_an_error_about_an_override_names_the_override_not_the_file(tmp_path):
+    """`--set run.robts=3` is the user's typo, not the compose file's: the message says so."""
+    p = write(tmp_path, "[run]\nrobots = 3\n[radio]\nloss = 0.5\n")
+    for overrides, expect in (
+        (["run.robts=3"], "--set run.robts=3: [run] robts: unknown field"),
+        (["radio.loss=2"], "--set radio.loss=2: [radio] loss: expected a probability"),
+        (["run.steps=abc"], "--set run.steps=abc: [run] steps: expected an integer, got 'abc'"),
+        (["rnu.x=1"], "--set rnu.x=1: unknown section [rnu]"),
+        ([("--steps 0", "run.steps=0")], "--steps 0: [run] steps: expected >= 1, got 0"),
+    ):
+        with pytest.raises(ConfigError) as e:
+            config.load(p, overrides)
+        assert str(e.value).startswith(expect), str(e.value)
+        assert str(p) not in str(e.value)
+    # A field the overrides did not touch is still the file's fault, even in an overridden section.
+    bad = write(tmp_path, "[radio]\nloss = 2.0\n")
+    with pytest.raises(ConfigError, match=rf"^{bad}: \[radio\] loss"):
+        config.load(bad, ["radio.delay_steps=1"])
