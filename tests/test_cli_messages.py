@@ -10,6 +10,8 @@ from pathlib import Path
 
 import pytest
 
+from flowfl.wire.transport import zenoh_cause
+
 ROOT = Path(__file__).resolve().parents[1]
 SMOKE = ROOT / "compose" / "smoke.toml"
 
@@ -69,3 +71,27 @@ def test_a_bad_field_in_the_file_still_names_the_file(tmp_path):
     p = cli("up", bad, "--out", tmp_path / "run", "--set", "run.steps=5")
     line = one_line(p)
     assert p.returncode == 2 and f"{bad}: [run] robts: unknown field" in line
+
+
+# ------------------------------------------------------------------------------- Zenoh errors
+
+
+def test_zenoh_cause_drops_the_rust_source_path():
+    raw = ("Unable to connect to any of [Single(tcp/127.0.0.1:1)]. Timeout! at /root/.cargo/git/checkouts/"
+           "zenoh-9c599d5ef3e0480e/cc83980/zenoh/src/net/runtime/orchestrator.rs:388.")
+    assert zenoh_cause(Exception(raw)) == "Unable to connect to any of [Single(tcp/127.0.0.1:1)]. Timeout!"
+    assert zenoh_cause(Exception("Address already in use (os error 98) at src/x.rs:12:5.")) == \
+        "Address already in use (os error 98)"
+    assert zenoh_cause(Exception("plain")) == "plain"
+
+
+def test_agent_without_router_keeps_the_cause_drops_the_source_path():
+    with __import__("socket").socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]  # closed again: nothing listens there
+    p = cli("agent", "--connect", f"tcp/127.0.0.1:{port}", "--id", "0", timeout=60)
+    line = one_line(p)
+    assert p.returncode == 2
+    assert f"cannot reach the Zenoh router at tcp/127.0.0.1:{port}: Unable to connect" in line, line
+    assert ".rs:" not in line and ".cargo" not in line, line
+    assert "Is `flowfl up` running" in line

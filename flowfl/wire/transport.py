@@ -11,6 +11,7 @@ Handlers run on the transport's threads: keep them short (decode into a queue).
 from __future__ import annotations
 
 import json
+import re
 import threading
 from collections.abc import Callable
 from typing import Protocol
@@ -37,6 +38,20 @@ class Bus(Protocol):
     def serve(self, key: str, handler: QueryHandler) -> None: ...
     def query(self, keyexpr: str, timeout_s: float) -> list[tuple[str, bytes]]: ...
     def close(self) -> None: ...
+
+
+#: Where in Zenoh's Rust source an error was raised, as its messages end: " at /root/.cargo/.../x.rs:388."
+_RUST_SOURCE = re.compile(r"\s*\bat\s+\S+\.rs:\d+(?::\d+)?\.?")
+
+
+def zenoh_cause(exc: BaseException) -> str:
+    """A Zenoh error's message without the Rust source path it ends with (of no use to a user).
+
+    "Unable to connect to any of [...]. Timeout! at /root/.cargo/.../orchestrator.rs:388." ->
+    "Unable to connect to any of [...]. Timeout!"
+    """
+    text = _RUST_SOURCE.sub("", str(exc)).strip()
+    return text.rstrip(".") or type(exc).__name__
 
 
 def zenoh_config(
@@ -92,8 +107,10 @@ class ZenohBus:
             )
         except zenoh.ZError as exc:
             where = connect or listen
+            cause = zenoh_cause(exc)
             raise TransportError(
-                f"cannot {'reach the Zenoh router at' if connect else 'listen on'} {where}: {exc}. "
+                f"cannot {'reach the Zenoh router at' if connect else 'listen on'} {where}: {cause}"
+                + ("" if cause.endswith(("!", "?")) else ".") + " "
                 + (
                     "Is `flowfl up` running, and is the address right?"
                     if connect
