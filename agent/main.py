@@ -13,10 +13,8 @@ delivered each step and return what to broadcast.
 from __future__ import annotations
 
 import logging
-import queue
 import signal
 import threading
-import time
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -27,14 +25,12 @@ from flowfl.config import Config
 from flowfl.core.recorder import Recorder
 from flowfl.errors import MessageError
 from flowfl.log import Drops
+from flowfl.procs.worldwatch import WorldWatch
 from flowfl.wire import codec, keys
 from flowfl.wire.messages import Command, Packet, Sample, View
 
 log = logging.getLogger("flowfl.agent")
 
-#: How long the robot waits for its first view, and then between views, before it checks that
-#: the world is still there.
-IDLE_CHECK_S = 1.0
 #: A robot that never sees its world gives up this long after the world's own startup timeout.
 WORLD_GRACE_S = 30.0
 
@@ -241,32 +237,27 @@ def main(rid: int, connect: str, run: str | None = None, out: Path | None = None
                 return 2
             robot = Robot(rid, cfg)
             name = cfg.run.name
-            inq: queue.Queue = queue.Queue()
-            world_alive = threading.Event()
-            bus.watch_alive(keys.world_alive(name), lambda _k, alive: (world_alive.set() if alive else world_alive.clear(), inq.put(None)))
-            bus.subscribe(keys.down(name, rid), lambda _k, payload: inq.put(payload))
+            watch = WorldWatch(cfg.clock.startup_timeout_s + WORLD_GRACE_S)
+            bus.watch_alive(keys.world_alive(name), watch.on_alive)
+            bus.subscribe(keys.down(name, rid), lambda _k, payload: watch.put(payload))
             pub = bus.publisher(keys.up(name, rid))
             bus.declare_alive(keys.robot_alive(name, rid))
             log.info("robot %d up in run %s", rid, name)
-            seen_world = False
-            t_give_up = time.monotonic() + cfg.clock.startup_timeout_s + WORLD_GRACE_S
             while not stop.is_set():
-                try:
-                    item = inq.get(timeout=IDLE_CHECK_S)
-                except queue.Empty:
-                    item = None
-                if item is None:  # a timeout or a change of the world's token
-                    if world_alive.is_set():
-                        seen_world = True
-                    elif seen_world and inq.empty():
-                        log.warning("the world is gone: stopping")
+                item = watch.get()
+                if item is None:
+                    if watch.gone:
+                        if robot.last_step >= cfg.run.steps - 1:  # its stop view was lost: the run was over anyway
+                            log.info("the run ended at step %d (its last)", robot.last_step + 1)
+                        else:
+                            log.warning("the world is gone at step %d of %d without ending the run: stopping",
+                                        robot.last_step + 1, cfg.run.steps)
                         break
-                    elif not seen_world and time.monotonic() > t_give_up:
+                    if watch.never_came:
                         log.error("robot %d: no world of run %s appeared within %.0f s: giving up", rid, name,
                                   cfg.clock.startup_timeout_s + WORLD_GRACE_S)
                         return 2
                     continue
-                seen_world = True
                 try:
                     view = codec.decode_view(item)
                 except MessageError as exc:

@@ -98,6 +98,11 @@ def test_run_directory_contract(run_factory):
     world = json.loads((out / "world.json").read_text())
     assert world["steps"] == 400 and world["samples"] == len(samples) and world["dropped"] == {}
 
+    # A normal end is quiet: no robot takes the end of the run for the loss of its world (issue 10).
+    for rid in range(5):
+        text = (out / "logs" / f"robot-{rid}.log").read_text()
+        assert "the world is gone" not in text, f"robot {rid}:\n{text}"
+
 
 def test_lockstep_runs_with_the_same_seed_are_identical(run_factory):
     text = cfg_text("det", 4, 300, seed=11)

@@ -10,10 +10,8 @@ rejects) and `final_model.npz` (the newest aggregate) into the run directory.
 from __future__ import annotations
 
 import logging
-import queue
 import signal
 import threading
-import time
 from pathlib import Path
 
 from flowfl import rundir
@@ -21,13 +19,12 @@ from flowfl.config import Config
 from flowfl.core.fl_server import FLServer
 from flowfl.errors import MessageError, TransportError
 from flowfl.log import Drops
+from flowfl.procs.worldwatch import WorldWatch
 from flowfl.wire import codec, keys
 from flowfl.wire.messages import ServerCommand, ServerView
 
 log = logging.getLogger("flowfl.server")
 
-#: Seconds between two checks that the world is still there.
-IDLE_CHECK_S = 1.0
 #: A server that never sees its world gives up this long after the world's startup timeout.
 WORLD_GRACE_S = 30.0
 
@@ -85,34 +82,29 @@ def main(cfg: Config, out: Path, connect: str) -> int:
     how = "stopped"
     try:
         with ZenohBus(connect=connect, lease_ms=cfg.zenoh.lease_ms) as bus:
-            inq: queue.Queue = queue.Queue()
-            world_alive = threading.Event()
-            bus.watch_alive(keys.world_alive(name), lambda _k, alive: (
-                world_alive.set() if alive else world_alive.clear(), inq.put(None)))
-            bus.subscribe(keys.server_down(name), lambda _k, payload: inq.put(payload))
+            watch = WorldWatch(cfg.clock.startup_timeout_s + WORLD_GRACE_S)
+            bus.watch_alive(keys.world_alive(name), watch.on_alive)
+            bus.subscribe(keys.server_down(name), lambda _k, payload: watch.put(payload))
             pub = bus.publisher(keys.server_up(name))
             bus.declare_alive(keys.server_alive(name))
             log.info("FL server up in run %s: K = %d, quorum ceil(%g * K) = %d, latency %d steps", name,
                      core.k, lc.q_f, core.quorum, lc.server_latency_steps)
-            seen_world = False
-            t_give_up = time.monotonic() + cfg.clock.startup_timeout_s + WORLD_GRACE_S
             while not stop.is_set():
-                try:
-                    item = inq.get(timeout=IDLE_CHECK_S)
-                except queue.Empty:
-                    item = None
+                item = watch.get()
                 if item is None:
-                    if world_alive.is_set():
-                        seen_world = True
-                    elif seen_world and inq.empty():
-                        log.warning("the world is gone: stopping")
-                        how = "world gone"
+                    if watch.gone:
+                        if shell.last_step >= cfg.run.steps - 1:  # its stop view was lost: the run was over anyway
+                            log.info("the run ended at step %d (its last)", shell.last_step + 1)
+                            how = "run over"
+                        else:
+                            log.warning("the world is gone at step %d of %d without ending the run: stopping",
+                                        shell.last_step + 1, cfg.run.steps)
+                            how = "world gone"
                         break
-                    elif not seen_world and time.monotonic() > t_give_up:
+                    if watch.never_came:
                         log.error("no world of run %s appeared: giving up", name)
                         return 2
                     continue
-                seen_world = True
                 try:
                     view = codec.decode_server_view(item)
                 except MessageError as exc:
