@@ -8,7 +8,7 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from flowfl.core.recorder import Recorder, RecorderStats
+from flowfl.core.recorder import Recorder, RecorderStats, from_frame, to_frame
 from flowfl.wire.messages import Neighbour
 
 
@@ -179,3 +179,54 @@ def test_samples_hold_exactly_what_trajectories_dat_reads_back(tmp_path) -> None
         w.write(s)
     (back,) = rundir.read_trajectories(path)
     assert back.xy.tobytes() == s.xy.tobytes(), "a replay must train on the very values the robot trained on"
+
+
+# ------------------------------------------------------------------ frame <-> arena (issue 10)
+
+
+def test_from_frame_on_hand_made_poses() -> None:
+    # A robot at (1, 2) facing +y (theta = 90 deg): 1 m ahead is (1, 3), 1 m to its left is (0, 2).
+    pose = (1.0, 2.0, math.pi / 2)
+    pts = np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0], [2.0, -1.0]])
+    np.testing.assert_allclose(from_frame(pose, pts), [[1, 2], [1, 3], [0, 2], [2, 4]], atol=1e-12)
+    # Facing -x (180 deg) from the origin: ahead is -x, left is -y.
+    np.testing.assert_allclose(from_frame((0.0, 0.0, math.pi), [[1.0, 0.0], [0.0, 1.0]]),
+                               [[-1, 0], [0, -1]], atol=1e-12)
+    # 45 deg at (-1, 0.5): 1 m ahead is (-1 + r, 0.5 + r), r = 1/sqrt(2).
+    r = math.sqrt(0.5)
+    np.testing.assert_allclose(from_frame((-1.0, 0.5, math.pi / 4), [[1.0, 0.0]]), [[-1 + r, 0.5 + r]],
+                               atol=1e-12)
+    # No rotation: a translation.
+    np.testing.assert_allclose(from_frame((3.0, -4.0, 0.0), [[0.5, 0.25]]), [[3.5, -3.75]])
+    # to_frame is its inverse on the same hand-made points.
+    np.testing.assert_allclose(to_frame(pose, [[1, 3], [0, 2]]), [[1, 0], [0, 1]], atol=1e-12)
+    assert from_frame(pose, np.zeros((0, 2))).shape == (0, 2)
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    st.tuples(st.floats(-5, 5), st.floats(-5, 5), st.floats(-10, 10)),
+    st.lists(st.tuples(st.floats(-5, 5), st.floats(-5, 5)), min_size=1, max_size=10),
+)
+def test_from_frame_undoes_to_frame(pose, points) -> None:
+    xy = np.array(points)
+    np.testing.assert_allclose(from_frame(pose, to_frame(pose, xy)), xy, atol=1e-9)
+    # Distances are kept: a rigid motion.
+    back = to_frame(pose, xy)
+    np.testing.assert_allclose(np.linalg.norm(back - back[:1], axis=1), np.linalg.norm(xy - xy[:1], axis=1),
+                               atol=1e-9)
+
+
+def test_a_sample_carries_its_frame_and_from_frame_gives_the_arena_path_back() -> None:
+    rec = Recorder(observer=0, length=100)
+    poses = driving_poses(100)
+    path = [(1.0 + 0.01 * k, 0.5 - 0.005 * k) for k in range(100)]  # the neighbour in the arena
+    out = []
+    for step, (pose, p) in enumerate(zip(poses, path, strict=True)):
+        out += rec.observe(step, pose, [seen(5, pose, p)])
+    (s,) = out
+    assert s.origin == poses[0]
+    np.testing.assert_allclose(from_frame(s.origin, s.xy), path, atol=1e-6)
+    # The origin travels with the sample but is not part of what a sample is.
+    same = type(s)(s.observer, s.neighbour, s.start, s.xy)
+    assert same.origin is None and same == s

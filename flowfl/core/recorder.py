@@ -9,7 +9,8 @@ Here, per neighbour:
   that step;
 - each step's sighting (x, y in the observer's frame at that step) is taken to the arena frame
   with the observer's pose at that step, then into the track's frame;
-- when a track holds `length` points it is emitted as a `Sample`; the neighbour's next track
+- when a track holds `length` points it is emitted as a `Sample` (with its frame's pose as
+  `origin`: `from_frame` takes it back to the arena); the neighbour's next track
   starts at the next step it is seen, in a new frame;
 - a track whose neighbour is not seen at a step is dropped; a gap in the step numbers (a step
   other than the last one plus one) drops every open track, then the step is recorded normally.
@@ -61,11 +62,30 @@ class _Track:
 
     def in_start_frame(self) -> np.ndarray:
         """Return the points in the frame of the start pose, (n, 2) float64."""
-        x0, y0, th0 = self.pose
-        c, s = math.cos(th0), math.sin(th0)
-        d = np.array(self.points, dtype=np.float64) - (x0, y0)
-        # Arena -> start frame: translate back, rotate by -theta0.
-        return np.column_stack((c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]))
+        return to_frame(self.pose, np.array(self.points, dtype=np.float64))
+
+
+def to_frame(pose: tuple[float, float, float], xy: np.ndarray) -> np.ndarray:
+    """Arena points (n, 2) -> the frame of `pose` (x forward, y left), (n, 2) float64.
+
+    Translate back by the pose's position, then rotate by -theta.
+    """
+    x0, y0, th0 = (float(v) for v in pose)
+    c, s = math.cos(th0), math.sin(th0)
+    d = np.asarray(xy, dtype=np.float64).reshape(-1, 2) - (x0, y0)
+    return np.column_stack((c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]))
+
+
+def from_frame(pose: tuple[float, float, float], xy: np.ndarray) -> np.ndarray:
+    """Points (n, 2) in the frame of `pose` -> the arena frame, (n, 2) float64 (`to_frame`'s inverse).
+
+    Rotate by theta, then translate by the pose's position: a sample's `xy` and its `origin`
+    give the neighbour's path in the arena.
+    """
+    x0, y0, th0 = (float(v) for v in pose)
+    c, s = math.cos(th0), math.sin(th0)
+    p = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+    return np.column_stack((x0 + c * p[:, 0] - s * p[:, 1], y0 + s * p[:, 0] + c * p[:, 1]))
 
 
 class Recorder:
@@ -120,7 +140,8 @@ class Recorder:
             if len(track.points) == self.length:
                 del self._tracks[rid]
                 self._emitted += 1
-                done.append(Sample(self.observer, rid, track.start, np.round(track.in_start_frame(), SAMPLE_DECIMALS)))
+                done.append(Sample(self.observer, rid, track.start, np.round(track.in_start_frame(), SAMPLE_DECIMALS),
+                                   origin=track.pose))
         return done
 
     def stats(self) -> RecorderStats:

@@ -92,6 +92,11 @@ class Sample:
     neighbour: RobotId
     start: Step
     xy: np.ndarray
+    origin: tuple[float, float, float] | None = None
+    """The observer's pose (x, y, theta; arena frame) at `start`: the frame `xy` is in. Known
+    where the sample is recorded (the robot's recorder, so that its viewer can draw forecasts
+    in the arena); not sent on the wire nor written to trajectories.dat, hence None in samples
+    read back, and not part of a sample's equality."""
 
     def __eq__(self, other: object) -> bool:
         if not isinstance(other, Sample):
