@@ -2,6 +2,14 @@
 
 A thin shell over `flowfl.viz`: it owns the robot's recording stream and decides what to log;
 the learning tier never sees Rerun.
+
+Forecasts: the selected robots are the forecasters, robots 0..N-1 of `[viewer] forecasters`
+(default 3; none without learning). Each logs the current model's forecast for one in
+`[viewer] forecast_every` of the samples it completes (1: every sample, so that every tracked
+neighbour has one), twice: in the arena, where the sample's `origin` (the robot's pose at the
+sample's start) takes it, and in its own frame. In the arena a forecast stays until the next
+one of the same neighbour replaces it or `FORECAST_TTL` steps have passed, so what is drawn is
+the robot's current view of its neighbours.
 """
 
 from __future__ import annotations
@@ -11,11 +19,16 @@ import logging
 import numpy as np
 
 from flowfl.config import Config
+from flowfl.core.recorder import SAMPLE_LENGTH
 from flowfl.viewer import serve as viewer
 from flowfl.viewer import viz
 from flowfl.wire.messages import LEARNER, RoundRecord, Sample
 
 log = logging.getLogger("flowfl.agent.viewing")
+
+#: Steps a forecast stays in the arena: one sample length, when the same neighbour, tracked all
+#: along, completes its next sample.
+FORECAST_TTL = SAMPLE_LENGTH
 
 
 class RobotView:
@@ -32,6 +45,7 @@ class RobotView:
         self._samples_seen = 0
         self._predictor = None
         self.forecasting = rid < v.forecasters and cfg.learning.mode != "none"
+        self._in_arena: dict[int, int] = {}  # neighbour -> step of its forecast drawn in the arena
 
     def on_step(self, step: int, learning, records: tuple[RoundRecord, ...], samples: list[Sample]) -> None:
         if learning is None:
@@ -39,11 +53,17 @@ class RobotView:
         self._prev = viz.log_robot_step(self.out, self.rid, step, learning.stats(), self._prev)
         for r in records:
             viz.log_round(self.out, self.rid, r.round, r.val_loss, r.role == LEARNER, step=r.step_done)
-        if self.forecasting and samples:
-            for s in samples:
-                self._samples_seen += 1
-                if self._samples_seen % self.cfg.viewer.forecast_every == 1:
-                    self._forecast(step, s, learning.global_weights)
+        if not self.forecasting:
+            return
+        every = self.cfg.viewer.forecast_every
+        for s in samples:
+            self._samples_seen += 1
+            if every == 1 or self._samples_seen % every == 1:
+                self._forecast(step, s, learning.global_weights)
+        # After the new forecasts: one replaced at this very step is not cleared at the same step.
+        for nb in [nb for nb, t in self._in_arena.items() if step - t >= FORECAST_TTL]:
+            viz.clear_arena_forecast(self.out, self.rid, nb, step)
+            del self._in_arena[nb]
 
     def _forecast(self, step: int, s: Sample, weights: np.ndarray) -> None:
         """The current model's 48-step forecast from the first 32 steps of a finished sample."""
@@ -52,9 +72,13 @@ class RobotView:
         if self._predictor is None:
             self._predictor = model.Predictor(self.cfg.learning.model, self.cfg.learning.hidden)
         xy = np.asarray(s.xy, dtype=np.float32)
-        pred = self._predictor.predict(weights, xy[None, : model.OBSERVED])[0]
-        viz.log_prediction(self.out, self.rid, s.neighbour, step, xy[: model.OBSERVED], pred,
-                           xy[model.OBSERVED : model.OBSERVED + model.PREDICTED])
+        observed, truth = xy[: model.OBSERVED], xy[model.OBSERVED : model.OBSERVED + model.PREDICTED]
+        pred = self._predictor.predict(weights, observed[None])[0]
+        viz.log_prediction(self.out, self.rid, s.neighbour, step, observed, pred, truth)
+        if s.origin is not None:
+            viz.log_arena_forecast(self.out, self.rid, s.neighbour, step, s.origin, observed, pred, truth,
+                                   since=xy[model.OBSERVED + model.PREDICTED :])
+            self._in_arena[s.neighbour] = step
 
     def close(self) -> None:
         self.out.flush()

@@ -1,7 +1,8 @@
 """The visualization adapter end to end: two OS processes log one recording into a save server.
 
 A world process logs the arena and 20 steps of 4 robots (states, a killed robot, trails, radio
-links); a robot process logs the barrier panel of the 4 robots, two rounds and one forecast.
+links); a robot process logs the barrier panel of the 4 robots, two rounds and one forecast (in its
+frame and in the arena), and one arena forecast it takes away later.
 Both stream to `viewer.start_server(..., "save")`; the .rrd is read back with Rerun's own
 reader (`rerun.chunk.RrdReader`).
 """
@@ -75,6 +76,10 @@ ROBOT = textwrap.dedent("""
     t = np.linspace(0, 1, 80)[:, None]
     xy = np.hstack([t, 0.3 * np.sin(3 * t)])
     viz.log_prediction(batch, 0, 1, 19, xy[:32], xy[32:] + 0.02, xy[32:])
+    viz.log_arena_forecast(batch, 0, 1, 19, (0.5, -0.5, np.pi / 2), xy[:32], xy[32:] + 0.02, xy[32:],
+                           since=np.array([[1.1, 0.0], [1.2, 0.1]]))
+    viz.log_arena_forecast(batch, 0, 2, 5, (0.0, 0.0, 0.0), xy[:32], xy[32:], xy[32:])
+    viz.clear_arena_forecast(batch, 0, 2, 15)
     batch.flush()
     viewer.close_recording(rec, url)
 """).format(app=APP)
@@ -162,6 +167,58 @@ def test_the_killed_robot_is_labelled(saved: tuple[Path, str]) -> None:
                 if name.endswith("labels"):
                     labels += [s for row in batch.column(name).to_pylist() if row for s in row]
     assert labels and set(labels) == {"robot 3 (killed)"}
+
+
+def _column(store, path: str, suffix: str) -> list[tuple[int, object]]:
+    """(step, value) of the non-static rows of `path`'s component ending in `suffix`, by step."""
+    out = []
+    for c in store.stream():
+        if c.entity_path.lstrip("/") != path or c.is_static:
+            continue
+        batch = c.to_record_batch()
+        names = [n for n in batch.schema.names if n.endswith(suffix)]
+        if not names:
+            continue
+        steps = batch.column(viz.STEP).to_pylist()
+        out += list(zip(steps, batch.column(names[0]).to_pylist(), strict=True))
+    return sorted(out, key=lambda r: r[0])
+
+
+def test_the_arena_forecast_is_in_arena_coordinates(saved: tuple[Path, str]) -> None:
+    path, _ = saved
+    _, store = _chunks(path)
+    t = np.linspace(0, 1, 80)[:, None]
+    xy = np.hstack([t, 0.3 * np.sin(3 * t)])
+    # Observer frame at (0.5, -0.5) facing +y: frame (x, y) -> arena (0.5 - y, -0.5 + x).
+    arena = np.column_stack([0.5 - xy[:, 1], -0.5 + xy[:, 0]])
+    (step, strips), = _column(store, entities.arena_forecast(0, 1, "paths"), "strips")
+    assert step == 19
+    obs, tru, since, pred = (np.array(x) for x in strips)  # predicted last: drawn on top
+    np.testing.assert_allclose(obs, arena[:32], atol=1e-6)
+    np.testing.assert_allclose(pred[0], arena[31], atol=1e-6)  # the futures start at the last observed point
+    np.testing.assert_allclose(pred[1:], np.column_stack([0.5 - (xy[32:, 1] + 0.02), -0.5 + xy[32:, 0] + 0.02]),
+                               atol=1e-6)
+    np.testing.assert_allclose(tru, arena[31:], atol=1e-6)
+    np.testing.assert_allclose(since, [arena[-1], [0.5, 0.6], [0.4, 0.7]], atol=1e-6)
+    (_, colors), = _column(store, entities.arena_forecast(0, 1, "paths"), "colors")
+    assert colors == [viz.OBSERVED_COLOR, viz.TRUTH_COLOR, viz.SINCE_COLOR, viz.PREDICTED_COLOR]
+    (_, points), = _column(store, entities.arena_forecast(0, 1, "points"), "positions")
+    np.testing.assert_allclose(np.array(points), [arena[0], pred[-1], arena[-1]], atol=1e-6)
+    (_, labels), = _column(store, entities.arena_forecast(0, 1, "points"), "labels")
+    assert labels == ["0\u21921", "", ""]
+    # The other forecast is drawn at step 5 and taken away (empty) at step 15.
+    for part, name in (("paths", "strips"), ("points", "positions")):
+        rows = _column(store, entities.arena_forecast(0, 2, part), name)
+        assert [r[0] for r in rows] == [5, 15] and len(rows[0][1]) == 3 and rows[1][1] == [], (part, rows)
+
+
+def test_arena_paths_on_a_hand_made_pose() -> None:
+    # Observer at (2, 1) facing -x: frame +x is arena -x, frame +y is arena -y.
+    obs, pred, tru = viz.arena_paths((2.0, 1.0, np.pi), [[0.0, 0.0], [1.0, 0.0]], [[1.0, 1.0]], [[2.0, 0.0]])
+    np.testing.assert_allclose(obs, [[2, 1], [1, 1]], atol=1e-12)
+    np.testing.assert_allclose(pred, [[1, 1], [1, 0]], atol=1e-12)
+    np.testing.assert_allclose(tru, [[1, 1], [0, 1]], atol=1e-12)
+    assert viz.arena_paths((0.0, 0.0, 0.0), [[0.0, 0.0]], [[1.0, 0.0]])[2] is None
 
 
 def test_the_file_opens_with_and_without_footer(tmp_path: Path, saved: tuple[Path, str]) -> None:

@@ -78,7 +78,9 @@ def main(cfg: Config, connect: str) -> int:
     from world.arenas import default_size
 
     size = cfg.arena.size or default_size(cfg.run.behavior)
-    rec = viewer.open_recording(v.app_id, v.recording_id, v.grpc_url, blueprint=viz.blueprint(size, cfg.run.robots))
+    forecasters = min(v.forecasters, cfg.run.robots) if cfg.learning.mode != "none" else 0
+    rec = viewer.open_recording(v.app_id, v.recording_id, v.grpc_url,
+                                blueprint=viz.blueprint(size, cfg.run.robots, forecasters or None))
     feed = WorldFeed(cfg, rec)
     drops = Drops(log)
     frames: queue.Queue = queue.Queue(maxsize=10_000)

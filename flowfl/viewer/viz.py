@@ -9,8 +9,10 @@ Timelines: "step" (control steps, shared by the world and every robot process) a
 so the loss plots fill in whichever timeline is active in the viewer.
 
 Frames: the arena (walls, obstacles, robots, trails, radio links) is in the arena frame, drawn
-with y up. Forecasts (`log_prediction`) are in the observer's frame fixed at the sample's start,
-the frame the model sees (`messages.Sample`); they have their own 2D view.
+with y up. Forecasts are drawn twice: in the arena (`log_arena_forecast`: the observer's latest
+forecast of each neighbour, taken to the arena with the observer's pose at the sample's start,
+on top of the swarm), and in the observer's frame fixed at the sample's start, the frame the
+model sees (`log_prediction`, `messages.Sample`), one view per observer.
 
 Cost: a Rerun log call costs ~50-150 us of Python whatever it carries, so each step is one call
 per entity (all robots in one Points2D, all radio links in one LineStrips2D), arrays go to Rerun
@@ -32,6 +34,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 from rerun.components import ColorBatch, LineStrip2DBatch, Position2DBatch
 
+from flowfl.core.recorder import from_frame
 from flowfl.core.scheduling import LearningStats, State
 from flowfl.wire.messages import RobotId
 
@@ -66,6 +69,7 @@ class entities:
     KILLED = "arena/killed"
     TRAILS = "arena/trails"
     LINKS = "arena/links"
+    FORECASTS = "arena/forecasts"
     ROBOT_ROOT = "robots"
     PREDICTIONS = "predictions"
     FEDERATED_LOSS = "federated/loss"
@@ -113,6 +117,21 @@ class entities:
     def truth(observer: RobotId, neighbour: RobotId) -> str:
         return f"predictions/{observer}/{neighbour}/truth"
 
+    @staticmethod
+    def observer_frame(observer: RobotId) -> str:
+        """Every forecast of `observer` in its own frame."""
+        return f"predictions/{observer}"
+
+    @staticmethod
+    def arena_forecast(observer: RobotId, neighbour: RobotId, part: str) -> str:
+        """`observer`'s forecast of `neighbour` in the arena; `part` is one of `FORECAST_PARTS`."""
+        return f"arena/forecasts/{observer}/{neighbour}/{part}"
+
+
+#: The entities of a forecast drawn in the arena: its paths (observed, truth, since, predicted) and
+#: its points (where the observed path starts, labelled, and where the two futures end).
+FORECAST_PARTS = ("paths", "points")
+
 
 # ------------------------------------------------------------------------------------ colours
 
@@ -139,9 +158,13 @@ CYLINDER_COLOR = _rgba(141, 110, 99)
 NEST_COLOR = _rgba(255, 213, 79)
 LIGHT_COLOR = _rgba(255, 235, 59)
 FOOD_COLOR = _rgba(46, 125, 50)
-OBSERVED_COLOR = _rgba(30, 136, 229)
-PREDICTED_COLOR = _rgba(255, 111, 0)
-TRUTH_COLOR = _rgba(67, 160, 71)
+#: Forecast colours, apart from the state colours of the robots they are drawn over.
+OBSERVED_COLOR = _rgba(0, 172, 193)
+PREDICTED_COLOR = _rgba(216, 27, 196)
+TRUTH_COLOR = _rgba(33, 33, 33)
+SINCE_COLOR = _rgba(60, 60, 60, 170)
+#: Forecasts are drawn over robots (Points2D draw at 30), links and trails (LineStrips2D at 20).
+FORECAST_DRAW_ORDER = 40.0
 ZONE_NAMES = {0: "avoidance", 1: "flocking", 2: "foraging"}
 
 
@@ -550,14 +573,80 @@ def log_prediction(rec: Stream, robot: RobotId, neighbour: RobotId, step: int, o
              labels=["truth"])
 
 
+def arena_paths(origin: Sequence[float], observed: np.ndarray, predicted: np.ndarray,
+                truth: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """A forecast's three paths taken from the observer's frame `origin` (its pose at the sample's
+    start) to the arena; the two futures start at the last observed point."""
+    obs = from_frame(origin, observed)
+    last = obs[-1:]
+    pred = np.concatenate([last, from_frame(origin, predicted)])
+    tru = None if truth is None else np.concatenate([last, from_frame(origin, truth)])
+    return obs, pred, tru
+
+
+def log_arena_forecast(rec: Stream, robot: RobotId, neighbour: RobotId, step: int, origin: Sequence[float],
+                       observed: np.ndarray, predicted: np.ndarray, truth: np.ndarray | None = None,
+                       since: np.ndarray | None = None) -> None:
+    """Draw `robot`'s forecast of `neighbour` made at `step` in the arena, over the swarm.
+
+    `observed`, `predicted`, `truth` are in the observer's frame fixed at the sample's start,
+    as `log_prediction` takes them, and `origin` is the observer's pose at that start
+    (`Sample.origin`); `since` (same frame, with `truth` only) is where the neighbour went after
+    the truth, up to `step`: a thin line from the truth's end to where the neighbour is at
+    `step`, so that each forecast leads to its robot.
+
+    Two entities (`FORECAST_PARTS`), each one row, so that a viewer never shows parts of two
+    forecasts: "paths", the strips observed, truth, since, predicted (last, drawn on top), and
+    "points", a dot labelled "observer->neighbour" (with an arrow) where the observed path
+    starts, away from the ends a person compares, and a dot where each future ends. It
+    replaces the previous forecast of the pair; `clear_arena_forecast` takes it away.
+    """
+    obs, pred, tru = arena_paths(origin, observed, predicted, truth)
+    strips, colors, radii = [obs], [OBSERVED_COLOR], [0.012]
+    points, dots = [obs[0], pred[-1]], [OBSERVED_COLOR, PREDICTED_COLOR]
+    labels = [f"{robot}\u2192{neighbour}", ""]
+    if tru is not None:
+        strips.append(tru)
+        colors.append(TRUTH_COLOR)
+        radii.append(0.012)
+        points.append(tru[-1])
+        dots.append(TRUTH_COLOR)
+        labels.append("")
+        if since is not None and len(since):
+            strips.append(np.concatenate([tru[-1:], from_frame(origin, since)]))
+            colors.append(SINCE_COLOR)
+            radii.append(0.008)
+    strips.append(pred)
+    colors.append(PREDICTED_COLOR)
+    radii.append(0.014)
+    times = {STEP: step}
+    _put(rec, entities.arena_forecast(robot, neighbour, "paths"), rr.LineStrips2D, times,
+         strips=_strips(np.concatenate(strips), np.array([len(x) for x in strips])), colors=_colors(colors),
+         radii=np.array(radii, dtype=np.float32), draw_order=[FORECAST_DRAW_ORDER])
+    _put(rec, entities.arena_forecast(robot, neighbour, "points"), rr.Points2D, times,
+         positions=_positions(np.array(points)), colors=_colors(dots), radii=[0.022],
+         labels=pa.array(labels, type=pa.string()), draw_order=[FORECAST_DRAW_ORDER + 1])
+
+
+def clear_arena_forecast(rec: Stream, robot: RobotId, neighbour: RobotId, step: int) -> None:
+    """Take `robot`'s forecast of `neighbour` out of the arena from `step` on."""
+    times = {STEP: step}
+    empty = np.zeros((0, 2), dtype=np.float32)
+    _put(rec, entities.arena_forecast(robot, neighbour, "paths"), rr.LineStrips2D, times,
+         strips=_strips(empty, np.zeros(0, dtype=np.int32)))
+    _put(rec, entities.arena_forecast(robot, neighbour, "points"), rr.Points2D, times, positions=_positions(empty))
+
+
 # --------------------------------------------------------------------------------- blueprint
 
 
-def blueprint(size: float | None = None, k: int | None = None) -> rrb.Blueprint:
+def blueprint(size: float | None = None, k: int | None = None, forecasters: int | None = None) -> rrb.Blueprint:
     """The default layout: the arena | barrier panel, states, losses | forecasts, transitions.
 
     `size`: the arena side (m), to frame the arena view; `k`: the number of robots, to list
-    each robot's series (view contents only take a trailing `/**` wildcard).
+    each robot's series (view contents only take a trailing `/**` wildcard); `forecasters`: the
+    robots 0..N-1 that forecast, one tab each for their forecasts in their own frame (None: one
+    view of every observer's).
     """
     bounds = None
     if size:
@@ -578,16 +667,22 @@ def blueprint(size: float | None = None, k: int | None = None) -> rrb.Blueprint:
     loss = rrb.TimeSeriesView(name="validation loss per robot, federated loss", origin="/",
                               contents=(per_robot("val_loss") if k is not None else
                                         [f"+ /{entities.ROBOT_ROOT}/**"]) + ["+ /federated/**"])
-    forecast = rrb.Spatial2DView(name="forecasts (observer frame)", origin="/",
-                                 contents=[f"+ /{entities.PREDICTIONS}/**"])
+    if forecasters is None:
+        forecast = rrb.Spatial2DView(name="forecasts (observer frame)", origin="/",
+                                     contents=[f"+ /{entities.PREDICTIONS}/**"])
+    else:
+        # origin "/" so that the y-up flip logged at /predictions applies.
+        forecast = rrb.Tabs(*[rrb.Spatial2DView(name=f"robot {r}'s frame", origin="/",
+                                                contents=[f"+ /{entities.observer_frame(r)}/**"])
+                              for r in range(max(1, forecasters))])
     events = rrb.TextLogView(name="transitions", origin="/", contents=[f"+ /{entities.ROBOT_ROOT}/**"])
     return rrb.Blueprint(
         rrb.Horizontal(
             arena,
             rrb.Vertical(barrier, states, loss),
             rrb.Vertical(forecast, events),
-            column_shares=[2, 2, 1],
+            column_shares=[3, 2, 1.5],
         ),
-        rrb.TimePanel(timeline=STEP),
+        rrb.TimePanel(timeline=STEP, state="collapsed"),  # the play bar only: the views get the height
         collapse_panels=True,
     )
