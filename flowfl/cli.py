@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import os
 import signal
@@ -224,8 +223,22 @@ def main(argv: list[str] | None = None) -> int:
         return 130
 
 
+#: Subcommands that read run directories: the arguments that name them.
+RUN_DIR_ARGS = {"rounds": ("run_dir",), "replay": ("run_dir",), "evaluate": ("run_dir", "test"),
+                "centralized": ("run_dir", "more_run_dirs"), "dataset": ("run_dir",)}
+
+
 def _dispatch(args: argparse.Namespace) -> int:
     from flowfl import config
+
+    if args.cmd in RUN_DIR_ARGS:  # a path that is not a run: one line at once, before torch is imported
+        from flowfl.rundir import RunDir
+
+        flog.setup("replay" if args.cmd == "replay" else "flowfl", args.log_level)
+        for name in RUN_DIR_ARGS[args.cmd]:
+            value = getattr(args, name)
+            for path in value if isinstance(value, list) else [value] if value is not None else []:
+                RunDir(path)
 
     if args.cmd == "up":
         from flowfl.procs import launch
@@ -284,8 +297,15 @@ def _dispatch(args: argparse.Namespace) -> int:
         from flowfl.viewer import serve as viewer
 
         flog.setup("flowfl", args.log_level)
+        target = args.run_dir
+        if not target.exists():
+            raise FlowflError(f"{target} does not exist: give a run directory recorded with "
+                              "`flowfl up CONFIG --viewer save`, or its run.rrd")
+        if not target.is_dir() and target.suffix != ".rrd":
+            raise FlowflError(f"{target} is neither a run directory nor an .rrd recording: give RUN_DIR or "
+                              "RUN_DIR/run.rrd")
         try:
-            v = viewer.view(args.run_dir)
+            v = viewer.view(target)
         except FileNotFoundError as exc:
             log.error("%s: record a run with `flowfl up CONFIG --viewer save`", exc)
             return 2
@@ -296,18 +316,7 @@ def _dispatch(args: argparse.Namespace) -> int:
             v.close()
         return 0
     if args.cmd == "rounds":
-        from flowfl import rundir
-        from flowfl.core import rounds
-        from flowfl.core.barrier import quorum_for
-
-        cfg = config.load(args.run_dir / rundir.RUN_TOML)
-        summaries = rounds.summarize(rundir.read_rounds(args.run_dir / rundir.ROUNDS),
-                                     quorum_for(cfg.learning.q_f, cfg.run.robots))
-        graph = rundir.read_comm_graph(args.run_dir / rundir.COMM_GRAPH)
-        diam = {s.round: rounds.hop_diameter_at(graph, s.step_quorum, range(cfg.run.robots))
-                for s in summaries if s.step_quorum >= 0}
-        sys.stdout.write(rounds.format_rounds(summaries, diam) + "\n")
-        return 0
+        return _rounds(args.run_dir)
     if args.cmd == "replay":
         from flowfl.eval import replay
 
@@ -338,14 +347,40 @@ def _dispatch(args: argparse.Namespace) -> int:
         from flowfl import rundir
         from flowfl.core import dataset
 
-        cfg = config.load(args.run_dir / rundir.RUN_TOML)
-        samples = rundir.read_trajectories(args.run_dir / rundir.TRAJECTORIES)
-        world = args.run_dir / "world.json"
-        steps = json.loads(world.read_text())["steps"] if world.exists() else cfg.run.steps
+        rd = rundir.RunDir(args.run_dir)
+        cfg = rd.config()
+        samples = rd.samples()
+        steps = rd.steps() if rd.has(rundir.WORLD_JSON) else cfg.run.steps
         stats = dataset.dataset_stats(samples, robots=cfg.run.robots, total_steps=steps)
         sys.stdout.write(dataset.format_table(stats, cfg.run.behavior) + "\n")
         return 0
     raise AssertionError(args.cmd)
+
+
+def _rounds(run_dir: Path) -> int:
+    """`flowfl rounds`: the per-round table; one line instead when the run has no rounds to show."""
+    from flowfl import rundir
+    from flowfl.core import rounds
+    from flowfl.core.barrier import quorum_for
+
+    rd = rundir.RunDir(run_dir)
+    cfg = rd.config()
+    if cfg.learning.mode == "none":
+        sys.stdout.write(f"{rd.path}: a run without learning ([learning] mode = \"none\"): no rounds; "
+                         f"`flowfl replay {rd.path}` learns on its recording\n")
+        return 0
+    quorum = quorum_for(cfg.learning.q_f, cfg.run.robots)
+    summaries = rounds.summarize(rd.rounds(), quorum)
+    if not summaries:
+        sys.stdout.write(f"{rd.path}: no learning round in {rundir.ROUNDS}: none completed before the run ended "
+                         f"(mode {cfg.learning.mode}, quota {cfg.learning.quota}, quorum {quorum} of "
+                         f"{cfg.run.robots})\n")
+        return 0
+    graph = rd.comm_graph()
+    diam = {s.round: rounds.hop_diameter_at(graph, s.step_quorum, range(cfg.run.robots))
+            for s in summaries if s.step_quorum >= 0}
+    sys.stdout.write(rounds.format_rounds(summaries, diam) + "\n")
+    return 0
 
 
 def _centralized(args: argparse.Namespace) -> int:

@@ -1047,7 +1047,7 @@ def read_predictions(path: PathArg) -> Predictions:
 _MISSING = {
     TRAJECTORIES: "the run recorded nothing",
     WORLD_JSON: "the run did not finish (the world writes it when the run ends)",
-    ROUNDS: "the run did not learn",
+    ROUNDS: "the run never stepped (the world writes it from the first step, empty without learning)",
     COMM_GRAPH: "the run recorded no communication graph",
     POSES: "the run recorded no poses",
 }

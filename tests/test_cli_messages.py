@@ -10,6 +10,8 @@ from pathlib import Path
 
 import pytest
 
+from flowfl import config, rundir
+from flowfl.wire.messages import RoundRecord
 from flowfl.wire.transport import zenoh_cause
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -71,6 +73,119 @@ def test_a_bad_field_in_the_file_still_names_the_file(tmp_path):
     p = cli("up", bad, "--out", tmp_path / "run", "--set", "run.steps=5")
     line = one_line(p)
     assert p.returncode == 2 and f"{bad}: [run] robts: unknown field" in line
+
+
+# ------------------------------------------------------------------------------- run directories
+
+
+def _targets(tmp_path: Path) -> dict[str, tuple[Path, str]]:
+    """Things that are not run directories, and the line each subcommand must say about them."""
+    missing = tmp_path / "missing"
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    only_toml = tmp_path / "only-toml"
+    only_toml.mkdir()
+    cfg = config.Config().replace("learning", mode="flowfl").replace("robot", sample_length=100)
+    rundir.write_run_toml(only_toml / rundir.RUN_TOML, cfg.to_dict())
+    a_file = tmp_path / "a-file"
+    a_file.write_text("not a run\n")
+    return {"missing": (missing, f"not a flowfl run directory: {missing} does not exist"),
+            "empty": (empty, f"not a flowfl run directory: no run.toml in {empty}"),
+            "only-toml": (only_toml, f"{only_toml} has no "),
+            "a-file": (a_file, f"not a flowfl run directory: {a_file} is not a directory")}
+
+
+COMMANDS = {
+    "rounds": (("rounds",), ()),
+    "dataset stats": (("dataset", "stats"), ()),
+    "evaluate": (("evaluate",), ("--out", "{tmp}/eval")),
+    "replay": (("replay",), ("--out", "{tmp}/replay", "--no-progress")),
+    "centralized": (("centralized",), ("--out", "{tmp}/c.json", "--no-progress")),
+}
+
+
+@pytest.mark.parametrize("command", list(COMMANDS))
+def test_a_subcommand_on_what_is_not_a_run_says_so_in_one_line(tmp_path, command):
+    """Missing path, empty directory, a run.toml alone (was a FileNotFoundError traceback for
+    rounds and dataset stats), a file: exit code 2 and one line naming the path and what is
+    missing, for every subcommand that reads a run directory."""
+    head, tail = COMMANDS[command]
+    for kind, (target, expect) in _targets(tmp_path).items():
+        p = cli(*head, target, *(a.format(tmp=tmp_path) for a in tail))
+        line = one_line(p)
+        assert p.returncode == 2, f"{command} on {kind}: exit {p.returncode}: {line}"
+        assert expect in line, f"{command} on {kind}: {line}"
+        if kind == "only-toml":
+            assert any(f"has no {name}" in line for name in
+                       (rundir.TRAJECTORIES, rundir.ROUNDS, rundir.COMM_GRAPH, rundir.WORLD_JSON)), line
+
+
+def test_view_on_what_is_not_a_run_says_so_in_one_line(tmp_path):
+    t = _targets(tmp_path)
+    for kind, expect in (("missing", "does not exist"), ("empty", "no .rrd recording in"),
+                         ("only-toml", "no .rrd recording in"),
+                         ("a-file", "is neither a run directory nor an .rrd recording")):
+        target = t[kind][0]
+        p = cli("view", target, timeout=60)
+        line = one_line(p)
+        assert p.returncode == 2 and str(target) in line and expect in line, f"{kind}: {line}"
+
+
+def test_rounds_of_a_run_without_learning_or_without_rounds_says_so(tmp_path):
+    """No empty table: a run without learning, or one whose rounds.csv holds no round, is one line
+    (exit 0: the answer is "none", not a failure)."""
+    none = tmp_path / "none"
+    none.mkdir()
+    rundir.write_run_toml(none / rundir.RUN_TOML, config.Config().to_dict())
+    p = cli("rounds", none)
+    line = one_line(p, "stdout")
+    assert p.returncode == 0 and "a run without learning" in line and str(none) in line
+
+    early = tmp_path / "early"
+    early.mkdir()
+    cfg = config.Config().replace("learning", mode="flowfl").replace("robot", sample_length=100)
+    rundir.write_run_toml(early / rundir.RUN_TOML, cfg.to_dict())
+    with rundir.RoundsWriter(early / rundir.ROUNDS):
+        pass
+    (early / rundir.COMM_GRAPH).write_text("")
+    p = cli("rounds", early)
+    line = one_line(p, "stdout")
+    assert p.returncode == 0 and f"{early}: no learning round in rounds.csv" in line, line
+
+    # A round recorded: the table, not the line.
+    with rundir.RoundsWriter(early / rundir.ROUNDS) as w:
+        w.write(RoundRecord(1, 0, "learner", 10, 10, 15, 16, 20, 0.5, 100, 100))
+    p = cli("rounds", early)
+    assert p.returncode == 0 and p.stdout.splitlines()[0].split()[:2] == ["round", "learners"], p.stdout
+
+
+def test_replay_of_a_run_without_learning_says_which_mode_to_give(tmp_path):
+    run = tmp_path / "none"
+    run.mkdir()
+    rundir.write_run_toml(run / rundir.RUN_TOML, config.Config().to_dict())
+    for name in (rundir.TRAJECTORIES, rundir.COMM_GRAPH):
+        (run / name).write_text("")
+    p = cli("replay", run, "--out", tmp_path / "replay", "--no-progress")
+    line = one_line(p)
+    assert p.returncode == 2 and "give --mode flowfl or --mode fl" in line, line
+
+
+def test_sweep_names_a_missing_dataset_instead_of_failing_every_step(tmp_path):
+    common = ("--out", tmp_path / "cells", "--report-dir", tmp_path / "reports", "--settings", "0.2:20",
+              "--models", "paper", "--no-record")
+    p = cli("sweep", "--datasets", tmp_path / "nowhere", *common)
+    assert p.returncode == 1 and "Traceback" not in p.stderr
+    skipped = [line for line in p.stderr.splitlines() if "skipped:" in line]
+    assert len(skipped) == 1 and "dataset avoidance-15" in skipped[0], p.stderr
+    assert f"{tmp_path / 'nowhere' / 'avoidance-15'} does not exist" in skipped[0]
+    assert "FAILED" not in p.stderr, "no step runs on a dataset that is not there"
+    assert "UserWarning" not in p.stderr
+
+    a_file = tmp_path / "a-file"
+    a_file.write_text("x")
+    p = cli("sweep", "--datasets", a_file, *common)
+    line = one_line(p)
+    assert p.returncode == 2 and f"--datasets {a_file}: not a directory" in line
 
 
 # ------------------------------------------------------------------------------- Zenoh errors

@@ -77,8 +77,10 @@ def test_replay_of_a_live_fl_run_gives_the_same_rounds_and_server_model(run_fact
 
 def test_replay_refuses_what_is_not_a_run(tmp_path):
     (tmp_path / "empty").mkdir()
-    for target, expect in ((tmp_path / "missing", "no such run directory"),
-                           (tmp_path / "empty", "not a flowfl run directory")):
+    (tmp_path / "a-file").write_text("x")
+    for target, expect in ((tmp_path / "missing", "does not exist"),
+                           (tmp_path / "empty", "not a flowfl run directory: no run.toml"),
+                           (tmp_path / "a-file", "is not a directory")):
         p = subprocess.run(flowfl("replay", str(target)), capture_output=True, text=True, timeout=60)
         assert p.returncode == 2, p.stderr
         assert expect in p.stderr and "Traceback" not in p.stderr

@@ -60,19 +60,15 @@ class Recording:
 
 def load_recording(run_dir: str | Path) -> Recording:
     """Read a recorded run; RunDirError in one line if something it needs is missing."""
-    path = Path(run_dir)
-    if not path.is_dir():
-        raise RunDirError(f"{path}: no such run directory")
+    path = rundir.RunDir(run_dir).path  # a missing path, a file, a directory without run.toml: one line
     toml = path / rundir.RUN_TOML
-    if not toml.is_file():
-        raise RunDirError(f"{path}: not a flowfl run directory (no {rundir.RUN_TOML})")
     try:
         cfg = from_dict(rundir.read_run_toml(toml), str(toml))
     except ConfigError as exc:
         raise RunDirError(str(exc)) from None
     for name in (rundir.TRAJECTORIES, rundir.COMM_GRAPH):
         if not (path / name).is_file():
-            raise RunDirError(f"{path}: no {name}: a replay needs the recorded samples and communication graph")
+            raise RunDirError(f"{path} has no {name}: a replay needs the recorded samples and communication graph")
     graph = rundir.read_comm_graph(path / rundir.COMM_GRAPH)
     samples: dict[int, dict[int, list[Sample]]] = defaultdict(lambda: defaultdict(list))
     last = max(graph) if graph else -1
@@ -108,7 +104,8 @@ def replay_config(cfg: Config, mode: str | None = None, q_f: float | None = None
     data["clock"]["mode"] = "lockstep"
     out = from_dict(data, "replay settings")
     if out.learning.mode == "none":
-        raise ConfigError("replay settings: [learning] mode: a replay needs a learning mode (flowfl or fl)")
+        raise ConfigError("replay settings: [learning] mode: a replay needs a learning mode (flowfl or fl); "
+                          "the run did not learn: give --mode flowfl or --mode fl")
     return out
 
 

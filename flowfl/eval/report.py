@@ -255,8 +255,9 @@ def figures(plan, res: Results, dest: Path) -> list[str]:
             ax2.set_xlabel("simulated time (s)")
         axes[0][0].set_ylabel("validation loss (MSE, m²)")
         axes2[0][0].set_ylabel("time since previous round (s)")
-        axes[0][0].legend(fontsize=8)
-        axes2[0][0].legend(fontsize=8)
+        for a in (axes[0][0], axes2[0][0]):
+            if a.get_legend_handles_labels()[0]:  # nothing drawn yet (cells not run): no legend, no warning
+                a.legend(fontsize=8)
         fig.suptitle(f"Validation loss, {behavior}, K = {k}, {model} model", fontsize=10)
         fig2.suptitle(f"Time between rounds, {behavior}, K = {k}, {model} model", fontsize=10)
         for f, name in ((fig, f"loss-{behavior}-{k}-{model}.png"), (fig2, f"timing-{behavior}-{k}-{model}.png")):

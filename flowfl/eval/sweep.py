@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from flowfl import rundir
-from flowfl.errors import FlowflError
+from flowfl.errors import FlowflError, RunDirError
 from flowfl.eval import paper
 
 log = logging.getLogger("flowfl.sweep")
@@ -109,6 +109,8 @@ class Runner:
         self.stream = stream or sys.stderr
         self.log_dir = plan.out / "logs"
         self.failed: list[str] = []
+        self.missing: list[str] = []
+        """One line per dataset that is not there to replay (with `--no-record`); its cells are skipped."""
         self.ran = 0
         self.skipped = 0
         self.t0 = time.monotonic()
@@ -146,7 +148,9 @@ class Runner:
                           f"in {(time.monotonic() - self.t0) / 60:.1f} min; cells under {plan.out}\n")
         for line in self.failed:
             self.stream.write(f"  failed: {line}\n")
-        return 1 if self.failed else 0
+        for line in self.missing:
+            self.stream.write(f"  skipped: {line}\n")
+        return 1 if self.failed or self.missing else 0
 
     def steps(self) -> list[tuple[str, list[Path], list[str]]]:
         """Every step of the plan: (label, the files that say it is done, command).
@@ -157,10 +161,15 @@ class Runner:
         """
         plan = self.plan
         out: list[tuple[str, list[Path], list[str]]] = []
+        self.missing.clear()
         datasets = list(dict.fromkeys((c.behavior, c.robots) for c in plan.cells))
         for behavior, k in datasets:
             cells = [c for c in plan.cells if (c.behavior, c.robots) == (behavior, k)]
             ds = plan.dataset_dir(cells[0])
+            if not plan.record and (why := _not_a_dataset(ds)):
+                self.missing.append(f"dataset {cells[0].dataset}: {why}: record it (drop --no-record) or point "
+                                    "--datasets at the directory that holds it")
+                continue
             if plan.record:
                 cmd = ["up", str(_compose(cells[0])), "--out", str(ds), "--no-progress",
                        "--set", 'learning.mode="none"']
@@ -191,6 +200,17 @@ class Runner:
                 for c in group:
                     out += [replay(c, "fl"), evaluate(c, "fl")]
         return out
+
+
+def _not_a_dataset(ds: Path) -> str | None:
+    """Why `ds` cannot be replayed (one line, from `RunDir`), or None if it holds a recording."""
+    try:
+        rd = rundir.RunDir(ds)
+        rd.require(rundir.TRAJECTORIES)
+        rd.require(rundir.COMM_GRAPH)
+    except RunDirError as exc:
+        return str(exc)
+    return None
 
 
 def _fresh(done: list[Path]) -> bool:
@@ -228,6 +248,8 @@ def main(name: str, out: Path | None, datasets: Path | None, behaviors: Sequence
     for m in models:
         if m not in MODELS:
             raise FlowflError(f"--models: unknown model {m!r}: expected some of {', '.join(MODELS)}")
+    if datasets is not None and datasets.exists() and not datasets.is_dir():
+        raise FlowflError(f"--datasets {datasets}: not a directory (it holds the datasets, DIR/<behavior>-<K>)")
     root = Path.cwd()
     plan = Plan(out=out or root / "runs" / "sweeps" / name, datasets=datasets or root / "runs" / "datasets",
                 behaviors=behaviors, robots=robots, settings=settings, models=models, steps=steps, record=record)
