@@ -8,7 +8,9 @@ downloads a browser):
 
 The page is loaded in a fresh profile, given ~15 s (WebGL on SwiftShader), screenshotted, and
 checked for what only a loaded recording shows: the robots' state colours in the arena view,
-the page title, and no page errors. FLOWFL_VIEWER_SCREENSHOT=path keeps the screenshot.
+the forecasts drawn in the arena (observed and predicted paths, in their colours, inside the
+arena view's part of the page), the page title, and no page errors.
+FLOWFL_VIEWER_SCREENSHOT=path keeps the screenshot (docs/viewer.png is one, see docs/viewer.md).
 """
 
 from __future__ import annotations
@@ -30,7 +32,9 @@ CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-
 SETTLE_S = float(os.environ.get("FLOWFL_VIEWER_SETTLE", "15"))
 K = 8
 STEPS = 120
+VIEWPORT = (1600, 1000)
 STATES = ["IDLE", "BARRIER", "LEARNING", "SHARING"]
+FORECAST_COLOURS = [viz.OBSERVED_COLOR, viz.PREDICTED_COLOR]
 
 try:
     import playwright.sync_api  # noqa: F401
@@ -48,7 +52,7 @@ pytestmark = [
 
 
 PIXEL_STATS_JS = """
-async ([b64, colours, tol]) => {
+async ([b64, colours, tol, region]) => {
   const img = new Image();
   img.src = "data:image/png;base64," + b64;
   await img.decode();
@@ -60,9 +64,12 @@ async ([b64, colours, tol]) => {
   const counts = colours.map(() => 0);
   let sum = 0, sum2 = 0;
   const n = d.length / 4;
+  const [x0, y0, x1, y1] = region;
   for (let i = 0; i < d.length; i += 4) {
     const v = (d[i] + d[i + 1] + d[i + 2]) / 3;
     sum += v; sum2 += v * v;
+    const x = (i / 4) % c.width, y = Math.floor(i / 4 / c.width);
+    if (x < x0 * c.width || x >= x1 * c.width || y < y0 * c.height || y >= y1 * c.height) continue;
     for (let k = 0; k < colours.length; k++) {
       const [r, gg, b] = colours[k];
       if (Math.abs(d[i] - r) <= tol && Math.abs(d[i + 1] - gg) <= tol && Math.abs(d[i + 2] - b) <= tol) counts[k]++;
@@ -78,11 +85,18 @@ def rgb(rgba: int) -> list[int]:
     return [(rgba >> 24) & 255, (rgba >> 16) & 255, (rgba >> 8) & 255]
 
 
-def pixel_stats(ctx, png: bytes, colours: list[int], tol: int = 30) -> dict:
-    """Decode the screenshot in the browser itself; count pixels near each colour, and the grey std."""
+#: The arena view's part of the page (fractions of width and height; `viz.blueprint`'s columns 3:2:1.5).
+ARENA_REGION = (0.0, 0.0, 0.44, 1.0)
+
+
+def pixel_stats(ctx, png: bytes, colours: list[int], tol: int = 30,
+                region: tuple[float, float, float, float] = (0.0, 0.0, 1.0, 1.0)) -> dict:
+    """Decode the screenshot in the browser itself; count pixels near each colour inside `region`
+    (x0, y0, x1, y1 as fractions of the page), and the grey std of the whole page."""
     page = ctx.new_page()
     try:
-        return page.evaluate(PIXEL_STATS_JS, [base64.b64encode(png).decode(), [rgb(c) for c in colours], tol])
+        return page.evaluate(PIXEL_STATS_JS, [base64.b64encode(png).decode(), [rgb(c) for c in colours], tol,
+                                              list(region)])
     finally:
         page.close()
 
@@ -109,8 +123,12 @@ speed = 3.0
 
 [learning]
 mode = "flowfl"
+model = "delta"
 quota = 3
 q_f = 0.5
+
+[viewer]
+forecast_every = 1
 """
 
 
@@ -119,6 +137,9 @@ def test_the_web_viewer_shows_a_live_run(run_factory, browser_profile: Path) -> 
 
     The run goes in realtime at 3x (30 steps/s): software WebGL on 2 cores cannot also keep up
     with a lockstep swarm at full speed, and a screenshot then waits for a frame that never comes.
+    It forecasts every sample (forecast_every 1) with the delta model, whose untrained forecast
+    is a fitted straight line: readable from the first rounds, where the paper model's early
+    forecasts all fall near the observer's start position.
     """
     from playwright.sync_api import sync_playwright
 
@@ -132,7 +153,7 @@ def test_the_web_viewer_shows_a_live_run(run_factory, browser_profile: Path) -> 
     with sync_playwright() as pw:
         ctx = pw.chromium.launch_persistent_context(
             str(browser_profile), executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS,
-            viewport={"width": 1280, "height": 720})
+            viewport={"width": VIEWPORT[0], "height": VIEWPORT[1]})
         try:
             page = ctx.pages[0] if ctx.pages else ctx.new_page()
             page.on("pageerror", lambda e: errors.append(str(e)))
@@ -143,6 +164,7 @@ def test_the_web_viewer_shows_a_live_run(run_factory, browser_profile: Path) -> 
             n_canvas = page.evaluate("document.querySelectorAll('canvas').length")
             png = page.screenshot(path=str(shot), timeout=120_000, animations="disabled", caret="hide")
             stats = pixel_stats(ctx, png, [viz.STATE_COLORS[s] for s in STATES])
+            forecast = pixel_stats(ctx, png, FORECAST_COLOURS, region=ARENA_REGION)
         finally:
             ctx.close()
     assert run.proc.poll() is None, "the run was still going while the page was looked at"
@@ -150,11 +172,14 @@ def test_the_web_viewer_shows_a_live_run(run_factory, browser_profile: Path) -> 
     assert run.wait(90) == 130
 
     found = dict(zip(STATES, stats["counts"], strict=True))
-    detail = (f"title={title!r} canvases={n_canvas} pixels={found} std={stats['std']:.1f} "
-              f"errors={errors[:3]} console={console[-8:]}")
+    drawn = dict(zip(("observed", "predicted"), forecast["counts"], strict=True))
+    detail = (f"title={title!r} canvases={n_canvas} pixels={found} forecast pixels in the arena={drawn} "
+              f"std={stats['std']:.1f} errors={errors[:3]} console={console[-8:]}")
     assert not errors, detail
     assert "rerun" in title.lower(), detail
     assert n_canvas >= 1, detail
     assert stats["std"] > 10, "blank page: " + detail
     # Robots drawn in a learning-tier state colour: only a loaded recording shows these.
     assert max(found.values()) > 30, "robots not seen: " + detail
+    # Forecasts drawn in the arena view itself (issue 10): observed and predicted paths.
+    assert min(drawn.values()) > 30, "no forecasts in the arena: " + detail
