@@ -309,8 +309,8 @@ def _dispatch(args: argparse.Namespace) -> int:
         except FileNotFoundError as exc:
             log.error("%s: record a run with `flowfl up CONFIG --viewer save`", exc)
             return 2
-        log.info("open %s (Ctrl-C to stop)", v.url)
         try:
+            log.info("open %s (Ctrl-C to stop)", v.url)
             v.wait()
         finally:
             v.close()

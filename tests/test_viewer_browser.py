@@ -26,7 +26,8 @@ import pytest
 
 from flowfl.viewer import viz
 
-CHROMIUM = "/usr/bin/chromium"
+#: The same rule as .ci/run: FLOWFL_CHROMIUM if set, else chromium on PATH.
+CHROMIUM = os.environ.get("FLOWFL_CHROMIUM") or shutil.which("chromium") or "/usr/bin/chromium"
 CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
                  "--disable-background-networking", "--disable-component-update", "--disable-sync"]
 SETTLE_S = float(os.environ.get("FLOWFL_VIEWER_SETTLE", "15"))
