@@ -232,7 +232,10 @@ def load_flat(model: nn.Module, flat: np.ndarray, spec: WeightSpec | None = None
     """
     flat = np.asarray(flat)
     (spec or WeightSpec.of(model)).check(flat)
-    source = torch.from_numpy(np.ascontiguousarray(flat, dtype=np.float32))
+    source = np.ascontiguousarray(flat, dtype=np.float32)
+    if not source.flags.writeable:  # e.g. decoded from received bytes: torch wants its own copy
+        source = source.copy()
+    source = torch.from_numpy(source)
     offset = 0
     with torch.no_grad():
         for p in model.parameters():
