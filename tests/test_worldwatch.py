@@ -38,6 +38,17 @@ def watch(clock: Clock, give_up: float = 10.0) -> WorldWatch:
     return WorldWatch(give_up, grace_s=1.0, idle_s=0.0, clock=clock)
 
 
+def _token_lost() -> tuple[Clock, WorldWatch]:
+    """A watch that saw the world's token, then saw it go (at t = 0)."""
+    c = Clock()
+    w = watch(c)
+    w.on_alive("k", True)
+    w.get()
+    w.on_alive("k", False)
+    w.get()
+    return c, w
+
+
 def test_a_stop_view_after_the_token_went_is_still_read():
     c = Clock()
     w = watch(c)
@@ -51,12 +62,7 @@ def test_a_stop_view_after_the_token_went_is_still_read():
 
 
 def test_the_world_is_gone_once_nothing_came_for_the_grace_period():
-    c = Clock()
-    w = watch(c)
-    w.on_alive("k", True)
-    w.get()
-    w.on_alive("k", False)
-    w.get()
+    c, w = _token_lost()
     c.t = 0.9
     assert w.get() is None and not w.gone
     c.t = 1.0
@@ -64,12 +70,7 @@ def test_the_world_is_gone_once_nothing_came_for_the_grace_period():
 
 
 def test_a_token_that_comes_back_is_no_loss():
-    c = Clock()
-    w = watch(c)
-    w.on_alive("k", True)
-    w.get()
-    w.on_alive("k", False)
-    w.get()
+    c, w = _token_lost()
     w.on_alive("k", True)
     w.get()
     c.t = 5.0
