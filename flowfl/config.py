@@ -134,7 +134,13 @@ class LearningSection:
     """Control steps a local epoch is accounted for: a learner shares its weights this many steps
     after it saw the quorum (lockstep; in realtime mode it shares when training is done)."""
     share_timeout_steps: int = 600
-    """A robot waiting for a learner's weights gives up after this many steps and moves on."""
+    """mode fl: a robot waiting for the server's DONE gives up after this many steps (a lost link)."""
+    member_timeout_steps: int = 0
+    """Steps after the quorum after which a round drops the learners whose update has not arrived
+    (Flow-FL: the robot writes a drop entry; FL: the server closes the round); 0: auto,
+    4 * epoch_steps + 4 * (K - 1) + 20 (training, twice the hop diameter, two query periods)."""
+    max_weight: float = 1000.0
+    """An update holding a weight of larger magnitude (or NaN, infinity) is rejected before averaging."""
     seed: int = 7
     """Seed of the common initial weights."""
     server_latency_steps: int = 1
@@ -340,6 +346,10 @@ def _validate(cfg: Config, origin: _Origins) -> None:
         raise bad("learning", "epoch_steps", "expected >= 1")
     if lc.share_timeout_steps < 1:
         raise bad("learning", "share_timeout_steps", "expected >= 1")
+    if lc.member_timeout_steps < 0:
+        raise bad("learning", "member_timeout_steps", "expected >= 0 (0: auto)")
+    if not 0.0 < lc.max_weight < float("inf"):
+        raise bad("learning", "max_weight", "expected a finite value > 0")
     if not 0.0 < lc.train_fraction <= 1.0:
         raise bad("learning", "train_fraction", "expected a fraction in (0, 1]")
     if lc.seed < 0:

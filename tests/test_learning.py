@@ -147,11 +147,16 @@ def test_bad_updates_are_rejected_and_counted_never_averaged(bad):
     else:
         n = -4
     # The rogue overwrites its round-1 weights with a newer (higher timestamp) bad entry.
+    good = sw.tiers[0].board.vs.peek(weights_key(1, 2))
     rogue.board.vs.put(weights_key(1, 2), codec.encode_update(n, 0.1, w))
     sw.run(5)
     victim = sw.tiers[0]
     agg = victim.board.aggregate_round(1)
-    assert victim.board.rejected_updates >= 1
+    # Refused before the merge: never stored, so the victim still holds the good entry.
+    expected = {"nan": "non-finite weights", "shape": "wrong weight shape", "negative": "sample count out of range"}
+    assert victim.board.refused().get(expected[bad], 0) >= 1
+    assert victim.board.rejected() >= 1
+    assert victim.board.vs.peek(weights_key(1, 2)) == good
     assert agg is not None and np.isfinite(agg).all() and agg.shape == (SIZE,)
 
 
@@ -182,7 +187,9 @@ def test_a_failed_epoch_shares_an_empty_update_and_the_round_goes_on():
     sw.tiers[1].train = broken
     sw.run(60)
     assert all(t.completed >= 2 for t in sw.tiers)
-    # Robot 1's empty updates (0 samples) are rejected by the others, never averaged.
-    assert sw.tiers[0].board.rejected_updates >= 1
+    # Robot 1's empty updates (0 samples) are abstentions: they complete the round, never averaged.
     ups = sw.tiers[0].board.updates(1)
     assert ups[1].n_samples == 0
+    others = [(u.weights, u.n_samples) for j, u in ups.items() if j != 1]
+    from flowfl.core.fedavg import fedavg
+    assert sw.tiers[0].board.aggregate_round(1).tobytes() == fedavg(others).tobytes()

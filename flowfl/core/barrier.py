@@ -13,7 +13,8 @@ its replica holds at least `quorum` ready robots.
   advancing this way, from the flooded barrier keys; a robot that reaches its quota marks ready
   for `next_round` = current round + 1. Rounds are numbered from 1.
 
-Every stigmergy key flowfl uses (barrier and model weights) is built and parsed here.
+Every stigmergy key flowfl uses (barrier, model weights, and the drop lists of learners given
+up on, `flowfl.core.vs_board`) is built and parsed here.
 
 The barrier is read every control step (has the round started, which round is current), so it
 caches each round's ready list and the known rounds against the replica's change stamps
@@ -30,13 +31,19 @@ from flowfl.wire.messages import RobotId
 
 __all__ = [
     "BARRIER",
+    "DROP",
     "NO_ROUND",
     "READY",
     "WEIGHTS",
     "Barrier",
     "barrier_key",
     "barrier_prefix",
+    "decode_drop",
+    "drop_key",
+    "drop_prefix",
+    "encode_drop",
     "parse_barrier_key",
+    "parse_drop_key",
     "parse_weights_key",
     "quorum_for",
     "round_of_key",
@@ -46,6 +53,7 @@ __all__ = [
 
 BARRIER = "barrier"
 WEIGHTS = "weights"
+DROP = "drop"
 READY = b"1"
 """Value of a barrier key: the writer is ready for that round."""
 NO_ROUND = 0
@@ -86,6 +94,39 @@ def weights_key(round: int, robot: RobotId) -> str:
     return f"{WEIGHTS}/{round}/{robot}"
 
 
+def drop_prefix(round: int) -> str:
+    """Return the prefix of the drop keys of `round` (learners given up on, `flowfl.core.vs_board`)."""
+    _check(round)
+    return f"{DROP}/{round}/"
+
+
+def drop_key(round: int, robot: RobotId) -> str:
+    """Return the key under which `robot` lists the learners of `round` it gave up waiting for."""
+    _check(round, robot)
+    return f"{DROP}/{round}/{robot}"
+
+
+def encode_drop(robots: frozenset[RobotId] | set[RobotId]) -> bytes:
+    """The value of a drop key: the dropped robot ids, ascending, comma-separated ASCII."""
+    if not robots:
+        raise ValueError("a drop entry names at least one robot")
+    return ",".join(str(r) for r in sorted(robots)).encode("ascii")
+
+
+def decode_drop(value: bytes) -> frozenset[RobotId] | None:
+    """Parse a drop value (canonical form only: ascending, no repeats); None if it is not one."""
+    if not isinstance(value, bytes) or not value or len(value) > 1 << 16:
+        return None
+    try:
+        parts = value.decode("ascii").split(",")
+    except UnicodeDecodeError:
+        return None
+    ids = [_parse_natural(p) for p in parts]
+    if any(i is None for i in ids) or ids != sorted(set(ids)):
+        return None
+    return frozenset(ids)  # type: ignore[arg-type]
+
+
 def _parse_natural(text: str) -> int | None:
     """Parse a canonical decimal natural number ("0", "12"; not "012", "+1", " 1")."""
     if not text.isascii() or not text.isdigit() or (len(text) > 1 and text[0] == "0"):
@@ -113,9 +154,14 @@ def parse_weights_key(key: str) -> tuple[int, RobotId] | None:
     return _parse(key, WEIGHTS)
 
 
+def parse_drop_key(key: str) -> tuple[int, RobotId] | None:
+    """Return (round, robot) of a drop key, or None if `key` is not one."""
+    return _parse(key, DROP)
+
+
 def round_of_key(key: str) -> int | None:
-    """Return the round of a barrier or weights key, or None for any other key."""
-    parsed = parse_barrier_key(key) or parse_weights_key(key)
+    """Return the round of a barrier, weights or drop key, or None for any other key."""
+    parsed = parse_barrier_key(key) or parse_weights_key(key) or parse_drop_key(key)
     return None if parsed is None else parsed[0]
 
 

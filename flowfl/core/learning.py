@@ -21,13 +21,18 @@ def make_board(rid: RobotId, cfg: Config, size: int):
     """The board of `cfg.learning.mode` for robot `rid`."""
     lc = cfg.learning
     if lc.mode == "flowfl":
+        from flowfl.core.barrier import quorum_for
+        from flowfl.core.validation import limits_for
         from flowfl.core.vs_board import StigmergyBoard
 
-        return StigmergyBoard(rid, cfg.run.robots, lc.q_f, size)
+        k = cfg.run.robots
+        limits = limits_for(k, size, test_start(cfg.run.steps, lc.train_fraction), cfg.robot.sample_length,
+                            lc.quota, quorum_for(lc.q_f, k), lc.max_weight)
+        return StigmergyBoard(rid, k, lc.q_f, size, limits)
     if lc.mode == "fl":
         from flowfl.core.server_board import ServerBoard
 
-        return ServerBoard(rid, cfg.run.robots, lc.q_f, size)
+        return ServerBoard(rid, cfg.run.robots, lc.q_f, size, lc.max_weight)
     raise ValueError(f"no learning tier for mode {lc.mode!r}")
 
 

@@ -20,7 +20,17 @@ the control loop never waits for it except where lockstep accounting says it mus
   mode the epoch is accounted `epoch_steps` control steps, so that a seeded run repeats exactly;
   in realtime mode the update is shared as soon as training is done -> SHARING.
 - SHARING: put the update (weights, sample count, validation loss) on the board; wait until the
-  round is complete here (or `share_timeout_steps` passed) -> IDLE.
+  round is complete here -> IDLE. An update the other replicas would refuse (non-finite weights,
+  weights above `max_weight`) is not shared: the learner abstains (its base model, 0 samples).
+
+Faults (issue 8). Flow-FL: a round whose learners have not all shared `member_timeout_steps`
+after this robot saw its quorum drops the missing ones (`StigmergyBoard.give_up`, the rule is in
+`flowfl.core.vs_board`). FL: the server closes such a round; a robot gives up waiting for the
+server's DONE after `share_timeout_steps`. Rejoin: a tier whose first step is later than the
+member timeout (a restarted process) or that sees a gap in the steps longer than it (a frozen
+process) rejoins: it empties its replica, asks its neighbours for their newest complete round
+(SYNCING, `flowfl.core.vs_board`), adopts that round and its model without replaying the rounds
+before it (no records for the rounds it missed) and only then marks itself ready again.
 
 A robot that is not a learner of a round still follows it: it records when it saw the round
 start and when it completed (one `RoundRecord` per round and robot, as rounds.csv holds).
@@ -44,6 +54,7 @@ log = logging.getLogger("flowfl.learning")
 
 
 class State(enum.Enum):
+    SYNCING = "SYNCING"
     IDLE = "IDLE"
     BARRIER = "BARRIER"
     LEARNING = "LEARNING"
@@ -84,6 +95,18 @@ class InlineJob:
 def digest(weights: np.ndarray) -> str:
     """Short content hash of a weight vector (to compare models across replicas)."""
     return hashlib.sha256(np.ascontiguousarray(weights, dtype=np.float32).tobytes()).hexdigest()[:16]
+
+
+def member_timeout(cfg: LearningSection, k: int) -> int:
+    """Steps after its quorum after which a round drops its silent learners (`member_timeout_steps`, 0: auto)."""
+    if cfg.member_timeout_steps > 0:
+        return cfg.member_timeout_steps
+    return 4 * cfg.epoch_steps + 4 * max(k - 1, 0) + 20
+
+
+#: A rejoining Flow-FL robot that has not found a complete round after this many member timeouts
+#: goes on without one (it then follows the rounds from what its replica receives).
+SYNC_PATIENCE = 5
 
 
 @dataclass(frozen=True)
@@ -151,7 +174,22 @@ class Board(Protocol):
         """The aggregate of round r known here (None if there is none)."""
 
     def rejected(self) -> int:
-        """How many updates this board refused."""
+        """How many updates (and, Flow-FL, received entries) this board refused."""
+
+    def refuses(self, update: Update) -> str | None:
+        """Why the others would refuse this robot's own update, or None."""
+
+    def missing(self, r: int) -> frozenset[RobotId]:
+        """The learners of round r whose update is not known here (and not dropped)."""
+
+    def give_up(self, r: int, missing: frozenset[RobotId]) -> None:
+        """Drop `missing` from round r (Flow-FL; FL: the server decides)."""
+
+    def newest_complete_round(self) -> int:
+        """The newest round complete here (0: none); a rejoining robot adopts it."""
+
+    def reset(self) -> None:
+        """Forget the rounds' state (a rejoining robot starts from an empty replica)."""
 
     def summary(self, completed: int) -> dict:
         """What a test or report compares across robots."""
@@ -186,6 +224,10 @@ class LearningStats:
     rejected_updates: int
     bytes_sent: int
     bytes_received: int
+    refused: int = 0
+    """Received stigmergy entries refused before merging (forged or absurd)."""
+    dropped: int = 0
+    """Learners this robot gave up waiting for (member timeout)."""
 
 
 class RoundScheduler:
@@ -218,11 +260,27 @@ class RoundScheduler:
         self.bytes_received = 0
         self._reported_sent = 0
         self._reported_received = 0
+        self.timeout = member_timeout(cfg, getattr(board, "k", 1))
+        """Steps after a round's quorum after which its silent learners are dropped (Flow-FL)."""
+        self.given_up = 0
+        self.rejoins = 0
+        self.abstained = 0
+        self._last_step: Step | None = None
+        self.syncing = False
+        """Rejoining: waiting to adopt a complete round (Flow-FL: in state SYNCING)."""
+        self._sync_since: Step = -1
+        self.caught_up: list[tuple[Step, int]] = []
+        """(step, round) of every rejoin's adoption of a complete round."""
 
     # ---------------------------------------------------------------- per step
 
     def on_step(self, view: View, inbox: list[Packet], new_samples: list[Sample]) -> Outgoing:
         step = view.step
+        last, self._last_step = self._last_step, step
+        if last is None and step > self.timeout:
+            self.rejoin(step, f"started at step {step}")
+        elif last is not None and step - last > self.timeout:
+            self.rejoin(step, f"{step - last} steps since the last one")
         self.bytes_received += sum(len(p.payload) for p in inbox) + sum(len(b) for b in view.downlink)
         self.board.receive(step, view, inbox, self.completed)
         if self.test_start is None:
@@ -233,11 +291,55 @@ class RoundScheduler:
                     self.samples.append(s)
                 else:
                     self.withheld += 1
-        self._advance_completed(step)
+        if self.syncing:
+            self._advance_sync(step)
+        if not self.syncing:
+            self._advance_completed(step)
         self._advance_state(step)
         out = self.board.outgoing(step, self.completed)
         self.bytes_sent += sum(len(b) for b in out.radio) + sum(len(b) for b in out.uplink)
         return out
+
+    def rejoin(self, step: Step, why: str) -> None:
+        """Come back with an empty replica: drop the round in progress and sync (SYNCING)."""
+        self.rejoins += 1
+        log.warning("rejoining at step %d (%s): emptying the replica, asking for the newest complete round",
+                    step, why)
+        self.board.reset()
+        self._job = None
+        for r, info in list(self.rounds.items()):
+            if r > self.completed:
+                del self.rounds[r]  # rounds in progress: this robot's part in them is lost
+        self.round = self.completed + 1
+        self._sync_since = step
+        self.syncing = self.board.syncing = True
+        if self.board.ready_waits_for_sync:
+            self._transition(State.SYNCING, step, why)
+        else:  # FL: the server holds the rounds; the robot may mark ready while it waits to hear one
+            self._transition(State.IDLE, step, why)
+
+    def _advance_sync(self, step: Step) -> None:
+        """SYNCING: adopt the newest complete round the replica holds, once it holds one."""
+        found = self.board.newest_complete_round()
+        waited = step - self._sync_since
+        if found >= max(1, self.completed):
+            base = self.board.aggregate_round(found)
+            if base is not None:
+                self.global_weights = base
+            log.info("rejoined at round %d after %d steps (rounds %d..%d skipped)", found, waited,
+                     self.completed + 1, found)
+            self.completed = max(self.completed, found)
+            self.caught_up.append((step, found))
+        elif not self.board.ready_waits_for_sync:
+            return  # FL: the robot may mark ready meanwhile; the server's next message settles it
+        elif (waited >= self.timeout and self.board.next_round() <= 1) or waited >= SYNC_PATIENCE * self.timeout:
+            log.warning("rejoin: no complete round after %d steps: following the rounds from here", waited)
+        else:
+            return
+        self.syncing = self.board.syncing = False
+        if self.state is State.SYNCING:
+            self.round = self.completed + 1
+            self._transition(State.IDLE, step, f"synced at round {self.completed}")
 
     def _info(self, r: int) -> _Round:
         return self.rounds.setdefault(r, _Round())
@@ -252,7 +354,16 @@ class RoundScheduler:
             if info.step_quorum_seen < 0:
                 info.step_quorum_seen = step
                 log.info("round %d: quorum seen at step %d (%d ready)", r, step, len(self.board.ready(r)))
-            timed_out = step - info.step_quorum_seen >= self.cfg.share_timeout_steps
+            if self.board.drops_learners:
+                if step - info.step_quorum_seen >= self.timeout and not self.board.complete(r):
+                    missing = self.board.missing(r)
+                    log.warning("round %d: no update from %s %d steps after the quorum: dropping them", r,
+                                sorted(missing), step - info.step_quorum_seen)
+                    self.given_up += len(missing)
+                    self.board.give_up(r, missing)
+                timed_out = False
+            else:
+                timed_out = step - info.step_quorum_seen >= self.cfg.share_timeout_steps
             done = self.board.complete(r)
             if not done and not timed_out:
                 return
@@ -314,8 +425,14 @@ class RoundScheduler:
                     log.error("round %d: local training failed (%s): sharing an empty update", r, exc)
                     weights, val_loss, info.n_samples = self.global_weights, float("nan"), 0
                 self._job = None
-                info.val_loss, info.step_shared = float(val_loss), step
-                self.board.put_update(r, Update(np.asarray(weights, np.float32), info.n_samples, float(val_loss)))
+                update = Update(np.asarray(weights, np.float32), info.n_samples, float(val_loss))
+                why = self.board.refuses(update)
+                if why is not None:  # the others would refuse it: abstain, so that the round completes
+                    log.error("round %d: local training gave an update the swarm refuses (%s): abstaining", r, why)
+                    self.abstained += 1
+                    update = Update(self.global_weights, 0, float("nan"))
+                info.val_loss, info.step_shared = update.val_loss, step
+                self.board.put_update(r, update)
                 self._transition(State.SHARING, step, f"val_loss {val_loss:.5f}")
         if self.state is State.SHARING and self.completed >= self.round:
             self._emit(self.round)
@@ -355,13 +472,17 @@ class RoundScheduler:
         return 0, self.initial
 
     def stats(self) -> LearningStats:
+        refused = getattr(self.board, "refused", None)
         return LearningStats(self.state.value, self.round, self.completed, len(self.samples), self.cfg.quota,
                              self.quorum, len(self.board.ready(self.round)), self.board.rejected(),
-                             self.bytes_sent, self.bytes_received)
+                             self.bytes_sent, self.bytes_received,
+                             refused=sum(refused().values()) if refused is not None else 0, dropped=self.given_up)
 
     def summary(self) -> dict:
         """Everything a test or report compares across robots, from this robot's final state."""
         final_round, final = self.final_model()
         return {"state": self.state.value, "completed": self.completed, "quorum": self.quorum,
                 "final_round": final_round, "final_digest": digest(final), "withheld_test_samples": self.withheld,
+                "member_timeout_steps": self.timeout, "learners_dropped": self.given_up, "rejoins": self.rejoins,
+                "caught_up": [list(c) for c in self.caught_up], "abstained": self.abstained,
                 **self.board.summary(self.completed)}

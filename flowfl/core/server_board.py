@@ -25,6 +25,7 @@ import numpy as np
 
 from flowfl.core.fl_server import server_quorum
 from flowfl.core.scheduling import Outgoing, Update, digest
+from flowfl.core.validation import DEFAULT_MAX_WEIGHT, NON_FINITE, TOO_LARGE
 from flowfl.errors import MessageError
 from flowfl.wire import codec
 from flowfl.wire.messages import FlDone, FlReady, FlStart, FlUpdate, Packet, RobotId, Step, View
@@ -35,11 +36,26 @@ log = logging.getLogger("flowfl.learning")
 class ServerBoard:
     """One robot's FL board: READY / UPDATE up, START / DONE down."""
 
-    def __init__(self, robot: RobotId, k: int, q_f: float, size: int) -> None:
+    drops_learners = False
+    """The server drops silent learners (its member timeout); a robot only waits for DONE."""
+    ready_waits_for_sync = False
+    """A rejoining robot may mark ready at once: the server holds the rounds."""
+
+    def __init__(self, robot: RobotId, k: int, q_f: float, size: int,
+                 max_weight: float = DEFAULT_MAX_WEIGHT) -> None:
         self.robot = robot
         self.k = k
         self.quorum = server_quorum(q_f, k)
         self.size = size
+        self.max_weight = float(max_weight)
+        self.syncing = False
+        self._fresh()
+
+    def reset(self) -> None:
+        """Forget what the server said (a rejoining robot); counters are kept."""
+        self._fresh()
+
+    def _fresh(self) -> None:
         self.starts: dict[int, FlStart] = {}
         """START messages this robot received (it is a learner of those rounds)."""
         self.learners: dict[int, frozenset[RobotId]] = {}
@@ -48,8 +64,9 @@ class ServerBoard:
         self.max_done = 0
         self.max_started = 0
         self._uplink: list[bytes] = []
-        self.malformed = 0
-        self.unexpected = 0
+        if not hasattr(self, "malformed"):
+            self.malformed = 0
+            self.unexpected = 0
 
     # ---------------------------------------------------------------- link
 
@@ -112,6 +129,23 @@ class ServerBoard:
 
     def updates(self, r: int) -> dict[RobotId, Update]:
         return {}
+
+    def refuses(self, update: Update) -> str | None:
+        w = np.asarray(update.weights)
+        if not np.isfinite(w).all():
+            return NON_FINITE
+        if w.size and float(np.abs(w).max()) > self.max_weight:
+            return TOO_LARGE
+        return None
+
+    def missing(self, r: int) -> frozenset[RobotId]:
+        return frozenset()
+
+    def give_up(self, r: int, missing: frozenset[RobotId]) -> None:
+        """The server drops learners; nothing to do here."""
+
+    def newest_complete_round(self) -> int:
+        return max(self.max_done, self.max_started - 1)
 
     def complete(self, r: int) -> bool:
         return r in self.done or r < self.max_started or r <= self.max_done

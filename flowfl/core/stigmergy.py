@@ -16,7 +16,9 @@ Protocol (all messages are broadcast to radio neighbours; the caller moves them)
   entry (or none), so that neighbours holding newer data answer with a `Put`.
 - `receive(msg)`: a newer entry replaces the local one and is re-broadcast (`Put`); an older
   entry, or a `Query` without entry, is answered with the local entry (`Put`); an equal entry
-  is dropped. Malformed messages are counted in `stats().rejects` and dropped.
+  is dropped. Malformed messages are counted in `stats().rejects` and dropped; with a `validate`
+  hook, a well-formed message whose entry (or queried key) it refuses is counted by reason in
+  `invalid()` and dropped before any merge, so it is never stored nor re-broadcast.
 - `outgoing()` drains the queue, which keeps one message per key (the newest).
 
 Flooding only happens when something changes or someone asks. A robot that meets new
@@ -49,6 +51,7 @@ __all__ = [
     "Query",
     "Stigmergy",
     "StigmergyStats",
+    "Validate",
     "higher_writer",
     "merge",
 ]
@@ -106,6 +109,11 @@ ConflictHook = Callable[[str, Entry, Entry], Entry]
 ConflictLostHook = Callable[[str, Entry, Entry], None]
 """`on_conflict_lost(key, lost, winner)`: this robot's own write lost a conflict."""
 
+Validate = Callable[[str, Entry | None], str | None]
+"""`validate(key, entry)` -> why a received entry (None: a query without one) is refused, or None.
+
+It must depend on the key and entry only, so that every replica refuses the same entries."""
+
 
 def higher_writer(a: Entry, b: Entry) -> Entry:
     """Settle a conflict: the higher writer id wins, then (same writer) the greater value."""
@@ -150,6 +158,8 @@ class StigmergyStats:
     """Received entries with the local timestamp but a different writer or value."""
     rejects: int
     """Malformed messages dropped by `receive`."""
+    invalid: int = 0
+    """Well-formed messages refused by the `validate` hook (by reason: `Stigmergy.invalid`)."""
 
 
 def _is_int(x: object) -> bool:
@@ -182,6 +192,7 @@ class Stigmergy:
     rule it must pick the same winner whatever the argument order, or replicas may diverge.
     `on_conflict_lost(key, lost, winner)` fires when an entry this robot wrote is replaced in
     its own replica by a conflict winner: at most once per own write.
+    `validate(key, entry)` refuses received entries before they are merged (`Validate`).
     `entries` restores a replica from an earlier `snapshot()`.
     """
 
@@ -191,9 +202,12 @@ class Stigmergy:
         *,
         on_conflict: ConflictHook | None = None,
         on_conflict_lost: ConflictLostHook | None = None,
+        validate: Validate | None = None,
         entries: Mapping[str, Entry] | None = None,
     ) -> None:
         self.robot = robot
+        self._validate = validate
+        self._invalid: dict[str, int] = {}
         self._on_conflict = on_conflict
         self._on_conflict_lost = on_conflict_lost
         self._entries: dict[str, Entry] = {}
@@ -256,8 +270,13 @@ class Stigmergy:
             self._rejects += 1
             return False
         assert isinstance(msg, Put | Query)
-        self._received += 1
         key, remote = msg.key, msg.entry
+        if self._validate is not None:
+            why = self._validate(key, remote)
+            if why is not None:
+                self._invalid[why] = self._invalid.get(why, 0) + 1
+                return False
+        self._received += 1
         local = self._entries.get(key)
         if remote is None:  # a query from a robot that holds nothing
             if local is not None:
@@ -387,7 +406,12 @@ class Stigmergy:
             sent=self._sent,
             conflicts=self._conflicts,
             rejects=self._rejects,
+            invalid=sum(self._invalid.values()),
         )
+
+    def invalid(self) -> dict[str, int]:
+        """Received messages refused by the `validate` hook, by reason (sorted)."""
+        return dict(sorted(self._invalid.items()))
 
     # -- internals --------------------------------------------------------------------------
 

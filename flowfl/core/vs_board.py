@@ -2,15 +2,44 @@
 
 The ready list of round r is the set of barrier keys `barrier/{r}/{robot}` the replica holds
 (Algorithm 1); learners share `weights/{r}/{robot}` (weights, sample count, validation loss).
-A round has started here when the replica holds quorum = round(q_F * K) ready robots; it is
-complete when the replica holds the weights of every robot of its ready list. The base model of
-round r is the FedAvg of round r-1's valid updates in the replica.
+A round has started here when the replica holds quorum = round(q_F * K) ready robots. Every entry
+is checked before it is merged (`flowfl.core.validation`): a refused one is never stored, averaged
+or re-broadcast.
+
+Membership (issue 8, learning under faults). A learner may die, freeze or be cut off. The rule:
+
+- Round r is *complete* in a replica when every robot of its ready list has an update of r in the
+  replica or is named in a drop entry of r (`drop/{r}/{w}`: the learners robot w gave up on).
+- A robot that has waited `member_timeout_steps` since it saw round r's quorum writes its own drop
+  entry naming the learners still missing (`give_up`), which completes the round here and, as the
+  entry floods, everywhere. The timeout is short (a few epochs plus the hop diameter), not the
+  600-step share timeout; a dead learner costs each of its rounds one timeout, and it has at most
+  one ready mark ahead (a robot marks only the round after the current one), so a dead robot's
+  mark weighs on at most one later round, once.
+- The model of round r is the FedAvg of exactly the valid updates of r the replica holds, with a
+  positive sample count, recomputed whenever one more arrives (a late update of a dropped learner
+  included); it never depends on when or in which order entries arrived.
+- A robot's final model is the model of its newest complete round.
+
+Why replicas agree: completion and the model of a round are functions of the replica's contents
+only (ready marks, updates, drop entries), every entry is accepted or refused by the same rule
+everywhere, and the contents are a CRDT whose replicas converge once the radio has delivered
+(repair below); so robots that completed the same rounds hold the same final model, bit for bit
+(FedAvg sums in a canonical order). A robot that wrote a drop and one that still got the late
+update agree as soon as the update reaches the first (it keeps asking for the weights of every
+learner of its recent rounds, dropped ones included).
 
 Anti-entropy (robots move, so a flood can miss a robot that was out of range): on meeting a new
 neighbour a robot re-broadcasts the ready list of the open round, and every `ANNOUNCE_PERIOD`
-steps those of the last `RECENT_ROUNDS` complete rounds; a robot missing a learner's weights of
-a recent round, or behind on a round, asks for the keys it lacks (stigmergy `get`) every
-`QUERY_PERIOD` steps.
+steps the ready lists and drop entries of the last `RECENT_ROUNDS` complete rounds; a robot
+missing a learner's weights of a recent round, or behind on a round, asks for the keys it lacks
+(stigmergy `get`) every `QUERY_PERIOD` steps.
+
+Rejoin: a robot that starts late or comes back after a gap has an empty replica (`reset`). It
+sends `SYNC_KEY` queries; a neighbour that hears one re-broadcasts the ready list, drop entries
+and updates of its newest complete round and the ready list of its open round, so the rejoining
+replica holds a complete round (and its model) after one exchange, instead of replaying every
+round from round 1 (`flowfl.core.scheduling` adopts it).
 """
 
 from __future__ import annotations
@@ -24,6 +53,11 @@ from flowfl.core.barrier import (
     Barrier,
     barrier_key,
     barrier_prefix,
+    decode_drop,
+    drop_key,
+    drop_prefix,
+    encode_drop,
+    parse_drop_key,
     parse_weights_key,
     quorum_for,
     weights_key,
@@ -31,7 +65,8 @@ from flowfl.core.barrier import (
 )
 from flowfl.core.fedavg import aggregate
 from flowfl.core.scheduling import Outgoing, Update, digest
-from flowfl.core.stigmergy import Put, Query, Stigmergy
+from flowfl.core.stigmergy import Entry, Put, Query, Stigmergy
+from flowfl.core.validation import REASONS, Limits, check_entry, check_weights, unbounded
 from flowfl.errors import MessageError
 from flowfl.wire import codec
 from flowfl.wire.messages import Packet, RobotId, Step, View
@@ -44,30 +79,58 @@ QUERY_PERIOD = 10
 ANNOUNCE_PERIOD = 50
 #: How many complete rounds back a robot keeps repairing (ready lists, missing weights).
 RECENT_ROUNDS = 3
+#: The key of a rejoin request (a `Query` no replica stores: the board answers it).
+SYNC_KEY = "sync"
 
 
 class StigmergyBoard:
     """A robot's Flow-FL board over its own virtual-stigmergy replica."""
 
     TAG = codec.TAG_VS
+    drops_learners = True
+    """The scheduler drops a silent learner after the member timeout (`give_up`)."""
+    ready_waits_for_sync = True
+    """A rejoining robot marks ready only once it has adopted a complete round."""
 
-    def __init__(self, robot: RobotId, k: int, q_f: float, size: int) -> None:
+    def __init__(self, robot: RobotId, k: int, q_f: float, size: int, limits: Limits | None = None) -> None:
         self.robot = robot
         self.k = k
         self.quorum = quorum_for(q_f, k)
         self.size = size
-        self.vs = Stigmergy(robot)
-        self.barrier = Barrier(self.vs)
-        self._neighbours: frozenset[int] = frozenset()
-        self._neighbour_views: tuple = ()
-        """The `view.neighbours` that `_neighbours` was read from (a replay passes the same one)."""
-        self._complete: tuple[int, int, int, bool] = (0, -1, -1, False)
-        """(round, barrier stamp, weights stamp, complete) of the last `complete` answer."""
+        self.limits = limits if limits is not None else unbounded(k, size)
         self.decode: Callable[[bytes], Put | Query] = codec.decode_vs
         """Payload -> message; a replay shares one cached decoder among all K boards."""
         self.malformed = 0
         self.rejected_updates = 0
         self.rejections: dict[str, int] = {}
+        self.syncs_answered = 0
+        self.syncing = False
+        """Set by the scheduler while this robot rejoins: it asks for a complete round, nothing else."""
+        self._fresh()
+
+    def _fresh(self) -> None:
+        self.vs = Stigmergy(self.robot, validate=self._check)
+        self.barrier = Barrier(self.vs)
+        self._neighbours: frozenset[int] = frozenset()
+        self._neighbour_views: tuple = ()
+        """The `view.neighbours` that `_neighbours` was read from (a replay passes the same one)."""
+        self._complete: tuple[int, int, int, int, bool] = (0, -1, -1, -1, False)
+        """(round, barrier, weights and drop stamps, complete) of the last `complete` answer."""
+        self._models: dict[int, tuple[int, np.ndarray | None]] = {}
+        """round -> (weights stamp, model) of `aggregate_round`."""
+        self._sync_asked = False
+        self._invalid_before: dict[str, int] = {}
+
+    def reset(self) -> None:
+        """Empty the replica (a robot that rejoins after a restart or a gap); counters are kept."""
+        for why, n in self.vs.invalid().items():
+            self._invalid_before[why] = self._invalid_before.get(why, 0) + n
+        before = dict(self._invalid_before)
+        self._fresh()
+        self._invalid_before = before
+
+    def _check(self, key: str, entry: Entry | None) -> str | None:
+        return check_entry(key, entry, self.limits)
 
     # ---------------------------------------------------------------- radio
 
@@ -84,23 +147,42 @@ class StigmergyBoard:
                     self.malformed += 1
                     log.warning("dropped a malformed stigmergy payload from robot %d: %s", p.sender, exc)
                     continue
+                if type(msg) is Query and msg.key == SYNC_KEY:
+                    self._sync_asked = True
+                    continue
                 self.vs.receive(msg)
         if view.neighbours is self._neighbour_views:
             neighbours = self._neighbours
         else:
             neighbours = frozenset(n.id for n in view.neighbours)
             self._neighbour_views = view.neighbours
-        if neighbours - self._neighbours:
-            self.vs.announce(barrier_prefix(completed + 1))
-        if step % ANNOUNCE_PERIOD == 0:
-            for r in range(max(1, completed - RECENT_ROUNDS + 1), completed + 1):
-                self.vs.announce(barrier_prefix(r))
+        if not self.syncing:
+            if neighbours - self._neighbours:
+                self.vs.announce(barrier_prefix(completed + 1))
+            if step % ANNOUNCE_PERIOD == 0:
+                for r in range(max(1, completed - RECENT_ROUNDS + 1), completed + 1):
+                    self.vs.announce(barrier_prefix(r))
+                    self.vs.announce(drop_prefix(r))
         self._neighbours = neighbours
 
     def outgoing(self, step: Step, completed: int) -> Outgoing:
-        if step % QUERY_PERIOD == 0:
-            self._ask_for_missing(completed)
+        if self.syncing:
+            if step % QUERY_PERIOD == 0:
+                self.vs.get(SYNC_KEY)
+        else:
+            if self._sync_asked and completed >= 1:
+                self._answer_sync(completed)
+            if step % QUERY_PERIOD == 0:
+                self._ask_for_missing(completed)
+        self._sync_asked = False
         return Outgoing(radio=tuple(codec.encode_vs(m) for m in self.vs.outgoing()))
+
+    def _answer_sync(self, completed: int) -> None:
+        """Re-broadcast what a rejoining neighbour needs: the newest complete round and the open one."""
+        self.syncs_answered += 1
+        for prefix in (barrier_prefix(completed), drop_prefix(completed), weights_prefix(completed),
+                       barrier_prefix(completed + 1)):
+            self.vs.announce(prefix)
 
     def _ask_for_missing(self, completed: int) -> None:
         """Query the keys this replica lacks: learners' weights, ready lists of rounds it is behind on."""
@@ -140,24 +222,57 @@ class StigmergyBoard:
     def base_model(self, r: int) -> np.ndarray | None:
         return self.aggregate_round(r - 1)
 
+    def refuses(self, update: Update) -> str | None:
+        """Why the other replicas would refuse this robot's own update (None: they accept it)."""
+        return check_weights(np.asarray(update.weights), update.n_samples, self.limits)
+
     def put_update(self, r: int, update: Update) -> None:
         self.vs.put(weights_key(r, self.robot),
                     codec.encode_update(update.n_samples, update.val_loss, update.weights))
 
+    def dropped(self, r: int) -> frozenset[RobotId]:
+        """The learners of round r some robot gave up on, as the replica holds the drop entries."""
+        out: set[RobotId] = set()
+        for key in self.vs.keys_under(drop_prefix(r)):
+            entry = self.vs.peek(key)
+            ids = decode_drop(entry.value) if entry is not None else None
+            if ids is not None and parse_drop_key(key) is not None:
+                out |= ids
+        return frozenset(out)
+
+    def missing(self, r: int) -> frozenset[RobotId]:
+        """The learners of round r whose update is not here and that no one dropped."""
+        held = self.vs.keys_under(weights_prefix(r))
+        waiting = {j for j in self.barrier.ready(r) if weights_key(r, j) not in held}
+        return frozenset(waiting - self.dropped(r)) if waiting else frozenset()
+
+    def give_up(self, r: int, missing: frozenset[RobotId]) -> None:
+        """Drop `missing` from round r: write (or extend) this robot's drop entry of r."""
+        mine = self.vs.peek(drop_key(r, self.robot))
+        before = decode_drop(mine.value) if mine is not None else None
+        names = frozenset(missing) | (before or frozenset())
+        if names and names != before:
+            self.vs.put(drop_key(r, self.robot), encode_drop(names))
+
     def complete(self, r: int) -> bool:
-        ready = self.barrier.ready(r)
         wprefix = weights_prefix(r)
-        stamps = (self.vs.changed(barrier_prefix(r)), self.vs.changed(wprefix))
+        stamps = (self.vs.changed(barrier_prefix(r)), self.vs.changed(wprefix), self.vs.changed(drop_prefix(r)))
         last = self._complete
-        if last[0] == r and last[1:3] == stamps:
-            return last[3]
-        held = self.vs.keys_under(wprefix)
-        done = all(weights_key(r, j) in held for j in ready)
+        if last[0] == r and last[1:4] == stamps:
+            return last[4]
+        done = not self.missing(r)
         self._complete = (r, *stamps, done)
         return done
 
+    def newest_complete_round(self) -> int:
+        """The newest round that has started and is complete in this replica (0: none)."""
+        for r in reversed(self.barrier.known_rounds()):
+            if self.started(r) and self.complete(r):
+                return r
+        return 0
+
     def updates(self, r: int) -> dict[RobotId, Update]:
-        """The decodable updates of round r in this replica (validity is checked by `aggregate`)."""
+        """The updates of round r in this replica (every one was checked when it arrived)."""
         out = {}
         for key, entry in self.vs.items(weights_prefix(r)).items():
             parsed = parse_weights_key(key)
@@ -165,20 +280,25 @@ class StigmergyBoard:
                 continue
             try:
                 n, loss, w = codec.decode_update(entry.value)
-            except MessageError as exc:
+            except MessageError as exc:  # own entries are not checked: a second line of defence
                 self._reject(f"undecodable update of robot {parsed[1]}: {exc}")
                 continue
             out[parsed[1]] = Update(w, n, loss)
         return out
 
     def aggregate_round(self, r: int) -> np.ndarray | None:
-        """FedAvg of round r's valid updates in this replica (None if there is none)."""
+        """FedAvg of round r's updates with a positive sample count in this replica (None: none)."""
         if r < 1:
             return None
-        ups = self.updates(r)
+        stamp = self.vs.changed(weights_prefix(r))
+        cached = self._models.get(r)
+        if cached is not None and cached[0] == stamp:
+            return cached[1]
+        ups = {j: u for j, u in self.updates(r).items() if u.n_samples != 0}  # 0: an abstention
         res = aggregate({j: (u.weights, u.n_samples) for j, u in ups.items()}, self.size)
         for j, reason in res.rejected.items():
             self._reject(f"update of robot {j} in round {r}: {reason}")
+        self._models[r] = (stamp, res.weights)
         return res.weights
 
     def _reject(self, reason: str) -> None:
@@ -188,14 +308,23 @@ class StigmergyBoard:
         if n == 1:
             log.warning("rejected %s", reason)
 
+    def refused(self) -> dict[str, int]:
+        """Received entries refused before merging, by reason (`flowfl.core.validation.REASONS`)."""
+        out = dict(self._invalid_before)
+        for why, n in self.vs.invalid().items():
+            out[why] = out.get(why, 0) + n
+        return {why: out[why] for why in REASONS if why in out}
+
     def rejected(self) -> int:
-        return self.rejected_updates
+        return self.rejected_updates + sum(self.refused().values())
 
     def summary(self, completed: int) -> dict:
         rounds = {}
         for r, ready in self.barrier.rounds().items():
             w = self.aggregate_round(r) if r <= completed else None
             rounds[str(r)] = {"ready": sorted(ready), "complete": r <= completed,
+                              "dropped": sorted(self.dropped(r)),
                               "aggregate": digest(w) if w is not None else None}
         return {"rounds": rounds, "rejected_updates": self.rejected_updates, "malformed": self.malformed,
+                "refused": self.refused(), "syncs_answered": self.syncs_answered,
                 "stigmergy": self.vs.stats().__dict__}

@@ -1,0 +1,155 @@
+"""What a Flow-FL replica lets into its virtual stigmergy (issue 8: the world trusts nothing it cannot check).
+
+A radio payload is opaque to the world, and a stigmergy `Put` re-broadcast by a neighbour carries
+an entry written by someone else: the writer field is a claim. Without signatures a replica cannot
+prove who wrote an entry, but it can refuse every entry that no robot of this run could have
+written. `check_entry` is applied by `Stigmergy.receive` to every received entry BEFORE it is
+merged, so a refused entry is never stored, averaged or re-broadcast. The rules:
+
+- the key is one the learning tier uses: `barrier/{r}/{w}`, `weights/{r}/{w}` or `drop/{r}/{w}`;
+- the writer is a robot of this run (0 <= writer < K) and the key's robot is the writer (robot w
+  writes only its own entries);
+- the round is at most `max_round` (below);
+- a barrier value is `READY`; a drop value lists robots of the run, canonically;
+- an update decodes (`codec.decode_update`), has the model's size (float32, flat), a sample count
+  in 0..`max_samples` (0: an abstention, shared by a learner whose epoch failed: it completes the
+  round and carries no weight), and every weight finite with |w| <= `max_weight`.
+
+The bounds are constants of the run, never of the receiver's clock, so every replica makes the
+same decision about the same entry (a check that depended on when an entry arrived would let
+replicas hold different sets of updates for ever):
+
+- `max_samples` = (K - 1) * ceil(test_start / sample_length): a robot records a neighbour in
+  non-overlapping windows of `sample_length` steps, and only the windows that start before the
+  test period are kept, so no robot can have trained on more, in one round or in the whole run.
+- `max_round` = 1 + floor(K * floor(max_samples / quota) / quorum): every ready mark spends a
+  quota of its robot's samples, and a round is marked only after the one before it reached a quorum
+  of marks, so the rounds of a run are at most one more than the marks the swarm can make divided
+  by the quorum.
+
+Each refusal is counted by reason (`REASONS`), in the replica's stats and the robot's json.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from flowfl.core.barrier import (
+    READY,
+    decode_drop,
+    parse_barrier_key,
+    parse_drop_key,
+    parse_weights_key,
+)
+from flowfl.core.fedavg import WEIGHT_DTYPE
+from flowfl.core.stigmergy import Entry
+from flowfl.errors import MessageError
+from flowfl.wire import codec
+
+UNKNOWN_KEY = "unknown key"
+UNKNOWN_WRITER = "writer not a robot of this run"
+FOREIGN_KEY = "key of another robot"
+ROUND_RANGE = "round out of range"
+BAD_BARRIER = "bad barrier value"
+BAD_DROP = "bad drop list"
+UNDECODABLE = "undecodable update"
+BAD_SHAPE = "wrong weight shape"
+SAMPLE_RANGE = "sample count out of range"
+NON_FINITE = "non-finite weights"
+TOO_LARGE = "weights too large"
+
+REASONS = (UNKNOWN_KEY, UNKNOWN_WRITER, FOREIGN_KEY, ROUND_RANGE, BAD_BARRIER, BAD_DROP, UNDECODABLE,
+           BAD_SHAPE, SAMPLE_RANGE, NON_FINITE, TOO_LARGE)
+"""Every reason `check_entry` gives, for counters that list all of them."""
+
+#: The default bound on weight magnitudes (`[learning] max_weight`).
+DEFAULT_MAX_WEIGHT = 1000.0
+
+
+@dataclass(frozen=True)
+class Limits:
+    """The run's constants an entry is checked against."""
+
+    k: int
+    """Robots of the run: writers are 0..k-1."""
+    size: int
+    """Values in the model's flat weight vector."""
+    max_samples: int
+    """The most samples an update can count."""
+    max_round: int
+    """The highest round a key can name."""
+    max_weight: float = DEFAULT_MAX_WEIGHT
+    """The largest weight magnitude an update can hold."""
+
+
+def limits_for(k: int, size: int, test_start: int, sample_length: int, quota: int, quorum: int,
+               max_weight: float = DEFAULT_MAX_WEIGHT) -> Limits:
+    """The limits of a run (the bounds are derived in the module docstring)."""
+    max_samples = max(1, (k - 1) * math.ceil(max(test_start, 1) / sample_length))
+    max_round = 1 + (k * (max_samples // max(quota, 1))) // max(quorum, 1)
+    return Limits(k, size, max_samples, max_round, float(max_weight))
+
+
+def unbounded(k: int, size: int, max_weight: float = DEFAULT_MAX_WEIGHT) -> Limits:
+    """Limits that check keys, writers, shapes and magnitudes but not counts (unit tests)."""
+    return Limits(k, size, 2**62, 2**62, float(max_weight))
+
+
+def check_weights(weights: np.ndarray, n_samples: int, limits: Limits) -> str | None:
+    """Return why an update's (weights, sample count) must be refused, or None."""
+    if (not isinstance(weights, np.ndarray) or weights.dtype != WEIGHT_DTYPE or weights.ndim != 1
+            or weights.size != limits.size):
+        return BAD_SHAPE
+    if isinstance(n_samples, bool) or not isinstance(n_samples, int | np.integer) \
+            or not 0 <= n_samples <= limits.max_samples:
+        return SAMPLE_RANGE
+    if not np.isfinite(weights).all():
+        return NON_FINITE
+    if weights.size and float(np.abs(weights).max()) > limits.max_weight:
+        return TOO_LARGE
+    return None
+
+
+def check_key(key: str, limits: Limits) -> str | None:
+    """Return why a key (asked for or written) is not one of this run's, or None."""
+    parsed = parse_barrier_key(key) or parse_weights_key(key) or parse_drop_key(key)
+    if parsed is None:
+        return UNKNOWN_KEY
+    r, robot = parsed
+    if robot >= limits.k:
+        return UNKNOWN_WRITER
+    if r > limits.max_round:
+        return ROUND_RANGE
+    return None
+
+
+def check_entry(key: str, entry: Entry | None, limits: Limits) -> str | None:
+    """Return why a received entry (or a query for `key`, entry None) must be refused, or None."""
+    why = check_key(key, limits)
+    if why is not None or entry is None:
+        return why
+    if not 0 <= entry.writer < limits.k:
+        return UNKNOWN_WRITER
+    barrier = parse_barrier_key(key)
+    if barrier is not None:
+        if barrier[1] != entry.writer:
+            return FOREIGN_KEY
+        return None if entry.value == READY else BAD_BARRIER
+    drop = parse_drop_key(key)
+    if drop is not None:
+        if drop[1] != entry.writer:
+            return FOREIGN_KEY
+        ids = decode_drop(entry.value)
+        return None if ids is not None and max(ids) < limits.k else BAD_DROP
+    parsed = parse_weights_key(key)
+    assert parsed is not None
+    if parsed[1] != entry.writer:
+        return FOREIGN_KEY
+    try:
+        n, _loss, w = codec.decode_update(entry.value)
+    except MessageError:
+        return UNDECODABLE
+    return check_weights(w, n, limits)
