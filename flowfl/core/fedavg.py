@@ -53,8 +53,13 @@ def fedavg(updates: Sequence[tuple[np.ndarray, int]]) -> np.ndarray:
     return (acc / total).astype(WEIGHT_DTYPE)
 
 
-def validate_update(weights: object, n_samples: object, expected_size: int) -> str | None:
-    """Return why an update (flat weights, sample count) must not be averaged, or None if sound."""
+def validate_update(weights: object, n_samples: object, expected_size: int,
+                    max_weight: float = math.inf) -> str | None:
+    """Return why an update (flat weights, sample count) must not be averaged, or None if sound.
+
+    Weights of magnitude above `max_weight` are refused like non-finite ones: 3e38 is finite, but
+    an average that includes it makes every learner's next epoch overflow to NaN.
+    """
     if not isinstance(weights, np.ndarray):
         return f"weights are a {type(weights).__name__}, not a numpy array"
     if weights.dtype != WEIGHT_DTYPE:
@@ -69,6 +74,8 @@ def validate_update(weights: object, n_samples: object, expected_size: int) -> s
         return f"sample count {n_samples} is not positive"
     if not np.isfinite(weights).all():
         return "weights hold NaN or infinite values"
+    if weights.size and float(np.abs(weights).max()) > max_weight:
+        return f"weights exceed {max_weight:g} in magnitude"
     return None
 
 
@@ -87,7 +94,7 @@ class AggregateResult:
 
 
 def aggregate(
-    updates: Mapping[RobotId, tuple[np.ndarray, int]], expected_size: int
+    updates: Mapping[RobotId, tuple[np.ndarray, int]], expected_size: int, max_weight: float = math.inf
 ) -> AggregateResult:
     """Validate each robot's update and FedAvg the valid ones; never raise on a bad update."""
     good: list[tuple[RobotId, np.ndarray, int]] = []
@@ -98,7 +105,7 @@ def aggregate(
         except (TypeError, ValueError):
             rejected[robot] = "update is not a (weights, sample count) pair"
             continue
-        reason = validate_update(weights, n_samples, expected_size)
+        reason = validate_update(weights, n_samples, expected_size, max_weight)
         if reason is None:
             good.append((robot, weights, int(n_samples)))
         else:

@@ -16,11 +16,12 @@ step (robots' `FlReady` / `FlUpdate`); it returns the payloads to send (`FlStart
   r opens with the first `quorum` robots of the FIFO as learners; each gets START(r, learners,
   global weights).
 - Updates: an UPDATE from a learner of the open round for that round is checked
-  (`fedavg.validate_update`: size, dtype, NaN, positive count); anything else (wrong round, late,
+  (`fedavg.validate_update`: size, dtype, NaN, magnitude above `max_weight`, positive count); anything else (wrong round, late,
   not a learner, a second update, a sender id that does not match) is rejected and counted per
   reason, logged once per reason. A learner's update that fails the checks still counts as its
   answer (it will not send another).
-- Close: when every learner answered, or `share_timeout_steps` after the START, the server
+- Close: when every learner answered, or `timeout` steps after the START (the run's member
+  timeout, `scheduling.member_timeout`: a dead learner is dropped after a few epochs), the server
   averages the valid updates (none valid: the global model stays), sends DONE(r, learners) to
   every robot, and a next round may open in the same step (after the DONE).
 """
@@ -36,6 +37,7 @@ from decimal import ROUND_CEILING, Decimal
 import numpy as np
 
 from flowfl.core.fedavg import aggregate, federated_loss, validate_update
+from flowfl.core.validation import DEFAULT_MAX_WEIGHT
 from flowfl.errors import MessageError
 from flowfl.wire import codec
 from flowfl.wire.messages import (
@@ -121,9 +123,11 @@ class ServerStats:
 class FLServer:
     """The FL server's rounds: ready FIFO, learners, START / UPDATE / DONE, FedAvg."""
 
-    def __init__(self, k: int, q_f: float, initial_weights: np.ndarray, share_timeout_steps: int) -> None:
+    def __init__(self, k: int, q_f: float, initial_weights: np.ndarray, share_timeout_steps: int,
+                 max_weight: float = DEFAULT_MAX_WEIGHT) -> None:
         if share_timeout_steps < 1:
             raise ValueError(f"share_timeout_steps is >= 1, got {share_timeout_steps!r}")
+        self.max_weight = float(max_weight)
         self.k = k
         self.quorum = server_quorum(q_f, k)
         if self.quorum > k:
@@ -199,7 +203,7 @@ class FLServer:
             self._reject("second update from a learner", f"robot {sender}, round {r.round}")
             return
         r.answered.append(sender)
-        reason = validate_update(msg.weights, msg.n_samples, self.size)
+        reason = validate_update(msg.weights, msg.n_samples, self.size, self.max_weight)
         if reason is not None:
             self._reject(f"invalid update: {reason}", f"robot {sender}, round {r.round}")
             return
@@ -223,7 +227,7 @@ class FLServer:
         r.step_done = step
         r.timed_out = len(r.answered) < len(r.learners)
         ups = self._updates
-        res = aggregate({j: (u.weights, u.n_samples) for j, u in ups.items()}, self.size)
+        res = aggregate({j: (u.weights, u.n_samples) for j, u in ups.items()}, self.size, self.max_weight)
         for j, why in res.rejected.items():  # validated on arrival: a second line of defence
             self._reject(f"invalid update: {why}", f"robot {j}, round {r.round}")
         r.used, r.total_samples = res.used, res.total_samples

@@ -10,6 +10,12 @@ lossless lockstep run replayed with its own learning settings gives the same rou
 same final weights as live; with other settings (q_F, quota, model, mode) it is the experiment
 the paper runs on its recorded datasets (Section V).
 
+Faults (`ReplayFaults`, issue 8): radio loss on the recorded graph, robots that die at a step
+(a dead robot is no longer stepped and its links are cut), that come back at a step with a fresh
+tier (a restarted process: empty replica, the world's step far along) or that freeze for an
+interval (not stepped, links cut, then stepped again with the same tier). The result says which
+robots were alive at the end; the final model is voted among them.
+
 Timing, as the live world has it: the view of step t carries the packets sent at steps < t that
 are due (one hop per step); a sample whose last point is at step t reaches its robot's tier at
 step t; the radio links of step t are comm_graph.dat's rows of step t.
@@ -22,8 +28,8 @@ import logging
 import sys
 import time
 from collections import defaultdict
-from collections.abc import Callable
-from dataclasses import dataclass
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -109,6 +115,30 @@ def replay_config(cfg: Config, mode: str | None = None, q_f: float | None = None
     return out
 
 
+@dataclass(frozen=True)
+class ReplayFaults:
+    """Faults to inject into a replay (robot ids -> steps)."""
+
+    loss: float = 0.0
+    """Probability that one copy of a radio packet is lost."""
+    seed: int = 0
+    """Seed of the loss draws."""
+    kill: Mapping[int, int] = field(default_factory=dict)
+    """Robot -> the step from which it is dead."""
+    restart: Mapping[int, int] = field(default_factory=dict)
+    """Robot -> the step at which it comes back as a fresh process (after its `kill` step)."""
+    freeze: Mapping[int, tuple[int, int]] = field(default_factory=dict)
+    """Robot -> (first, last + 1) steps during which it is frozen."""
+
+    def down(self, robot: int, step: int) -> bool:
+        """Whether `robot` is dead or frozen at `step`."""
+        k = self.kill.get(robot)
+        if k is not None and step >= k and not (robot in self.restart and step >= self.restart[robot]):
+            return True
+        f = self.freeze.get(robot)
+        return f is not None and f[0] <= step < f[1]
+
+
 @dataclass
 class ReplayResult:
     records: list[RoundRecord]
@@ -118,6 +148,8 @@ class ReplayResult:
     steps: int
     wall_s: float
     server: dict | None = None
+    alive: tuple[int, ...] = ()
+    """Robots alive at the end (all of them without faults)."""
 
 
 class Progress:
@@ -177,22 +209,29 @@ def _initial(cfg: Config) -> np.ndarray:
 
 
 def run(rec: Recording, cfg: Config, train_factory: TrainFactory = _default_train,
-        progress: Progress | None = None) -> ReplayResult:
-    """Replay `rec` with the learning settings of `cfg`."""
+        progress: Progress | None = None, faults: ReplayFaults | None = None) -> ReplayResult:
+    """Replay `rec` with the learning settings of `cfg` (and `faults`, if given)."""
     from flowfl.core.learning import make_tier
 
     t0 = time.monotonic()
     k = cfg.run.robots
+    faults = faults or ReplayFaults()
     initial = _initial(cfg)
-    tiers: list[RoundScheduler] = [make_tier(i, cfg, train_factory(i, cfg), InlineJob, initial) for i in range(k)]
     # A packet reaches all its receivers as one shared payload object: decode it once for all.
     # Safe because decoding is a pure function of the bytes into frozen messages.
     decode = functools.lru_cache(maxsize=DECODE_CACHE)(codec.decode_vs)
     tag_of = functools.lru_cache(maxsize=DECODE_CACHE)(codec.payload_tag)
-    for t in tiers:
+
+    def new_tier(i: int) -> RoundScheduler:
+        t = make_tier(i, cfg, train_factory(i, cfg), InlineJob, initial)
         if isinstance(t.board, StigmergyBoard):
             t.board.decode = decode
-    radio = Radio(cfg.radio.range, 0.0, cfg.radio.delay_steps, classify=tag_of)
+        return t
+
+    tiers: list[RoundScheduler] = [new_tier(i) for i in range(k)]
+    faulty = bool(faults.kill or faults.freeze)
+    rng = np.random.default_rng(faults.seed) if 0.0 < faults.loss < 1.0 else None
+    radio = Radio(cfg.radio.range, faults.loss, cfg.radio.delay_steps, rng, classify=tag_of)
     fl = None
     if cfg.learning.mode == "fl":
         fl = _FLSide(cfg, initial)
@@ -208,8 +247,16 @@ def run(rec: Recording, cfg: Config, train_factory: TrainFactory = _default_trai
     sensors = Sensors()
     for step in range(rec.steps):
         pairs = rec.graph.get(step, _NO_PAIRS)
+        down = [faults.down(i, step) for i in range(k)] if faulty else None
+        if down is not None and any(down) and pairs.size:
+            live = ~np.asarray(down, dtype=bool)
+            cut = pairs[live[pairs[:, 0]] & live[pairs[:, 1]]]
+            pairs = last_pairs if last_pairs is not None and np.array_equal(cut, last_pairs) else cut
+        for i, at in faults.restart.items():
+            if at == step:
+                tiers[i] = new_tier(i)  # a fresh process: empty replica, no memory of its rounds
         inbox = radio.deliver(step)
-        down = fl.take_down(step) if fl is not None else {}
+        downlink = fl.take_down(step) if fl is not None else {}
         if fl is not None:
             fl.server_step(step)
         by_robot = rec.samples.get(step, {})
@@ -226,8 +273,10 @@ def run(rec: Recording, cfg: Config, train_factory: TrainFactory = _default_trai
                     neighbour_ids[i] = ids
             last_pairs = pairs
         for i in range(k):
+            if down is not None and down[i]:
+                continue
             view = View(step, i, pose, neighbours[i], sensors, inbox=tuple(inbox.get(i, ())),
-                        downlink=down.get(i, ()))
+                        downlink=downlink.get(i, ()))
             packets = [p for p in inbox.get(i, ()) if tag_of(p.payload) == codec.TAG_VS]
             out = tiers[i].on_step(view, packets, by_robot.get(i, []))
             if out.radio:
@@ -242,14 +291,17 @@ def run(rec: Recording, cfg: Config, train_factory: TrainFactory = _default_trai
             progress.update(step + 1, completed)
     if progress is not None:
         progress.close()
-    finals = [t.final_model() for t in tiers]
+    alive = tuple(i for i in range(k) if not faults.down(i, rec.steps - 1))
+    finals = [tiers[i].final_model() for i in alive]
     summaries = [t.summary() for t in tiers]
+    for i, s in enumerate(summaries):
+        s["alive"] = i in alive
     if fl is not None:
         final_round, weights = fl.server.final_model()
     else:
-        final_round, weights = vote(finals)
+        final_round, weights = vote(finals) if finals else (0, initial)
     return ReplayResult(records, final_round, weights, summaries, rec.steps, time.monotonic() - t0,
-                        fl.server.summary() if fl is not None else None)
+                        fl.server.summary() if fl is not None else None, alive)
 
 
 def vote(finals: list[tuple[int, np.ndarray]]) -> tuple[int, np.ndarray]:
@@ -274,7 +326,10 @@ class _FLSide:
 
         lc = cfg.learning
         self.link = InfraLink(lc.server_latency_steps, cfg.run.robots)
-        self.server = FLServer(cfg.run.robots, lc.q_f, initial, lc.share_timeout_steps)
+        from flowfl.core.scheduling import member_timeout
+
+        self.server = FLServer(cfg.run.robots, lc.q_f, initial, member_timeout(lc, cfg.run.robots),
+                               max_weight=lc.max_weight)
         self._answer: list = []
 
     def take_down(self, step: int) -> dict[int, tuple[bytes, ...]]:

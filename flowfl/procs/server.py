@@ -17,6 +17,7 @@ from pathlib import Path
 from flowfl import rundir
 from flowfl.config import Config
 from flowfl.core.fl_server import FLServer
+from flowfl.core.scheduling import member_timeout
 from flowfl.errors import MessageError, TransportError
 from flowfl.log import Drops
 from flowfl.procs.worldwatch import WorldWatch
@@ -76,7 +77,7 @@ def main(cfg: Config, out: Path, connect: str) -> int:
     signal.signal(signal.SIGINT, on_signal)
     lc = cfg.learning
     core = FLServer(cfg.run.robots, lc.q_f, model.initial_weights(lc.seed, lc.hidden, kind=lc.model),
-                    lc.share_timeout_steps)
+                    member_timeout(lc, cfg.run.robots), max_weight=lc.max_weight)
     shell = ServerShell(core)
     name = cfg.run.name
     how = "stopped"
