@@ -1,4 +1,8 @@
-"""What a robot process shows in the Rerun viewer: its barrier panel, its rounds, forecasts.
+"""What a robot process shows in the Rerun viewer: its barrier panel, its rounds, forecasts, faults.
+
+Faults: a counter series per robot (`viz.log_robot_faults`): the updates and stigmergy entries
+its replica refused (forged or absurd), the learners it dropped after the member timeout, and its
+rejoins; logged at the first step and whenever one of them moves.
 
 A thin shell over `flowfl.viz`: it owns the robot's recording stream and decides what to log;
 the learning tier never sees Rerun.
@@ -46,11 +50,17 @@ class RobotView:
         self._predictor = None
         self.forecasting = rid < v.forecasters and cfg.learning.mode != "none"
         self._in_arena: dict[int, int] = {}  # neighbour -> step of its forecast drawn in the arena
+        self._faults: tuple[int, int, int] | None = None
 
     def on_step(self, step: int, learning, records: tuple[RoundRecord, ...], samples: list[Sample]) -> None:
         if learning is None:
             return
-        self._prev = viz.log_robot_step(self.out, self.rid, step, learning.stats(), self._prev)
+        stats = learning.stats()
+        faults = (stats.rejected_updates, stats.dropped, getattr(learning, "rejoins", 0))
+        if faults != self._faults:  # refused entries, dropped learners, rejoins: logged when one moves
+            viz.log_robot_faults(self.out, self.rid, step, *faults)
+            self._faults = faults
+        self._prev = viz.log_robot_step(self.out, self.rid, step, stats, self._prev)
         for r in records:
             viz.log_round(self.out, self.rid, r.round, r.val_loss, r.role == LEARNER, step=r.step_done)
         if not self.forecasting:

@@ -88,3 +88,29 @@ def test_a_forecast_leaves_the_arena_after_one_sample_length_unless_replaced(cal
 def test_robots_past_the_forecasters_draw_nothing(calls) -> None:
     run(view(rid=2), 5, {1: [sample(1, 1)]})
     assert calls == []
+
+
+@dataclass
+class CountingLearning:
+    global_weights: np.ndarray
+    refused: int = 0
+    dropped: int = 0
+    rejoins: int = 0
+
+    def stats(self) -> LearningStats:
+        return LearningStats(state="IDLE", round=1, completed=0, samples=0, quota=5, quorum=2, ready_seen=0,
+                             rejected_updates=self.refused, bytes_sent=0, bytes_received=0, dropped=self.dropped)
+
+
+def test_fault_counters_are_logged_at_the_first_step_and_when_one_moves(calls, monkeypatch):
+    logged: list[tuple] = []
+    monkeypatch.setattr(viewing.viz, "log_robot_faults", lambda _rec, robot, step, *c: logged.append((robot, step, *c)))
+    v = view(rid=5)
+    learning = CountingLearning(model.initial_weights(0))
+    for step in range(6):
+        if step == 2:
+            learning.refused = 3
+        if step == 4:
+            learning.dropped, learning.rejoins = 1, 1
+        v.on_step(step, learning, (), [])
+    assert logged == [(5, 0, 0, 0, 0), (5, 2, 3, 0, 0), (5, 4, 3, 1, 1)]

@@ -478,6 +478,13 @@ class RoundScheduler:
                              self.bytes_sent, self.bytes_received,
                              refused=sum(refused().values()) if refused is not None else 0, dropped=self.given_up)
 
+    def waiting(self) -> dict:
+        """Why this robot has not completed the next round: what it knows of it."""
+        r = self.completed + 1
+        return {"round": r, "syncing": self.syncing, "started": self.board.started(r),
+                "ready_seen": len(self.board.ready(r)), "quorum": self.quorum,
+                "missing_updates": sorted(self.board.missing(r)) if self.board.started(r) else []}
+
     def summary(self) -> dict:
         """Everything a test or report compares across robots, from this robot's final state."""
         final_round, final = self.final_model()
@@ -485,4 +492,5 @@ class RoundScheduler:
                 "final_round": final_round, "final_digest": digest(final), "withheld_test_samples": self.withheld,
                 "member_timeout_steps": self.timeout, "learners_dropped": self.given_up, "rejoins": self.rejoins,
                 "caught_up": [list(c) for c in self.caught_up], "abstained": self.abstained,
+                "waiting": self.waiting(),
                 **self.board.summary(self.completed)}

@@ -98,6 +98,11 @@ class entities:
         return f"robots/{r}/events"
 
     @staticmethod
+    def refused(r: RobotId) -> str:
+        """Counters under faults: entries refused, learners dropped, rejoins (one Scalars, three series)."""
+        return f"robots/{r}/refused"
+
+    @staticmethod
     def val_loss(r: RobotId) -> str:
         return f"robots/{r}/val_loss"
 
@@ -140,7 +145,7 @@ def _rgba(r: int, g: int, b: int, a: int = 255) -> int:
 
 
 STATE_CODES = {State.IDLE.value: 0, State.BARRIER.value: 1, State.LEARNING.value: 2,
-               State.SHARING.value: 3}
+               State.SHARING.value: 3, State.SYNCING.value: 4}
 #: Colour per learning-tier state; UNKNOWN when the world does not know the states.
 STATE_COLORS = {
     State.IDLE.value: _rgba(66, 133, 244),
@@ -519,6 +524,12 @@ def log_robot_step(rec: Stream, robot: RobotId, step: int, stats: LearningStats,
                    f"{stats.samples}/{stats.quota} samples, {stats.ready_seen}/{stats.quorum} ready)"],
              level=["INFO"])
     return stats
+
+
+def log_robot_faults(rec: Stream, robot: RobotId, step: int, refused: int, dropped: int, rejoins: int) -> None:
+    """Log robot `robot`'s fault counters at `step`: stigmergy entries refused, learners dropped, rejoins."""
+    _put(rec, entities.refused(robot), rr.Scalars, {STEP: step},
+         scalars=np.array([refused, dropped, rejoins], dtype=np.float64))
 
 
 # ------------------------------------------------------------------------------------ rounds
