@@ -373,7 +373,7 @@ def decode_vs(data: bytes):
     o = _unpack(data, TAG_VS)
     _list(o, "vs", 6)
     kind, key, value = o[1], o[2], o[3]
-    if kind not in _VS_KINDS:
+    if not isinstance(kind, str) or kind not in _VS_KINDS:
         raise MessageError(f"vs: unknown kind {kind!r}")
     if not isinstance(key, str) or not key:
         raise MessageError("vs.key: expected a non-empty string")
