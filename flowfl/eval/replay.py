@@ -150,6 +150,8 @@ class ReplayResult:
     server: dict | None = None
     alive: tuple[int, ...] = ()
     """Robots alive at the end (all of them without faults)."""
+    tiers: list = field(default_factory=list)
+    """The K learning tiers in their final state (for tests)."""
 
 
 class Progress:
@@ -301,7 +303,7 @@ def run(rec: Recording, cfg: Config, train_factory: TrainFactory = _default_trai
     else:
         final_round, weights = vote(finals) if finals else (0, initial)
     return ReplayResult(records, final_round, weights, summaries, rec.steps, time.monotonic() - t0,
-                        fl.server.summary() if fl is not None else None, alive)
+                        fl.server.summary() if fl is not None else None, alive, tiers)
 
 
 def vote(finals: list[tuple[int, np.ndarray]]) -> tuple[int, np.ndarray]:
