@@ -347,3 +347,40 @@ def test_loss_deaths_and_a_restart_together(recording, clean, capsys):
               f"agreed by {agree['robots']} of live {list(res.alive)}; others {agree['others']}")
     assert len(agree["robots"]) >= len(res.alive) - 1
     assert agree["final_round"] >= 0.6 * clean.final_round
+
+
+@pytest.mark.e2e
+def test_forged_updates_are_refused_by_every_replica_and_never_reach_the_final_model(recording, clean):
+    rec, cfg = recording
+    size = clean.final_weights.size
+    half = np.full(size, 0.5, np.float32)
+    huge = half.copy()
+    huge[7] = 1e30
+    nan = half.copy()
+    nan[0] = np.nan
+    forged = {}
+    for step in (1500, 1900, 2300):
+        r = max(rr.round for rr in clean.records if rr.step_done <= step) + 1  # the round open then
+        msgs = [
+            Put(weights_key(r, 99), codec.encode_update(10**9, 0.0, half), 100, 99),  # the issue's fake writer 99
+            Put(weights_key(r, 1), codec.encode_update(5, 0.0, half), 100, 2),  # robot 2 writing robot 1's key
+            Put(weights_key(r, 2), codec.encode_update(10**9, 0.0, half), 100, 2),  # 1e9 samples
+            Put(weights_key(r, 2), codec.encode_update(5, 0.0, huge), 101, 2),  # |w| = 1e30
+            Put(weights_key(r, 2), codec.encode_update(5, 0.0, np.full(size, 3e38, np.float32)), 102, 2),
+            Put(weights_key(r, 2), codec.encode_update(5, 0.0, nan), 103, 2),
+            Put(barrier_key(r, 99), READY, 100, 99),
+        ]
+        # Sent from every robot's radio, so that every replica hears each forgery first hand.
+        forged[step] = tuple((i, codec.encode_vs(m)) for i in range(8) for m in msgs)
+    res = replay.run(rec, cfg, faults=replay.ReplayFaults(inject=forged))
+    expected = {"writer not a robot of this run", "key of another robot", "sample count out of range",
+                "weights too large", "non-finite weights"}
+    for i in range(8):
+        refused = res.summaries[i]["refused"]
+        assert expected <= set(refused), (i, refused)
+        assert res.summaries[i]["final_digest"] == clean.summaries[i]["final_digest"]
+    strip = [(r.round, r.robot, r.role, r.step_ready, r.step_quorum_seen, r.step_shared, r.step_done, r.n_samples)
+             for r in res.records]
+    assert strip == [(r.round, r.robot, r.role, r.step_ready, r.step_quorum_seen, r.step_shared, r.step_done,
+                      r.n_samples) for r in clean.records]
+    assert res.final_weights.tobytes() == clean.final_weights.tobytes()

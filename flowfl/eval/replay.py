@@ -129,6 +129,8 @@ class ReplayFaults:
     """Robot -> the step at which it comes back as a fresh process (after its `kill` step)."""
     freeze: Mapping[int, tuple[int, int]] = field(default_factory=dict)
     """Robot -> (first, last + 1) steps during which it is frozen."""
+    inject: Mapping[int, tuple[tuple[int, bytes], ...]] = field(default_factory=dict)
+    """Step -> (sender, payload) broadcasts to put on the radio then (a hostile robot's forgeries)."""
 
     def down(self, robot: int, step: int) -> bool:
         """Whether `robot` is dead or frozen at `step`."""
@@ -286,6 +288,8 @@ def run(rec: Recording, cfg: Config, train_factory: TrainFactory = _default_trai
             if fl is not None and out.uplink:
                 fl.send_up(step, i, out.uplink)
             records.extend(tiers[i].take_records())
+        for sender, payload in faults.inject.get(step, ()):
+            radio.send(step, sender, [payload], pairs)
         if fl is not None:
             fl.after_robots(step)
         completed = min(t.completed for t in tiers)
