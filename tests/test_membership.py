@@ -384,3 +384,65 @@ def test_forged_updates_are_refused_by_every_replica_and_never_reach_the_final_m
     assert strip == [(r.round, r.robot, r.role, r.step_ready, r.step_quorum_seen, r.step_shared, r.step_done,
                       r.n_samples) for r in clean.records]
     assert res.final_weights.tobytes() == clean.final_weights.tobytes()
+
+
+# -- FL: the server drops silent learners; a restarted robot does not replay the rounds ---------
+
+
+def fl_simulate(steps, kill_at=None, victim=4, restart_at=None, k=5):
+    from test_fl_server import W0, sample, toy_train
+
+    from flowfl.core.fl_server import FLServer
+    from flowfl.core.infralink import InfraLink
+    from flowfl.core.scheduling import InlineJob, RoundScheduler
+    from flowfl.core.server_board import ServerBoard
+    from flowfl.wire.messages import View
+
+    cfg = LearningSection(mode="fl", quota=2, q_f=0.4, epoch_steps=3)
+    size = W0.size
+
+    def tier(i):
+        return RoundScheduler(i, cfg, ServerBoard(i, k, cfg.q_f, size), toy_train, InlineJob, W0)
+
+    robots = [tier(i) for i in range(k)]
+    server = FLServer(k, cfg.q_f, W0, member_timeout(cfg, k))
+    link = InfraLink(1, k)
+    records = []
+    for step in range(steps):
+        if step == restart_at:
+            robots[victim] = tier(victim)
+        dead = kill_at is not None and step >= kill_at and (restart_at is None or step < restart_at)
+        down = link.take_down(step)
+        for i, r in enumerate(robots):
+            if dead and i == victim:
+                continue
+            new = [sample(i, step, i + 1)] if step % (4 + i) == 0 and step else []
+            out = r.on_step(View(step, i, (0.0, 0.0, 0.0), downlink=down.get(i, ())), [], new)
+            link.send_up(step, i, out.uplink)
+            records.extend(r.take_records())
+        for a in server.on_step(step, link.take_up(step)):
+            link.send_down(step, a.dest, a.payload)
+    return robots, server, records
+
+
+def test_fl_a_dead_learner_costs_its_round_one_member_timeout():
+    robots, server, _ = fl_simulate(600, kill_at=150)
+    timeout = member_timeout(LearningSection(mode="fl", epoch_steps=3), 5)
+    rounds = server.summary()["rounds"]
+    stalled = [r for r in rounds if r["timed_out"]]
+    assert stalled and all(4 in r["learners"] for r in stalled)
+    assert all(r["step_done"] - r["step_start"] <= timeout for r in rounds if r["step_done"] >= 0)
+    assert len([r for r in rounds if r["step_start"] > 150]) >= 5
+
+
+def test_fl_a_restarted_robot_does_not_replay_the_rounds_it_missed():
+    robots, server, records = fl_simulate(700, kill_at=150, restart_at=400)
+    fresh = robots[4]
+    assert fresh.rejoins == 1 and fresh.caught_up
+    step, adopted = fresh.caught_up[0]
+    assert adopted >= 5
+    mine = [r for r in records if r.robot == 4 and r.step_done >= 400]
+    assert mine and all(r.round > adopted for r in mine)
+    assert any(r.role == LEARNER for r in mine)
+    rounds = [r.round for r in records if r.robot == 4]
+    assert len(rounds) == len(set(rounds)), "a round recorded twice by the restarted robot"
