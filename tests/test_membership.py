@@ -11,7 +11,7 @@ import pytest
 from conftest import start_run, write_config
 from test_learning import SIZE, Swarm, full
 
-from flowfl.config import ConfigError, Config, LearningSection, from_dict
+from flowfl.config import Config, ConfigError, LearningSection, from_dict
 from flowfl.core.barrier import READY, barrier_key, drop_key, encode_drop, weights_key
 from flowfl.core.fedavg import fedavg
 from flowfl.core.scheduling import State, member_timeout
@@ -49,8 +49,9 @@ class FaultySwarm(Swarm):
         t = self.step
         pairs = {(a, b) for (a, b) in self.links(t) if a not in self.down and b not in self.down}
         nxt = [[] for _ in range(self.k)]
-        from flowfl.wire.messages import Neighbour, Packet, View
         from test_learning import sample
+
+        from flowfl.wire.messages import Neighbour, Packet, View
 
         for tier in live:
             i = tier.robot

@@ -307,9 +307,8 @@ class RoundScheduler:
                     step, why)
         self.board.reset()
         self._job = None
-        for r, info in list(self.rounds.items()):
-            if r > self.completed:
-                del self.rounds[r]  # rounds in progress: this robot's part in them is lost
+        for r in [r for r in self.rounds if r > self.completed]:
+            del self.rounds[r]  # rounds in progress: this robot's part in them is lost
         self.round = self.completed + 1
         self._sync_since = step
         self.syncing = self.board.syncing = True
