@@ -24,6 +24,10 @@ step (robots' `FlReady` / `FlUpdate`); it returns the payloads to send (`FlStart
   timeout, `scheduling.member_timeout`: a dead learner is dropped after a few epochs), the server
   averages the valid updates (none valid: the global model stays), sends DONE(r, learners) to
   every robot, and a next round may open in the same step (after the DONE).
+
+Under faults: a learner that died costs its round one member timeout; it is not queued again
+unless it sends a new READY, so a dead robot that was waiting in the FIFO is picked once, costs
+that round one timeout, and is gone. A robot that restarts sends READY again and is queued.
 """
 
 from __future__ import annotations
