@@ -8,6 +8,15 @@ Tiers (paper Section IV-A): the application tier runs the behaviour's controller
 recorder that turns neighbour observations into training samples; radio tiers (the beacon
 probe here; the learning tier with its stigmergy replica in Flow-FL mode) read the packets
 delivered each step and return what to broadcast.
+
+The world's step is the robot's only clock. A view is answered when its step is in the run
+(0..run.steps) and differs from the last one answered; a view behind the last one is the world
+re-syncing the robot (after a bad step number, or a restart), taken and counted, never a reason
+to drop every later view. A robot that falls behind (frozen, hung, back from a lost lease)
+answers only the newest view it has and counts the ones it skipped.
+
+Exit codes: 0 the run ended; 2 it could not start (no router, no world, bad id); 3 its Zenoh
+router was lost for `[clock] router_lost_s`; 4 its world went away before the run's end.
 """
 
 from __future__ import annotations
@@ -30,6 +39,10 @@ from flowfl.wire import codec, keys
 from flowfl.wire.messages import Command, Packet, Sample, View
 
 log = logging.getLogger("flowfl.agent")
+
+#: Exit codes (see the module docstring).
+ROUTER_LOST = 3
+WORLD_LOST = 4
 
 #: A robot that never sees its world gives up this long after the world's own startup timeout.
 WORLD_GRACE_S = 30.0
@@ -64,6 +77,10 @@ class AgentStats:
     views: int = 0
     commands: int = 0
     resent: int = 0
+    resyncs: int = 0
+    """Views behind the last one answered, taken as the world's clock (a re-sync)."""
+    skipped: int = 0
+    """Views not answered because a newer one was already queued (the robot had fallen behind)."""
     samples: int = 0
     packets_in: int = 0
     packets_out: int = 0
@@ -108,12 +125,16 @@ class Robot:
         if view.robot != self.rid:
             self.drops.drop("view for another robot", f"robot {view.robot}")
             return None
+        if not 0 <= view.step <= self.cfg.run.steps:
+            self.drops.drop("view step out of the run", f"step {view.step} not in 0..{self.cfg.run.steps}")
+            return None
         if view.step == self.last_step:
             self.stats.resent += 1
             return self.last_command  # the world re-sent a view we answered: answer again
-        if view.step < self.last_step:
-            self.drops.drop("stale view", f"step {view.step} < {self.last_step}")
-            return None
+        if view.step < self.last_step:  # the world's step is the clock: follow it back (the recorder cuts its tracks)
+            self.stats.resyncs += 1
+            log.warning("robot %d: view of step %d after step %d: re-syncing to the world's clock",
+                        self.rid, view.step, self.last_step)
         self.stats.views += 1
         wheels = self.controller.step(view)
         samples = self.recorder.observe(view.step, view.pose, view.neighbours)
@@ -237,31 +258,38 @@ def main(rid: int, connect: str, run: str | None = None, out: Path | None = None
                 return 2
             robot = Robot(rid, cfg)
             name = cfg.run.name
-            watch = WorldWatch(cfg.clock.startup_timeout_s + WORLD_GRACE_S)
+            watch = WorldWatch(cfg.clock.startup_timeout_s + WORLD_GRACE_S, connected=bus.connected,
+                               router_lost_s=cfg.clock.router_lost_s)
             bus.watch_alive(keys.world_alive(name), watch.on_alive)
             bus.subscribe(keys.down(name, rid), lambda _k, payload: watch.put(payload))
             pub = bus.publisher(keys.up(name, rid))
             bus.declare_alive(keys.robot_alive(name, rid))
             log.info("robot %d up in run %s", rid, name)
+            code = 0
             while not stop.is_set():
                 item = watch.get()
                 if item is None:
+                    if watch.router_lost:
+                        log.error("robot %d: the Zenoh router at %s has been unreachable for %.1f s at step %d: "
+                                  "stopping (exit %d)", rid, connect, cfg.clock.router_lost_s, robot.last_step + 1,
+                                  ROUTER_LOST)
+                        code = ROUTER_LOST
+                        break
                     if watch.gone:
                         if robot.last_step >= cfg.run.steps - 1:  # its stop view was lost: the run was over anyway
                             log.info("the run ended at step %d (its last)", robot.last_step + 1)
                         else:
-                            log.warning("the world is gone at step %d of %d without ending the run: stopping",
-                                        robot.last_step + 1, cfg.run.steps)
+                            log.error("robot %d: the world is gone at step %d of %d without ending the run: "
+                                      "stopping (exit %d)", rid, robot.last_step + 1, cfg.run.steps, WORLD_LOST)
+                            code = WORLD_LOST
                         break
                     if watch.never_came:
                         log.error("robot %d: no world of run %s appeared within %.0f s: giving up", rid, name,
                                   cfg.clock.startup_timeout_s + WORLD_GRACE_S)
                         return 2
                     continue
-                try:
-                    view = codec.decode_view(item)
-                except MessageError as exc:
-                    robot.drops.drop("malformed view", str(exc))
+                view = newest_view(robot, [item, *watch.drain()])
+                if view is None:
                     continue
                 if view.stop:
                     log.info("the world ended the run at step %d", view.step)
@@ -292,4 +320,23 @@ def main(rid: int, connect: str, run: str | None = None, out: Path | None = None
                 log.error("robot %d: final model not written: %s", rid, exc)
     log.info("robot %d done: %d views, %d samples, dropped %s", rid, summary["views"], summary["samples"],
              summary["dropped"] or "nothing")
-    return 0
+    return code
+
+
+def newest_view(robot: Robot, payloads: list[bytes]) -> View | None:
+    """Decode the queued views; return a stop view if any, else the newest one (the others are skipped)."""
+    views = []
+    for payload in payloads:
+        try:
+            views.append(codec.decode_view(payload))
+        except MessageError as exc:
+            robot.drops.drop("malformed view", str(exc))
+    for v in views:
+        if v.stop:
+            return v
+    mine = [v for v in views if v.robot == robot.rid and 0 <= v.step <= robot.cfg.run.steps]
+    if not mine:
+        return views[-1] if views else None  # `handle` drops it and says why
+    newest = mine[-1]
+    robot.stats.skipped += len({v.step for v in mine} - {newest.step, robot.last_step})
+    return newest

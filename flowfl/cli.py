@@ -98,6 +98,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--viewer", choices=("none", "web", "save"),
                    help="web: live Rerun web viewer on 127.0.0.1; save: RUN_DIR/run.rrd (overrides [viewer] mode)")
 
+    p = sub.add_parser("kill", help="fault injection: kill, freeze or restart one robot of a running run")
+    p.add_argument("run_dir", type=Path, help="the run's directory (its processes.json)")
+    p.add_argument("robot", type=int, metavar="ROBOT_ID")
+    p.add_argument("--signal", choices=("KILL", "TERM", "STOP", "CONT"), default="KILL")
+    p.add_argument("--restart-after", type=float, metavar="S",
+                   help="the launcher restarts the robot S seconds after it exited")
+    p.add_argument("--for", dest="for_s", type=float, metavar="S", help="with --signal STOP: wake it after S seconds")
+
     p = sub.add_parser("view", help="open a saved run (RUN_DIR/run.rrd) in the Rerun web viewer")
     p.add_argument("run_dir", type=Path)
 
@@ -258,6 +266,11 @@ def _dispatch(args: argparse.Namespace) -> int:
                                   f"{field}={value!r}" if isinstance(value, str) else f"{field}={value}"))
         cfg = config.load(args.config, overrides)
         return launch.up(cfg, args.out, args.agents, progress=not args.no_progress)
+    if args.cmd == "kill":
+        from flowfl.procs import launch
+
+        flog.setup("flowfl", args.log_level)
+        return launch.kill(args.run_dir, args.robot, args.signal, args.restart_after, args.for_s)
     if args.cmd == "agent":
         from agent.main import main as agent_main
 

@@ -44,9 +44,15 @@ class ClockSection:
     speed: float = 1.0
     """realtime only: simulated seconds per wall second."""
     deadline_s: float = 30.0
-    """lockstep only: longest wait for a live robot's answer before the step advances without it.
-    Dead robots are noticed at once through liveliness; this only bounds a hung robot, and a
-    robot that misses it makes the run non-repeatable (the world logs it)."""
+    """lockstep, mode fl only: longest wait for the FL server's answer before the step advances
+    without it (robots are bounded by suspend_after_s)."""
+    suspend_after_s: float = 2.0
+    """lockstep only: a live robot that has not answered its view within this many wall seconds is
+    suspended from the step barrier (its body stops; it keeps getting views) until it answers a
+    current view. Dead robots are noticed at once through liveliness; a suspension makes the run
+    non-repeatable (the world logs and counts it)."""
+    router_lost_s: float = 5.0
+    """A process whose Zenoh session has had no router for this many wall seconds exits (code 3)."""
     startup_timeout_s: float = 60.0
     """How long the world waits for all K robots to come up before it starts with those that did."""
 
@@ -63,6 +69,12 @@ class RadioSection:
     """Largest radio payload, bytes; larger ones are dropped and counted."""
     beacon_period: int = 0
     """Every robot broadcasts a small beacon every this many steps (a connectivity probe); 0 = off."""
+    bandwidth: int = 0
+    """Bytes each robot's radio puts on the air per step (0 = unlimited): broadcasts wait in the
+    sender's queue and a payload larger than this takes several steps to leave."""
+    queue_bytes: int = 1 << 20
+    """With a bandwidth: largest backlog of one sender's queue, bytes; a broadcast that does not
+    fit is dropped and counted."""
 
 
 @dataclass(frozen=True)
@@ -174,6 +186,32 @@ class ZenohSection:
 
 
 @dataclass(frozen=True)
+class FaultsSection:
+    """Faults the launcher and the world inject, drawn deterministically from run.seed (flowfl.core.faults)."""
+
+    kill: tuple = ()
+    """Robot ids to SIGKILL."""
+    kill_fraction: float = 0.0
+    """Fraction of the robots (rounded) to SIGKILL, drawn from the seed among those not in `kill`."""
+    kill_at: tuple = ()
+    """Steps of the kills, one per killed robot in order (cycled); empty = drawn from the seed in `window`."""
+    restart_after_s: float = -1.0
+    """Restart each killed robot this many wall seconds after it exited; < 0 = never."""
+    freeze: tuple = ()
+    """Robot ids to SIGSTOP (frozen), then SIGCONT after `freeze_for_s`."""
+    freeze_at: tuple = ()
+    """Steps of the freezes (cycled); empty = drawn from the seed in `window`."""
+    freeze_for_s: float = 20.0
+    """Wall seconds a frozen robot stays frozen."""
+    window: tuple = (0.2, 0.8)
+    """Drawn steps fall in [window[0] * steps, window[1] * steps)."""
+    partition_at: int = -1
+    """Step from which the world's radio drops every link across the arena's vertical midline; < 0 = never."""
+    partition_steps: int = 0
+    """Steps the partition lasts."""
+
+
+@dataclass(frozen=True)
 class Config:
     run: RunSection = field(default_factory=RunSection)
     clock: ClockSection = field(default_factory=ClockSection)
@@ -184,6 +222,7 @@ class Config:
     learning: LearningSection = field(default_factory=LearningSection)
     viewer: ViewerSection = field(default_factory=ViewerSection)
     zenoh: ZenohSection = field(default_factory=ZenohSection)
+    faults: FaultsSection = field(default_factory=FaultsSection)
 
     def to_dict(self) -> dict[str, dict[str, Any]]:
         """The resolved configuration as plain TOML-able data."""
@@ -274,6 +313,15 @@ def _validate(cfg: Config, origin: _Origins) -> None:
         raise bad("clock", "deadline_s", "expected > 0")
     if c.startup_timeout_s <= 0:
         raise bad("clock", "startup_timeout_s", "expected > 0")
+    if c.suspend_after_s <= 0:
+        raise bad("clock", "suspend_after_s", "expected > 0")
+    if c.router_lost_s <= 0:
+        raise bad("clock", "router_lost_s", "expected > 0")
+    if cfg.radio.bandwidth < 0:
+        raise bad("radio", "bandwidth", "expected >= 0 (0 = unlimited)")
+    if cfg.radio.queue_bytes < 1:
+        raise bad("radio", "queue_bytes", "expected >= 1")
+    _validate_faults(cfg, bad)
     if cfg.radio.range <= 0:
         raise bad("radio", "range", "expected > 0")
     if not 0.0 <= cfg.radio.loss <= 1.0:
@@ -361,6 +409,32 @@ def _validate(cfg: Config, origin: _Origins) -> None:
         raise bad("zenoh", "listen", "expected an endpoint like tcp/127.0.0.1:7447")
     if cfg.zenoh.lease_ms < 100:
         raise bad("zenoh", "lease_ms", "expected >= 100")
+
+
+def _validate_faults(cfg: Config, bad) -> None:
+    f, k, steps = cfg.faults, cfg.run.robots, cfg.run.steps
+
+    def ints(name: str, lo: int, hi: int) -> None:
+        for x in getattr(f, name):
+            if isinstance(x, bool) or not isinstance(x, int) or not lo <= x < hi:
+                raise bad("faults", name, f"expected a list of integers in {lo}..{hi - 1}")
+
+    ints("kill", 0, k)
+    ints("freeze", 0, k)
+    ints("kill_at", 0, steps)
+    ints("freeze_at", 0, steps)
+    if set(f.kill) & set(f.freeze):
+        raise bad("faults", "freeze", "expected robots not also in [faults] kill")
+    if not 0.0 <= f.kill_fraction <= 1.0:
+        raise bad("faults", "kill_fraction", "expected a fraction in [0, 1]")
+    if f.freeze_for_s <= 0:
+        raise bad("faults", "freeze_for_s", "expected > 0")
+    w = f.window
+    if (len(w) != 2 or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in w)
+            or not 0.0 <= w[0] < w[1] <= 1.0):
+        raise bad("faults", "window", "expected [start, end] fractions of the run, 0 <= start < end <= 1")
+    if f.partition_steps < 0:
+        raise bad("faults", "partition_steps", "expected >= 0")
 
 
 def from_dict(data: dict[str, Any], source: str = "<config>",

@@ -603,6 +603,9 @@ class WorldSummary:
     link: Mapping[str, Any] = dataclasses.field(default_factory=dict)
     """Mode fl: the infrastructure link to the FL server (latency, packets and bytes each way,
     drops, the server's up/down events); empty otherwise."""
+    faults: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+    """Lockstep under faults: robots suspended from the step barrier and taken back (counts and
+    (step, robot, "suspended" | "resumed") events), steps of radio partition."""
 
 
 def write_world(path: PathArg, w: WorldSummary) -> None:
@@ -632,7 +635,7 @@ def read_world(path: PathArg) -> WorldSummary:
         live_at_end=live, membership=membership,
         late_commands=int(d.get("late_commands", 0)), missed_answers=int(d.get("missed_answers", 0)),
         dropped=dict(d.get("dropped") or {}), radio=dict(d.get("radio") or {}),
-        link=dict(d.get("link") or {}),
+        link=dict(d.get("link") or {}), faults=dict(d.get("faults") or {}),
     )
 
 

@@ -103,7 +103,7 @@ def router():
         yield ep
 
 
-def run_robot_against_fake_world(ep: str, steps: int, answer: int, send_stop: bool) -> str:
+def run_robot_against_fake_world(ep: str, steps: int, answer: int, send_stop: bool, code: int = 0) -> str:
     """Start `flowfl agent --id 0` for a one-robot run of `steps` steps; as its world, send views
     0..answer-1 (waiting for each command), then the stop view if `send_stop`, and close the
     world's session. Return the robot's log."""
@@ -141,7 +141,7 @@ def run_robot_against_fake_world(ep: str, steps: int, answer: int, send_stop: bo
     finally:
         world.close()
     out, _ = proc.communicate(timeout=30)
-    assert proc.returncode == 0, out
+    assert proc.returncode == code, out
     assert "Traceback" not in out
     return out
 
@@ -156,7 +156,8 @@ def test_a_robot_that_answered_the_last_step_does_not_warn_without_the_stop_view
     assert "the run ended at step 5 (its last)" in log and "WARNING" not in log, log
 
 
-def test_a_robot_whose_world_vanished_mid_run_warns(router):
-    log = run_robot_against_fake_world(router, steps=100, answer=3, send_stop=False)
-    warnings = [line for line in log.splitlines() if "WARNING" in line]
-    assert len(warnings) == 1 and "the world is gone at step 3 of 100 without ending the run" in warnings[0], log
+def test_a_robot_whose_world_vanished_mid_run_exits_non_zero(router):
+    log = run_robot_against_fake_world(router, steps=100, answer=3, send_stop=False, code=4)
+    errors = [line for line in log.splitlines() if "ERROR" in line or "WARNING" in line]
+    assert len(errors) == 1 and "the world is gone at step 3 of 100 without ending the run" in errors[0], log
+    assert "ERROR" in errors[0] and "exit 4" in errors[0]

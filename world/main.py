@@ -7,6 +7,13 @@ until all answered or the deadline; realtime: until the next tick); (3) hands ea
 the radio, which delivers it to exactly the robots in communication range at this step, one hop
 per step; (4) writes ground truth, the communication graph and the robots' samples; (5) steps
 the physics. Robots are noticed dead through their liveliness tokens; a dead robot stops.
+
+Lockstep under faults: the only clock is the world's step. A live robot that has not answered
+its view within `[clock] suspend_after_s` wall seconds is suspended from the step barrier
+(logged once, counted): the world no longer waits for it, its body stops, and it keeps getting
+its views; the first answer to a current view takes it back. So no robot, alive or dead, silent
+or hung, holds the others for longer than that. A world whose Zenoh session has had no router
+for `[clock] router_lost_s` stops and exits with code 3 (`ROUTER_LOST`).
 """
 
 from __future__ import annotations
@@ -24,8 +31,9 @@ import numpy as np
 
 from flowfl import rundir
 from flowfl.config import Config
+from flowfl.core import faults
 from flowfl.core.radio import Radio
-from flowfl.errors import MessageError
+from flowfl.errors import FlowflError, MessageError
 from flowfl.log import Drops
 from flowfl.wire import codec, keys
 from flowfl.wire.messages import Command, Frame
@@ -42,6 +50,71 @@ STATUS_PERIOD_S = 0.5
 #: Steps between two copies of the arena in the viewer frames (lights and food move; a viewer
 #: feed that starts late still gets the arena).
 FRAME_GEOMETRY_EVERY = 10
+#: Exit code of a world (and robot) that lost its Zenoh router.
+ROUTER_LOST = 3
+
+
+class RouterLost(FlowflError):
+    """The Zenoh session has had no router for longer than `[clock] router_lost_s`."""
+
+
+class RouterCheck:
+    """Tells when a session has been without a router for longer than `limit_s` (time injected)."""
+
+    def __init__(self, connected, limit_s: float, clock) -> None:
+        self.connected = connected
+        self.limit_s = limit_s
+        self.clock = clock
+        self.since: float | None = None
+
+    def lost(self) -> bool:
+        """True once the session has had no router for `limit_s`; False while it has one."""
+        if self.connected():
+            self.since = None
+            return False
+        now = self.clock()
+        if self.since is None:
+            self.since = now
+            log.warning("the Zenoh router is unreachable: waiting up to %.1f s for it", self.limit_s)
+        return now - self.since >= self.limit_s
+
+
+@dataclass
+class Suspensions:
+    """Robots suspended from the step barrier for not answering in time, and the counts."""
+
+    suspended: set[int] = field(default_factory=set)
+    suspensions: int = 0
+    resumptions: int = 0
+    suspended_steps: int = 0
+    events: list[tuple[int, int, str]] = field(default_factory=list)  # (step, robot, "suspended"/"resumed")
+
+    def suspend(self, robots, step: int, after_s: float) -> None:
+        """Suspend `robots` (they missed this step's answer by `after_s`)."""
+        for r in sorted(robots):
+            if r not in self.suspended:
+                self.suspended.add(r)
+                self.suspensions += 1
+                self.events.append((step, r, "suspended"))
+                log.warning("step %d: robot %d did not answer within %.1f s: suspended from the step "
+                            "barrier (it stops; the world steps on without it)", step, r, after_s)
+
+    def resume(self, robot: int, step: int) -> None:
+        """Take `robot` back: it answered a current view."""
+        if robot in self.suspended:
+            self.suspended.discard(robot)
+            self.resumptions += 1
+            self.events.append((step, robot, "resumed"))
+            log.info("step %d: robot %d answered again: back in the step barrier", step, robot)
+
+    def forget(self, robot: int) -> None:
+        """Drop `robot` (its process is gone: a new one starts unsuspended)."""
+        self.suspended.discard(robot)
+
+    def summary(self) -> dict:
+        return {"suspensions": self.suspensions, "resumptions": self.resumptions,
+                "suspended_steps": self.suspended_steps, "suspended_at_end": sorted(self.suspended),
+                "events": [list(e) for e in self.events]}
 
 
 @dataclass
@@ -135,9 +208,13 @@ class World:
         self.radio = Radio(
             radius=cfg.radio.range, loss=cfg.radio.loss, delay_steps=cfg.radio.delay_steps,
             rng=np.random.default_rng([r.seed, 2]), max_payload=cfg.radio.max_payload,
+            bandwidth=cfg.radio.bandwidth, queue_bytes=cfg.radio.queue_bytes,
             classify=lambda payload: codec.payload_tag(payload) or "unknown",
         )
         self.members = Membership(self.k)
+        self.susp = Suspensions()
+        self.partition_steps = 0
+        self.router = RouterCheck(getattr(bus, "connected", lambda: True), cfg.clock.router_lost_s, clock)
         self.drops = Drops(log)
         self.inq: queue.Queue = queue.Queue()
         self.wheels = np.zeros((self.k, 2))
@@ -194,6 +271,7 @@ class World:
             return
         if kind == "alive":
             self.members.update(rid, value, self.step)
+            self.susp.forget(rid)  # gone, or a new process: either way not waited for as a suspect
             if not value:
                 pending.discard(rid)
             return
@@ -215,6 +293,7 @@ class World:
             self.late_commands += 1  # applied now (its samples and records are kept), but not an answer
         else:
             pending.discard(rid)
+            self.susp.resume(rid, self.step)
         queued.append(cmd)
 
     def wait_for_robots(self) -> None:
@@ -240,6 +319,8 @@ class World:
             except queue.Empty:
                 continue
             self._handle(item, set(), {})
+            if self.router.lost():
+                raise RouterLost(f"no Zenoh router for {self.cfg.clock.router_lost_s:.1f} s while waiting for robots")
         log.info("%d of %d robots up", len(self.members.live), self.k)
 
     # ---------------------------------------------------------------- one step
@@ -270,15 +351,22 @@ class World:
     def _collect(self, views: dict[int, bytes], tick_end: float | None) -> dict[int, list[Command]]:
         """Gather this step's commands: lockstep until all live answered, realtime until the tick."""
         commands: dict[int, list[Command]] = {}
-        pending = set(views)
+        pending = set(views) - self.susp.suspended  # a suspended robot gets its view, is not waited for
         lockstep = tick_end is None
         now = self.clock()
-        deadline = now + self.cfg.clock.deadline_s if lockstep else tick_end
+        robots_by = now + self.cfg.clock.suspend_after_s if lockstep else tick_end
+        deadline = max(robots_by, now + self.cfg.clock.deadline_s) if lockstep and SERVER in pending else robots_by
         resend = now + RESEND_AFTER_S
         while not self.stop.is_set():
             if lockstep and not pending:
                 break
             now = self.clock()
+            if lockstep and now >= robots_by and pending - {SERVER}:
+                late = (pending - {SERVER}) & self.members.live
+                self.missed += len(late)
+                self.susp.suspend(late, self.step, self.cfg.clock.suspend_after_s)
+                pending &= {SERVER}
+                continue
             if now >= deadline:
                 break
             if lockstep and now >= resend:
@@ -289,7 +377,8 @@ class World:
                         self.pubs[i].put(views[i])
                 resend = now + RESEND_AFTER_S
             try:
-                item = self.inq.get(timeout=max(0.0, min(deadline, resend if lockstep else deadline) - now))
+                wake = min(deadline, resend, robots_by if pending - {SERVER} else deadline) if lockstep else deadline
+                item = self.inq.get(timeout=max(0.0, wake - now))
             except queue.Empty:
                 continue
             self._handle(item, pending, commands)
@@ -299,11 +388,8 @@ class World:
                 self._handle(self.inq.get_nowait(), pending, commands)
             except queue.Empty:
                 break
-        if lockstep and pending & self.members.live:
-            late = sorted(pending & self.members.live)
-            self.missed += len(late)
-            log.warning("step %d: no answer from robots %s within %.1f s: stepping without them",
-                        self.step, late, self.cfg.clock.deadline_s)
+        if not lockstep and pending & self.members.live:
+            self.missed += len(pending & self.members.live)
         if lockstep and SERVER in pending and self.relay is not None and self.relay.live:
             self.relay.missed += 1
             log.warning("step %d: no answer from the FL server within %.1f s: stepping without it",
@@ -330,11 +416,25 @@ class World:
                     self.rounds_seen = max(self.rounds_seen, r.round)
                     if self.showing:
                         self._frame_rounds.append(r)
+        self.radio.tick(step, pairs)
         if self.relay is not None:
             self.relay.apply(step)
         dead = np.ones(self.k, dtype=bool)
-        dead[list(self.members.live)] = False
-        self.wheels[dead] = 0.0
+        dead[list(self.members.live - self.susp.suspended)] = False
+        self.wheels[dead] = 0.0  # dead and suspended robots stand still
+        self.susp.suspended_steps += len(self.susp.suspended & self.members.live)
+
+    def _partition(self, step: int, poses: np.ndarray) -> None:
+        """Cut the radio links across the arena's midline while `[faults]` says the arena is split."""
+        if faults.partitioned(self.cfg.faults, step):
+            if self.radio.blocked is None:
+                log.warning("step %d: the arena is partitioned in two (radio links across x = 0 cut)", step)
+            x = poses[:, 0].copy()
+            self.radio.blocked = lambda a, b: faults.across(x, a, b)
+            self.partition_steps += 1
+        elif self.radio.blocked is not None:
+            self.radio.blocked = None
+            log.info("step %d: the partition is over", step)
 
     def _publish_frame(self, step: int, poses: np.ndarray, pairs: np.ndarray) -> None:
         """Hand the viewer feed what it shows of this step (lossy; Rerun work is the feed's)."""
@@ -374,7 +474,14 @@ class World:
                     log.info("stopped at step %d", step)
                     break
                 self.step = step
+                if self.router.lost():
+                    raise RouterLost(f"no Zenoh router for {cfg.clock.router_lost_s:.1f} s at step {step}")
+                while self.router.since is not None and not self.stop.is_set():
+                    self.stop.wait(0.1)  # no router: nobody hears this world; do not step alone
+                    if self.router.lost():
+                        raise RouterLost(f"no Zenoh router for {cfg.clock.router_lost_s:.1f} s at step {step}")
                 poses = self.sim.poses()
+                self._partition(step, poses)
                 sense_pairs, pairs = self._pairs(poses)
                 views = self._views(step, poses, sense_pairs)
                 for i, payload in views.items():
@@ -416,6 +523,7 @@ class World:
             missed_answers=self.missed, dropped=self.drops.as_dict(),
             radio=dataclasses.asdict(self.radio.stats()),
             link=self.relay.summary() if self.relay is not None else {},
+            faults={**self.susp.summary(), "partition_steps": self.partition_steps},
         )
         rundir.write_world(self.out / rundir.WORLD_JSON, summary)
 
@@ -441,8 +549,15 @@ def main(cfg: Config, out: Path, connect: str) -> int:
         with ZenohBus(connect=connect, lease_ms=cfg.zenoh.lease_ms) as bus:
             world = World(cfg, bus, out, stop)
             world.connect()
-            world.wait_for_robots()
-            world.run_loop()
+            try:
+                world.wait_for_robots()
+                world.run_loop()
+            except RouterLost as exc:
+                log.error("the Zenoh router at %s is gone (%s): stopping; the run directory holds every "
+                          "step up to %d", connect, exc, world.steps_done)
+                world.step = world.steps_done
+                world.finish()
+                return ROUTER_LOST
     except TransportError as exc:
         log.error("%s", exc)
         return 2

@@ -5,12 +5,18 @@ A robot's broadcast at step s reaches exactly the robots within communication ra
 (never the sender itself), each copy lost independently with probability `loss`, and arrives at
 step s + 1 + delay_steps: one hop per step, so the link filter holds by construction.
 
+With a `bandwidth` (bytes per sender per step, like a real range-and-bearing or Wi-Fi link),
+`send` only queues: each sender's broadcasts wait in its FIFO queue (at most `queue_bytes`; what
+does not fit is dropped and counted) and `tick`, called once per step after every send, puts on
+the air what the sender's budget covers. A payload larger than one step's budget takes several
+steps to leave; it reaches the robots in range at the step its last byte leaves.
+
 Also the graph measures used to read a run: `hop_diameter` and `components`.
 """
 
 from __future__ import annotations
 
-from collections import defaultdict
+from collections import defaultdict, deque
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 
@@ -67,6 +73,10 @@ class RadioCounts:
     """Copies dropped by random loss."""
     delivered: int = 0
     """Copies handed out by `deliver`."""
+    queue_full: int = 0
+    """With a bandwidth: payloads dropped because the sender's queue was full."""
+    queue_steps: int = 0
+    """With a bandwidth: steps payloads waited in their sender's queue, summed over payloads sent."""
 
 
 @dataclass(frozen=True)
@@ -77,6 +87,10 @@ class RadioStats:
     by_kind: dict[str, RadioCounts] = field(default_factory=dict)
     in_flight: int = 0
     """Copies scheduled and not yet delivered."""
+    queued: int = 0
+    """With a bandwidth: payloads waiting in the senders' queues."""
+    queued_bytes: int = 0
+    """With a bandwidth: bytes waiting in the senders' queues."""
 
 
 #: One payload's surviving copies: (send step, sender, order sent, receivers, packet).
@@ -84,7 +98,7 @@ _Copies = tuple[Step, RobotId, int, list[RobotId], Packet]
 
 _NOBODY = np.empty(0, dtype=np.int64)
 
-_FIELDS = ("broadcast", "oversize", "sent", "blocked", "lost", "delivered")
+_FIELDS = ("broadcast", "oversize", "sent", "blocked", "lost", "delivered", "queue_full", "queue_steps")
 
 
 class Radio:
@@ -104,6 +118,8 @@ class Radio:
         max_payload: int | None = None,
         blocked: Blocked | None = None,
         classify: Classify | None = None,
+        bandwidth: int = 0,
+        queue_bytes: int = 1 << 20,
     ) -> None:
         if not 0.0 <= loss <= 1.0:
             raise ValueError(f"loss must be in [0, 1], got {loss}")
@@ -111,6 +127,15 @@ class Radio:
             raise ValueError(f"delay_steps must be >= 0, got {delay_steps}")
         if 0.0 < loss < 1.0 and rng is None:
             raise ValueError("a lossy radio needs an rng")
+        if bandwidth < 0 or queue_bytes < 1:
+            raise ValueError(f"bandwidth must be >= 0 and queue_bytes >= 1, got {bandwidth}, {queue_bytes}")
+        self.bandwidth = bandwidth
+        self.queue_bytes = queue_bytes
+        self._queues: dict[RobotId, deque[tuple[Step, bytes]]] = {}
+        """Sender -> (step queued, payload) waiting to go on the air (with a bandwidth)."""
+        self._queued_bytes: dict[RobotId, int] = defaultdict(int)
+        self._credit: dict[RobotId, int] = defaultdict(int)
+        """Sender -> bytes of its budget already spent on the payload at the head of its queue."""
         self.radius = radius
         self.loss = loss
         self.delay_steps = delay_steps
@@ -141,6 +166,44 @@ class Radio:
         """
         if not payloads:
             return
+        fit = []
+        for payload in payloads:
+            c = self._counts[self.classify(payload)]
+            c["broadcast"] += 1
+            if self.max_payload is not None and len(payload) > self.max_payload:
+                c["oversize"] += 1
+            elif not self.bandwidth:
+                fit.append(payload)
+            elif self._queued_bytes[sender] + len(payload) > self.queue_bytes:
+                c["queue_full"] += 1
+            else:
+                self._queues.setdefault(sender, deque()).append((step, payload))
+                self._queued_bytes[sender] += len(payload)
+        if fit:
+            self._transmit(step, sender, fit, pairs)
+
+    def tick(self, step: Step, pairs: np.ndarray) -> None:
+        """With a bandwidth: put on the air what each sender's budget of this step covers (after every `send`)."""
+        if not self.bandwidth:
+            return
+        for sender in sorted(self._queues):
+            q = self._queues[sender]
+            self._credit[sender] += self.bandwidth
+            out = []
+            while q and len(q[0][1]) <= self._credit[sender]:
+                queued_at, payload = q.popleft()
+                self._credit[sender] -= len(payload)
+                self._queued_bytes[sender] -= len(payload)
+                self._counts[self.classify(payload)]["queue_steps"] += step - queued_at
+                out.append(payload)
+            if not q:
+                del self._queues[sender]
+                self._credit[sender] = 0  # an idle link saves no budget
+            if out:
+                self._transmit(step, sender, out, pairs)
+
+    def _transmit(self, step: Step, sender: RobotId, payloads: Sequence[bytes], pairs: np.ndarray) -> None:
+        """Put `payloads` of `sender` on the air over this step's links `pairs`."""
         receivers = self._receivers(step, pairs).get(sender, _NOBODY)
         cut = 0
         if self.blocked is not None and receivers.size:
@@ -150,10 +213,6 @@ class Radio:
         due = self._due.setdefault(step + 1 + self.delay_steps, [])
         for payload in payloads:
             c = self._counts[self.classify(payload)]
-            c["broadcast"] += 1
-            if self.max_payload is not None and len(payload) > self.max_payload:
-                c["oversize"] += 1
-                continue
             c["blocked"] += cut
             c["sent"] += n
             if self.loss >= 1.0 or n == 0:
@@ -213,7 +272,8 @@ class Radio:
         by_kind = {k: RadioCounts(**v) for k, v in sorted(self._counts.items())}
         total = RadioCounts(**{f: sum(v[f] for v in self._counts.values()) for f in _FIELDS})
         in_flight = sum(len(e[3]) for v in self._due.values() for e in v)
-        return RadioStats(total, by_kind, in_flight)
+        return RadioStats(total, by_kind, in_flight, sum(len(q) for q in self._queues.values()),
+                          sum(self._queued_bytes.values()))
 
 
 def _index(pairs: np.ndarray, nodes: Iterable[RobotId]) -> tuple[list[RobotId], np.ndarray]:

@@ -192,7 +192,8 @@ def run(rec: Recording, cfg: Config, train_factory: TrainFactory = _default_trai
     for t in tiers:
         if isinstance(t.board, StigmergyBoard):
             t.board.decode = decode
-    radio = Radio(cfg.radio.range, 0.0, cfg.radio.delay_steps, classify=tag_of)
+    radio = Radio(cfg.radio.range, 0.0, cfg.radio.delay_steps, classify=tag_of,
+                  bandwidth=cfg.radio.bandwidth, queue_bytes=cfg.radio.queue_bytes)
     fl = None
     if cfg.learning.mode == "fl":
         fl = _FLSide(cfg, initial)
@@ -235,6 +236,7 @@ def run(rec: Recording, cfg: Config, train_factory: TrainFactory = _default_trai
             if fl is not None and out.uplink:
                 fl.send_up(step, i, out.uplink)
             records.extend(tiers[i].take_records())
+        radio.tick(step, pairs)
         if fl is not None:
             fl.after_robots(step)
         completed = min(t.completed for t in tiers)

@@ -11,10 +11,20 @@ then stops them in order (world first, so that it can tell the robots and flush 
 
 The run directory gets `run.toml` (the resolved configuration), `processes.json` (pids and the
 endpoint, for fault injection), and `logs/` (one log per process).
+
+Faults: the launcher applies the `[faults]` schedule (flowfl.core.faults) as the world's status
+reaches each step, executes the requests `flowfl kill` leaves in RUN_DIR/control/ (restart a
+robot after it exited, wake a frozen one), reports every robot that exited with its code, and
+writes what it did to RUN_DIR/faults.json. A restarted robot is forked from the template like
+the others (same id, a new process).
+
+Exit codes of `flowfl up`: 0 the run finished; 1 the world failed; 2 bad configuration or the
+run could not start; 3 the Zenoh router died mid-run; 130 stopped by Ctrl-C (or SIGTERM).
 """
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import signal
@@ -28,12 +38,18 @@ from pathlib import Path
 
 from flowfl import rundir
 from flowfl.config import Config
+from flowfl.core import faults
 from flowfl.errors import FlowflError, MessageError, TransportError
 from flowfl.wire import codec, keys
 
 log = logging.getLogger("flowfl.launch")
 
 STOP_GRACE_S = 15.0
+#: Exit code of `flowfl up` when the router died mid-run (distinct from a crash, 1, and Ctrl-C, 130).
+ROUTER_DIED = 3
+#: Where `flowfl kill` leaves requests for the launcher (one JSON file each).
+CONTROL_DIR = "control"
+FAULTS_JSON = "faults.json"
 
 
 def free_port(host: str = "127.0.0.1") -> int:
@@ -131,6 +147,17 @@ class Launch:
         self._spawned = threading.Event()
         self.env: dict[str, str] = {}
         self.viewer = None
+        self.tpl: subprocess.Popen | None = None
+        self._tpl_lock = threading.Lock()
+        self.step = 0
+        self.router_died = False
+        self.plan = faults.schedule(cfg.faults, cfg.run.robots, cfg.run.steps, cfg.run.seed)
+        self.plan = [e for e in self.plan if e.robot in self.agents]  # only robots started here
+        self._timers: list[tuple[float, str, int]] = []  # (wall time due, "restart" | "cont", robot)
+        self._restart_on_exit: dict[int, float] = {}  # robot -> seconds after its exit
+        self._exited_at: dict[int, float] = {}
+        self.done: list[dict] = []  # every fault action taken and every robot exit, in order
+        self._t0 = time.monotonic()
 
     def _popen(self, name: str, args: list[str], **kw) -> subprocess.Popen:
         logf = open(self.logs / f"{name}.log", "ab")  # noqa: SIM115 - the child owns it
@@ -179,6 +206,7 @@ class Launch:
                 text=True,
                 bufsize=1,
             )
+            self.tpl = tpl
             threading.Thread(target=self._read_template, args=(tpl,), daemon=True).start()
             for rid in self.agents:
                 tpl.stdin.write(f"spawn {rid}\n")
@@ -218,24 +246,117 @@ class Launch:
         for line in tpl.stdout:
             parts = line.split()
             if len(parts) == 3 and parts[0] == "pid":
-                self.robot_pids[int(parts[1])] = int(parts[2])
+                rid = int(parts[1])
+                if self.robot_exits.pop(rid, None) is not None:
+                    log.info("robot %d restarted as pid %s", rid, parts[2])
+                    self._record("restarted", rid, pid=int(parts[2]))
+                self.robot_pids[rid] = int(parts[2])
                 if len(self.robot_pids) == len(self.agents):
                     self._spawned.set()
+                if self._spawned.is_set():
+                    self.write_processes()
             elif len(parts) == 3 and parts[0] == "exit":
                 rid, code = int(parts[1]), int(parts[2])
                 self.robot_exits[rid] = code
-                if code != 0:
-                    log.warning(
-                        "robot %d exited with code %d (see %s)",
-                        rid,
-                        code,
-                        self.logs / f"robot-{rid}.log",
-                    )
+                self._exited_at[rid] = time.monotonic()
+                self._record("exit", rid, code=code)
+                how = f"was killed by signal {-code}" if code < 0 else f"exited with code {code}"
+                (log.info if code == 0 else log.warning)(
+                    "robot %d %s at step ~%d (see %s)", rid, how, self.step, self.logs / f"robot-{rid}.log")
             elif parts and parts[0] == "error":
                 log.error("template: %s", line.strip())
         self._spawned.set()
 
+    def _record(self, what: str, rid: int, **info) -> None:
+        self.done.append({"t": round(time.monotonic() - self._t0, 3), "step": self.step, "event": what,
+                          "robot": rid, **info})
+
+    def restart(self, rid: int) -> None:
+        """Fork robot `rid` again from the template (a fresh process with the same id)."""
+        if self.tpl is None or self.tpl.poll() is not None:
+            log.error("cannot restart robot %d: the robot template is not running", rid)
+            return
+        if rid in self.robot_pids and rid not in self.robot_exits:
+            log.warning("robot %d is still running (pid %d): not restarted", rid, self.robot_pids[rid])
+            return
+        with self._tpl_lock:
+            try:
+                self.tpl.stdin.write(f"spawn {rid}\n")
+                self.tpl.stdin.flush()
+            except (OSError, ValueError) as exc:
+                log.error("cannot restart robot %d: the template's input is closed (%s)", rid, exc)
+
+    def _signal_robot(self, rid: int, sig: signal.Signals, why: str) -> bool:
+        pid = self.robot_pids.get(rid)
+        if pid is None or rid in self.robot_exits:
+            log.warning("fault %s: robot %d is not running here", why, rid)
+            return False
+        _kill(pid, sig)
+        log.warning("fault: %s robot %d (pid %d, %s) at step ~%d", why, rid, pid, sig.name, self.step)
+        self._record(why, rid, pid=pid, signal=sig.name)
+        return True
+
+    def apply_faults(self) -> None:
+        """Apply the planned faults due at the world's current step, the due timers and the requests."""
+        now = time.monotonic()
+        while self.plan and self.plan[0].step <= self.step:
+            e = self.plan.pop(0)
+            if e.action == faults.KILL:
+                if self._signal_robot(e.robot, signal.SIGKILL, "kill") and e.seconds >= 0:
+                    self._restart_on_exit[e.robot] = e.seconds
+            elif self._signal_robot(e.robot, signal.SIGSTOP, "freeze"):
+                self._timers.append((now + e.seconds, "cont", e.robot))
+        self._read_requests()
+        for rid, after in list(self._restart_on_exit.items()):
+            if rid in self._exited_at and rid in self.robot_exits:
+                del self._restart_on_exit[rid]
+                self._timers.append((self._exited_at[rid] + after, "restart", rid))
+        due = [t for t in self._timers if t[0] <= now]
+        self._timers = [t for t in self._timers if t[0] > now]
+        for _t, what, rid in due:
+            if what == "cont":
+                self._signal_robot(rid, signal.SIGCONT, "wake")
+            else:
+                self.restart(rid)
+
+    def _read_requests(self) -> None:
+        """Take the requests `flowfl kill` wrote into RUN_DIR/control/ (bad ones are logged and removed)."""
+        folder = self.out / CONTROL_DIR
+        if not folder.is_dir():
+            return
+        for path in sorted(folder.glob("*.json")):
+            try:
+                req = json.loads(path.read_text())
+                what, rid, after = req["action"], int(req["robot"]), float(req.get("after_s", 0.0))
+                if what not in ("restart", "cont") or not 0 <= rid < self.cfg.run.robots:
+                    raise ValueError(f"unknown action {what!r} or robot {rid}")
+            except (OSError, ValueError, KeyError, TypeError) as exc:
+                log.error("control request %s is malformed (%s): ignored", path, exc)
+                path.unlink(missing_ok=True)
+                continue
+            path.unlink(missing_ok=True)
+            log.info("request: %s robot %d after %.1f s", what, rid, after)
+            if what == "restart":
+                self._restart_on_exit[rid] = after
+            else:
+                self._timers.append((time.monotonic() + after, "cont", rid))
+
+    def write_faults(self) -> None:
+        """Write RUN_DIR/faults.json: the planned faults and what was done (kills, freezes, exits, restarts)."""
+        planned = faults.schedule(self.cfg.faults, self.cfg.run.robots, self.cfg.run.steps, self.cfg.run.seed)
+        data = {"planned": [{"step": e.step, "action": e.action, "robot": e.robot, "seconds": e.seconds}
+                            for e in planned],
+                "partition": {"at": self.cfg.faults.partition_at, "steps": self.cfg.faults.partition_steps},
+                "events": self.done, "exits": {str(r): c for r, c in sorted(self.robot_exits.items())}}
+        tmp = self.out / (FAULTS_JSON + ".tmp")
+        tmp.write_text(json.dumps(data, indent=1) + "\n")
+        tmp.replace(self.out / FAULTS_JSON)
+
     def write_processes(self) -> None:
+        with self._tpl_lock:  # the template reader rewrites it on a restart
+            self._write_processes()
+
+    def _write_processes(self) -> None:
         v = self.viewer
         rundir.write_processes(self.out / rundir.PROCESSES_JSON, rundir.Processes(
             self.endpoint, os.getpid(), {name: p.pid for name, p in self.procs.items()}, dict(self.robot_pids),
@@ -253,6 +374,8 @@ class Launch:
                 st = codec.decode_status(payload)
             except MessageError:
                 return
+            if isinstance(st.get("step"), int):
+                self.step = st["step"]
             if progress:
                 progress.update(st)
 
@@ -261,15 +384,13 @@ class Launch:
             while world.poll() is None:
                 if stop.wait(0.2):
                     break
-                for name in ("router",):
-                    if self.procs[name].poll() is not None:
-                        log.error(
-                            "the %s exited with code %d (see %s)",
-                            name,
-                            self.procs[name].returncode,
-                            self.logs / f"{name}.log",
-                        )
-                        stop.set()
+                router = self.procs["router"]
+                if router.poll() is not None:
+                    self.router_died = True
+                    log.error("the Zenoh router died (pid %d, exit code %d) at step ~%d: stopping the run "
+                              "(see %s)", router.pid, router.returncode, self.step, self.logs / "router.log")
+                    break
+                self.apply_faults()
         if progress:
             progress.close()
         return world.poll() if world.poll() is not None else -1
@@ -277,6 +398,8 @@ class Launch:
     def stop_all(self) -> int:
         """Stop the world, then the robots, then the template and router; return the world's code."""
         world = self.procs.get("world")
+        if world and self.router_died:  # it notices by itself, says so, and writes its files
+            _wait(world, self.cfg.clock.router_lost_s + 10.0, quiet=True)
         if world and world.poll() is None:
             world.send_signal(signal.SIGTERM)
         code = _wait(world) if world else 0
@@ -333,13 +456,54 @@ def _kill(pid: int, sig: int) -> None:
         pass
 
 
-def _wait(proc: subprocess.Popen, timeout_s: float = STOP_GRACE_S) -> int | None:
+def _wait(proc: subprocess.Popen, timeout_s: float = STOP_GRACE_S, quiet: bool = False) -> int | None:
     try:
         return proc.wait(timeout_s)
     except subprocess.TimeoutExpired:
+        if quiet:
+            return None
         log.warning("pid %d did not stop within %.0f s: killing it", proc.pid, timeout_s)
         proc.kill()
         return proc.wait()
+
+
+def kill(out: Path, rid: int, sig: str = "KILL", restart_after_s: float | None = None,
+         for_s: float | None = None) -> int:
+    """`flowfl kill`: signal robot `rid` of the run in `out`; ask its launcher to restart or wake it."""
+    path = out / rundir.PROCESSES_JSON
+    procs = rundir.read_processes(path)
+    pid = procs.robots.get(rid)
+    if pid is None:
+        raise FlowflError(f"{path}: run has no robot {rid} started by its launcher (robots: "
+                          f"{', '.join(map(str, sorted(procs.robots))) or 'none'})")
+    if not _pid_alive(procs.launcher):
+        raise FlowflError(f"{path}: the run's launcher (pid {procs.launcher}) is not running: the run is over")
+    signum = {"KILL": signal.SIGKILL, "STOP": signal.SIGSTOP, "CONT": signal.SIGCONT, "TERM": signal.SIGTERM}[sig]
+    if restart_after_s is not None and signum in (signal.SIGSTOP, signal.SIGCONT):
+        raise FlowflError(f"--restart-after goes with --signal KILL or TERM, not {sig} (a frozen robot wakes with --for)")
+    if for_s is not None and signum != signal.SIGSTOP:
+        raise FlowflError(f"--for goes with --signal STOP, not {sig}")
+    if not _pid_alive(pid):
+        if restart_after_s is None:
+            raise FlowflError(f"robot {rid} (pid {pid}) is not running: restart it with --restart-after 0")
+    else:
+        os.kill(pid, signum)
+        log.info("robot %d (pid %d): sent SIG%s", rid, pid, sig)
+    request = None
+    if restart_after_s is not None:
+        request = {"action": "restart", "robot": rid, "after_s": restart_after_s}
+    elif for_s is not None:
+        request = {"action": "cont", "robot": rid, "after_s": for_s}
+    if request is not None:
+        folder = out / CONTROL_DIR
+        folder.mkdir(exist_ok=True)
+        name = f"{time.time_ns()}-{rid}"
+        tmp = folder / f"{name}.tmp"
+        tmp.write_text(json.dumps(request))
+        tmp.replace(folder / f"{name}.json")  # the launcher reads only complete requests
+        log.info("asked the launcher (pid %d) to %s robot %d in %.1f s", procs.launcher,
+                 "restart" if request["action"] == "restart" else "wake", rid, request["after_s"])
+    return 0
 
 
 def write_final_model(out: Path) -> Path | None:
@@ -365,6 +529,7 @@ def up(
     stop = threading.Event()
     old = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
     code = 1
+    world_code = None
     try:
         log.info("run directory: %s", out)
         launch.start()
@@ -380,13 +545,21 @@ def up(
         log.error("%s", exc)
     finally:
         try:
+            for _t, what, rid in launch._timers:  # a robot left frozen would never stop
+                if what == "cont":
+                    launch._signal_robot(rid, signal.SIGCONT, "wake")
             world_code = launch.stop_all()
+            launch.write_faults()
             if cfg.learning.mode == "flowfl":  # in mode fl the server wrote it
                 write_final_model(out)
         finally:  # whatever failed above, the viewer's rerun child is stopped
             launch.close_viewer(stop, keep=sys.stdin.isatty())
             for s, h in old.items():
                 signal.signal(s, h)
+    if launch.router_died or world_code == ROUTER_DIED:
+        log.error("the run stopped because its Zenoh router died (exit %d); what it recorded up to then is in %s",
+                  ROUTER_DIED, out)
+        return ROUTER_DIED
     if code == 0 and world_code == 0:
         log.info("run finished: %s", out)
         return 0

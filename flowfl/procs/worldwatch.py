@@ -7,6 +7,11 @@ orders the samples of one key, not a token's end against data, so the token's en
 loss made most robots of a finished run log "the world is gone". So a token that goes is only a
 hint: `WorldWatch.get` waits `END_GRACE_S` for more input (the stop view) before it calls the
 world gone, and the process says which it was: ended by the world (quiet) or lost (a warning).
+
+A token also goes when it is this process that lost the router (a robot frozen with SIGSTOP past
+its lease, a router restart): Zenoh reconnects by itself and the world's token comes back. So
+while the session has no router the world is not called gone; `router_lost` is set once it has
+had none for `router_lost_s`.
 """
 
 from __future__ import annotations
@@ -32,13 +37,19 @@ class WorldWatch:
     """
 
     def __init__(self, give_up_s: float, grace_s: float = END_GRACE_S, idle_s: float = IDLE_CHECK_S,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+                 clock: Callable[[], float] = time.monotonic, connected: Callable[[], bool] | None = None,
+                 router_lost_s: float = 5.0) -> None:
         self.inq: queue.Queue = queue.Queue()
         self.alive = threading.Event()
         self.seen = False
         """Whether the world was ever there (its token or a message)."""
         self.gone = False
         self.never_came = False
+        self.router_lost = False
+        """Whether the session has had no router for `router_lost_s` (then `gone` stays False)."""
+        self._connected = connected or (lambda: True)
+        self._router_lost_s = router_lost_s
+        self._no_router_since: float | None = None
         self._grace = grace_s
         self._idle = idle_s
         self._clock = clock
@@ -57,6 +68,17 @@ class WorldWatch:
         """Subscriber handler: one message of the world (runs on a transport thread)."""
         self.inq.put(payload)
 
+    def drain(self) -> list[bytes]:
+        """Every message already queued, without waiting (token hints are skipped)."""
+        out = []
+        while True:
+            try:
+                item = self.inq.get_nowait()
+            except queue.Empty:
+                return out
+            if item is not None:
+                out.append(item)
+
     def get(self) -> bytes | None:
         """The next message of the world, or None (then look at `gone` and `never_came`)."""
         wait = self._idle
@@ -69,6 +91,15 @@ class WorldWatch:
         if item is not None:
             self.seen = True
             return item
+        if not self._connected():
+            now = self._clock()
+            if self._no_router_since is None:
+                self._no_router_since = now
+            elif now - self._no_router_since >= self._router_lost_s:
+                self.router_lost = True
+            self._gone_since = None  # not the world's fault: wait for the router to come back
+            return None
+        self._no_router_since = None
         if self.alive.is_set():
             self.seen = True
             self._gone_since = None

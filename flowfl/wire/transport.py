@@ -166,6 +166,13 @@ class ZenohBus:
                 out.append((str(reply.ok.key_expr), reply.ok.payload.to_bytes()))
         return out
 
+    def connected(self) -> bool:
+        """Whether this client session has a router now (Zenoh reconnects by itself after a loss)."""
+        try:
+            return any(True for _ in self._session.info.routers_zid())
+        except Exception:  # a closed session has none
+            return False
+
     def close(self) -> None:
         with self._lock:
             if self._closed:
