@@ -73,3 +73,50 @@ def test_clock_and_radio_fields(tmp_path) -> None:
         config.load(p)
     cfg = config.Config()
     assert cfg.clock.suspend_after_s == 2.0 and cfg.radio.bandwidth == 0
+
+
+KILLED_WRITER = """
+import sys
+import numpy as np
+from flowfl import rundir
+from flowfl.wire.messages import Sample
+out = sys.argv[1]
+poses = np.random.default_rng(0).normal(size=(7, 3))
+with rundir.PoseWriter(out + "/poses.dat") as pw, rundir.TrajectoryWriter(out + "/trajectories.dat") as tw, \\
+        rundir.CommGraphWriter(out + "/comm_graph.dat") as gw:
+    step = 0
+    while True:
+        pw.write(step, poses)
+        gw.write(step, np.array([[0, 1], [1, 0], [2, 5]]))
+        tw.write(Sample(1, 2, step, np.ones((100, 2)) * 0.123456))
+        if step % 37 == 0:
+            pw.flush(); gw.flush(); tw.flush()
+        if step == 3000:
+            print("ready", flush=True)
+        step += 1
+"""
+
+
+def test_files_of_a_killed_writer_are_valid_up_to_their_last_complete_record(tmp_path) -> None:
+    import os
+    import signal
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from flowfl import rundir
+
+    root = Path(__file__).resolve().parents[1]
+    proc = subprocess.Popen([sys.executable, "-c", KILLED_WRITER, str(tmp_path)], stdout=subprocess.PIPE,
+                            text=True, cwd=root, env=dict(os.environ, PYTHONPATH=str(root)))
+    try:
+        assert proc.stdout.readline().strip() == "ready"
+    finally:
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+    steps, poses = rundir.read_poses(tmp_path / rundir.POSES)
+    assert len(steps) >= 2900 and list(steps) == list(range(len(steps))) and poses.shape[1] == 7
+    graph = rundir.read_comm_graph(tmp_path / rundir.COMM_GRAPH)
+    assert len(graph) >= 2900 and all(g.shape == (3, 2) for g in graph.values())
+    samples = rundir.read_trajectories(tmp_path / rundir.TRAJECTORIES)
+    assert len(samples) >= 2900 and all(s.xy.shape == (100, 2) for s in samples)
