@@ -196,7 +196,9 @@ class FaultsSection:
     kill_at: tuple = ()
     """Steps of the kills, one per killed robot in order (cycled); empty = drawn from the seed in `window`."""
     restart_after_s: float = -1.0
-    """Restart each killed robot this many wall seconds after it exited; < 0 = never."""
+    """Restart each killed robot (those in `restart`, if given) this many wall seconds after it exited; < 0 = never."""
+    restart: tuple = ()
+    """Killed robots to restart; empty = every killed robot (when restart_after_s >= 0)."""
     freeze: tuple = ()
     """Robot ids to SIGSTOP (frozen), then SIGCONT after `freeze_for_s`."""
     freeze_at: tuple = ()
@@ -421,6 +423,7 @@ def _validate_faults(cfg: Config, bad) -> None:
 
     ints("kill", 0, k)
     ints("freeze", 0, k)
+    ints("restart", 0, k)
     ints("kill_at", 0, steps)
     ints("freeze_at", 0, steps)
     if set(f.kill) & set(f.freeze):

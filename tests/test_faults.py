@@ -23,6 +23,11 @@ def test_given_robots_and_steps_are_taken_as_they_are() -> None:
                     faults.FaultEvent(300, faults.KILL, 1, 2.0)]
 
 
+def test_only_the_listed_robots_restart() -> None:
+    plan = faults.schedule(section(kill=(1, 4), kill_at=(300, 100), restart_after_s=2.0, restart=(4,)), 8, 1000, 0)
+    assert [(e.robot, e.seconds) for e in plan] == [(4, 2.0), (1, -1.0)]
+
+
 @settings(max_examples=50, deadline=None)
 @given(st.integers(1, 60), st.floats(0, 1), st.integers(100, 100_000), st.integers(0, 2**31))
 def test_a_drawn_schedule_is_a_function_of_the_seed_and_stays_in_its_window(k, fraction, steps, seed) -> None:

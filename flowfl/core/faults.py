@@ -51,7 +51,7 @@ def schedule(f: FaultsSection, robots: int, steps: int, seed: int) -> list[Fault
     if extra:
         victims += sorted(int(r) for r in rng.choice(spare, size=extra, replace=False))
     frozen = [int(r) for r in dict.fromkeys(f.freeze)]
-    events = [FaultEvent(s, KILL, r, f.restart_after_s)
+    events = [FaultEvent(s, KILL, r, f.restart_after_s if not f.restart or r in f.restart else -1.0)
               for r, s in zip(victims, _steps(f.kill_at, len(victims), rng, lo, hi), strict=True)]
     events += [FaultEvent(s, FREEZE, r, f.freeze_for_s)
                for r, s in zip(frozen, _steps(f.freeze_at, len(frozen), rng, lo, hi), strict=True)]
