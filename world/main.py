@@ -214,6 +214,7 @@ class World:
         self.members = Membership(self.k)
         self.susp = Suspensions()
         self.partition_steps = 0
+        self.fault_steps = {e.step for e in faults.schedule(cfg.faults, r.robots, r.steps, r.seed)}
         self.router = RouterCheck(getattr(bus, "connected", lambda: True), cfg.clock.router_lost_s, clock)
         self.drops = Drops(log)
         self.inq: queue.Queue = queue.Queue()
@@ -498,6 +499,8 @@ class World:
                 self.sim.step(self.wheels)
                 self.steps_done = step + 1
                 now = self.clock()
+                if step in self.fault_steps:
+                    self._publish_status(now)  # the launcher applies a planned fault at this step
                 if now >= next_status:
                     self._publish_status(now)
                     for f in (traj, graph, posef, rounds):

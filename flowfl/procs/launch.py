@@ -149,6 +149,7 @@ class Launch:
         self.viewer = None
         self.tpl: subprocess.Popen | None = None
         self._tpl_lock = threading.Lock()
+        self._faults_lock = threading.Lock()
         self.step = 0
         self.router_died = False
         self.plan = faults.schedule(cfg.faults, cfg.run.robots, cfg.run.steps, cfg.run.seed)
@@ -298,6 +299,10 @@ class Launch:
 
     def apply_faults(self) -> None:
         """Apply the planned faults due at the world's current step, the due timers and the requests."""
+        with self._faults_lock:  # called by the watch loop and by the status handler
+            self._apply_faults()
+
+    def _apply_faults(self) -> None:
         now = time.monotonic()
         while self.plan and self.plan[0].step <= self.step:
             e = self.plan.pop(0)
@@ -376,6 +381,8 @@ class Launch:
                 return
             if isinstance(st.get("step"), int):
                 self.step = st["step"]
+                if self.plan and self.plan[0].step <= self.step:
+                    self.apply_faults()  # at once: the world steps on meanwhile
             if progress:
                 progress.update(st)
 
