@@ -389,8 +389,6 @@ class World:
                 self._handle(self.inq.get_nowait(), pending, commands)
             except queue.Empty:
                 break
-        if not lockstep and pending & self.members.live:
-            self.missed += len(pending & self.members.live)
         if lockstep and SERVER in pending and self.relay is not None and self.relay.live:
             self.relay.missed += 1
             log.warning("step %d: no answer from the FL server within %.1f s: stepping without it",
@@ -454,6 +452,7 @@ class World:
             "step": self.step, "steps": self.cfg.run.steps, "sim_time": self.step / 10.0,
             "wall": wall, "steps_per_s": (self.step / wall) if wall else 0.0,
             "live": len(self.members.live), "k": self.k, "samples": self.samples_written,
+            "suspended": len(self.susp.suspended & self.members.live),
             "final": final,
         }
         if self.cfg.learning.mode != "none":

@@ -119,7 +119,8 @@ class Progress:
         eta_s = time.strftime("%H:%M:%S", time.gmtime(eta)) if eta == eta else "--:--:--"
         line = (
             f"step {step}/{steps}  sim {st.get('sim_time', 0.0):.1f} s  {rate / 10:.1f}x real time "
-            f"({rate:.0f} steps/s)  robots {st.get('live', 0)}/{st.get('k', 0)}  "
+            f"({rate:.0f} steps/s)  robots {st.get('live', 0)}/{st.get('k', 0)}"
+            + (f" ({st['suspended']} suspended)" if st.get("suspended") else "") + "  "
             f"samples {st.get('samples', 0)}"
         )
         if "rounds" in st:
