@@ -553,9 +553,9 @@ def up(
         log.error("%s", exc)
     finally:
         try:
-            for _t, what, rid in launch._timers:  # a robot left frozen would never stop
-                if what == "cont":
-                    launch._signal_robot(rid, signal.SIGCONT, "wake")
+            for rid, pid in list(launch.robot_pids.items()):  # a robot left frozen would never stop
+                if rid not in launch.robot_exits:
+                    _kill(pid, signal.SIGCONT)
             world_code = launch.stop_all()
             launch.write_faults()
             if cfg.learning.mode == "flowfl":  # in mode fl the server wrote it
