@@ -235,7 +235,8 @@ def run(rec: Recording, cfg: Config, train_factory: TrainFactory = _default_trai
     tiers: list[RoundScheduler] = [new_tier(i) for i in range(k)]
     faulty = bool(faults.kill or faults.freeze)
     rng = np.random.default_rng(faults.seed) if 0.0 < faults.loss < 1.0 else None
-    radio = Radio(cfg.radio.range, faults.loss, cfg.radio.delay_steps, rng, classify=tag_of)
+    radio = Radio(cfg.radio.range, faults.loss, cfg.radio.delay_steps, rng, classify=tag_of,
+                  bandwidth=cfg.radio.bandwidth, queue_bytes=cfg.radio.queue_bytes)
     fl = None
     if cfg.learning.mode == "fl":
         fl = _FLSide(cfg, initial)
@@ -290,6 +291,7 @@ def run(rec: Recording, cfg: Config, train_factory: TrainFactory = _default_trai
             records.extend(tiers[i].take_records())
         for sender, payload in faults.inject.get(step, ()):
             radio.send(step, sender, [payload], pairs)
+        radio.tick(step, pairs)
         if fl is not None:
             fl.after_robots(step)
         completed = min(t.completed for t in tiers)
