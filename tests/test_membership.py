@@ -12,6 +12,7 @@ from conftest import start_run, write_config
 from test_learning import SIZE, Swarm, full
 
 from flowfl.config import Config, ConfigError, LearningSection, from_dict
+from flowfl.core.agreement import final_agreement
 from flowfl.core.barrier import READY, barrier_key, drop_key, encode_drop, weights_key
 from flowfl.core.fedavg import fedavg
 from flowfl.core.scheduling import State, member_timeout
@@ -282,7 +283,7 @@ def test_two_deaths_one_a_learner_cost_each_round_at_most_a_member_timeout(recor
     rate = np.median([rounds_after(res, i, t1) for i in res.alive]) / len(res.alive)
     assert rate >= 0.75 * clean_rate, (rate, clean_rate)
     # Every live robot ends on the majority's model, or the run says which did not and why.
-    agree = replay.agreement(res.summaries, res.alive)
+    agree = final_agreement(res.summaries, res.alive)
     assert len(agree["robots"]) >= len(res.alive) - 1
     assert set(agree["robots"]) | {int(i) for i in agree["others"]} == set(res.alive)
     assert all("round" in why for why in agree["others"].values())
@@ -293,7 +294,7 @@ def test_two_deaths_one_a_learner_cost_each_round_at_most_a_member_timeout(recor
 def test_under_radio_loss_every_live_robot_ends_on_the_same_final_model(recording, clean, loss):
     rec, cfg = recording
     res = replay.run(rec, cfg, faults=replay.ReplayFaults(loss=loss, seed=4))
-    agree = replay.agreement(res.summaries, res.alive)
+    agree = final_agreement(res.summaries, res.alive)
     assert agree["agreed"], agree
     assert len(set(finals(res).values())) == 1
     assert agree["final_round"] >= 0.6 * clean.final_round
@@ -321,7 +322,7 @@ def test_a_restarted_robot_reaches_the_newest_round_within_100_steps_and_learns_
     mine = [r for r in res.records if r.robot == learner and r.step_done >= back]
     assert all(r.round > adopted for r in mine)
     assert any(r.role == LEARNER and r.step_ready >= step for r in mine), "it never learned again"
-    assert learner in res.alive and replay.agreement(res.summaries, res.alive)["agreed"]
+    assert learner in res.alive and final_agreement(res.summaries, res.alive)["agreed"]
 
 
 @pytest.mark.e2e
@@ -331,7 +332,7 @@ def test_a_frozen_robot_rejoins_after_it_wakes(recording, clean):
     res = replay.run(rec, cfg, faults=replay.ReplayFaults(freeze={learner: (t1, t1 + 200)}))
     s = res.summaries[learner]
     assert s["rejoins"] == 1 and s["caught_up"] and s["caught_up"][0][0] - (t1 + 200) <= 100
-    assert replay.agreement(res.summaries, res.alive)["agreed"]
+    assert final_agreement(res.summaries, res.alive)["agreed"]
 
 
 @pytest.mark.e2e
@@ -340,7 +341,7 @@ def test_loss_deaths_and_a_restart_together(recording, clean, capsys):
     learner, t1, ready, t2 = victims(clean)
     faults = replay.ReplayFaults(loss=0.2, seed=4, kill={learner: t1, ready: t2}, restart={ready: t2 + 400})
     res = replay.run(rec, cfg, faults=faults)
-    agree = replay.agreement(res.summaries, res.alive)
+    agree = final_agreement(res.summaries, res.alive)
     with capsys.disabled():
         print(f"\n8 robots, 20% loss, robots {learner} (learner, step {t1}) and {ready} (ready, step {t2}) killed, "
               f"{ready} restarted at step {t2 + 400}: rounds {[s['completed'] for s in res.summaries]} "
@@ -447,3 +448,15 @@ def test_fl_a_restarted_robot_does_not_replay_the_rounds_it_missed():
     assert any(r.role == LEARNER for r in mine)
     rounds = [r.round for r in records if r.robot == 4]
     assert len(rounds) == len(set(rounds)), "a round recorded twice by the restarted robot"
+
+
+def test_agreement_names_the_update_a_disagreeing_robot_lacks():
+    def robot(digest: str, updates: list[int]) -> dict:
+        return {"final_round": 5, "final_digest": digest, "waiting": {},
+                "rounds": {"5": {"ready": [0, 1, 2], "dropped": [2], "updates": updates}}}
+
+    summaries = {0: robot("a", [0, 1, 2]), 1: robot("a", [0, 1, 2]), 3: robot("b", [0, 1])}
+    res = final_agreement(summaries, [0, 1, 3])
+    assert not res["agreed"] and res["robots"] == [0, 1]
+    assert "lacks the update of [2]" in res["others"]["3"]
+    assert final_agreement({0: robot("a", [0]), 1: robot("a", [0])}, [0, 1])["agreed"]

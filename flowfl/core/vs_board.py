@@ -324,6 +324,7 @@ class StigmergyBoard:
             w = self.aggregate_round(r) if r <= completed else None
             rounds[str(r)] = {"ready": sorted(ready), "complete": r <= completed,
                               "dropped": sorted(self.dropped(r)),
+                              "updates": sorted(j for j, u in self.updates(r).items() if u.n_samples != 0),
                               "aggregate": digest(w) if w is not None else None}
         return {"rounds": rounds, "rejected_updates": self.rejected_updates, "malformed": self.malformed,
                 "refused": self.refused(), "syncs_answered": self.syncs_answered,

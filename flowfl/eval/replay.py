@@ -36,6 +36,7 @@ import numpy as np
 
 from flowfl import rundir
 from flowfl.config import Config, from_dict
+from flowfl.core.agreement import final_agreement
 from flowfl.core.radio import Radio
 from flowfl.core.scheduling import InlineJob, RoundScheduler, digest
 from flowfl.core.vs_board import StigmergyBoard
@@ -325,41 +326,6 @@ def vote(finals: list[tuple[int, np.ndarray]]) -> tuple[int, np.ndarray]:
     return newest, tally[best][1]
 
 
-def agreement(summaries: list[dict], alive: tuple[int, ...]) -> dict:
-    """Do the live robots end on one final model? If not, which did not and why (from their own account).
-
-    Returns {"agreed": bool, "final_round", "final_digest" (the majority's), "robots" (those on it),
-    "others": {robot: reason}}.
-    """
-    finals = {i: (summaries[i]["final_round"], summaries[i]["final_digest"]) for i in alive}
-    if not finals:
-        return {"agreed": True, "final_round": 0, "final_digest": None, "robots": [], "others": {}}
-    tally: dict[tuple[int, str], list[int]] = {}
-    for i, f in sorted(finals.items()):
-        tally.setdefault(f, []).append(i)
-    best = min(tally, key=lambda f: (-len(tally[f]), -f[0], f[1]))
-    others = {}
-    for i, (r, d) in sorted(finals.items()):
-        if (r, d) == best:
-            continue
-        w = summaries[i].get("waiting", {})
-        if r < best[0]:
-            if w.get("syncing"):
-                why = f"still rejoining: no complete round adopted yet (it is at round {r})"
-            elif not w.get("started", True):
-                why = (f"at round {r}: round {r + 1} never started here ({w.get('ready_seen')} of "
-                       f"{w.get('quorum')} ready marks reached it)")
-            else:
-                why = f"at round {r}: waiting for the updates of {w.get('missing_updates')} in round {r + 1}"
-        elif r > best[0]:
-            why = f"ahead: completed round {r}, which the majority has not"
-        else:
-            why = f"round {r} holds a different set of updates here (digest {d})"
-        others[str(i)] = why
-    return {"agreed": not others, "final_round": best[0], "final_digest": best[1], "robots": tally[best],
-            "others": others}
-
-
 class _FLSide:
     """The server core and the infrastructure link, stepped as the live world steps them."""
 
@@ -415,7 +381,7 @@ def write_outputs(out: Path, rec: Recording, cfg: Config, res: ReplayResult) -> 
         "mode": lc.mode, "q_f": lc.q_f, "quota": lc.quota, "model": getattr(lc, "model", "paper"),
         "final_round": res.final_round, "final_digest": digest(res.final_weights),
         "rounds_completed": min((s["completed"] for s in res.summaries), default=0),
-        "agreement": agreement(res.summaries, res.alive or tuple(range(len(res.summaries)))),
+        "agreement": final_agreement(res.summaries, res.alive or tuple(range(len(res.summaries)))),
         "server": res.server, "robots": res.summaries}, indent=1, default=str))
 
 
