@@ -525,7 +525,26 @@ def write_final_model(out: Path) -> Path | None:
     dest = out / rundir.FINAL_MODEL
     log.info("final model: round %d, agreed by %d of %d robots -> %s", vote.model.round, vote.agreed,
              vote.voters, dest)
+    if vote.agreed < vote.voters:
+        for line in disagreements(out):
+            log.warning("final model: %s", line)
     return dest
+
+
+def disagreements(out: Path) -> list[str]:
+    """One line per robot not on the swarm's final model, saying why (from its own summary)."""
+    from flowfl.core.agreement import final_agreement
+
+    learning = {}
+    for path in sorted((out / rundir.AGENTS).glob("robot-*.json")):
+        try:
+            agent = rundir.read_agent(path)
+        except FlowflError:
+            continue
+        if agent.learning is not None:
+            learning[agent.robot] = dict(agent.learning)
+    res = final_agreement(learning, learning)
+    return [f"robot {i} is not on it: {why}" for i, why in res["others"].items()]
 
 
 def up(
