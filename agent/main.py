@@ -216,10 +216,21 @@ def fetch_config(bus, run: str | None, timeout_s: float = 30.0) -> Config:
 
 
 def main(rid: int, connect: str, run: str | None = None, out: Path | None = None,
-         cfg: Config | None = None) -> int:
-    """Run robot `rid` against the router at `connect` until the world says stop."""
+         cfg: Config | None = None, credentials=None) -> int:
+    """Run robot `rid` against the router at `connect` until the world says stop (`credentials`: robot rid's)."""
     from flowfl.errors import FlowflError, TransportError
-    from flowfl.wire.transport import ZenohBus
+    from flowfl.wire import access
+    from flowfl.wire.transport import RefusedError, ZenohBus
+
+    if credentials is not None:
+        if credentials.role != access.robot_role(rid):
+            log.error("robot %d: the credentials given are those of %s, not of robot %d: use "
+                      "RUN_DIR/credentials/%s.json", rid, credentials.role, rid, access.robot_role(rid))
+            return 2
+        if run is not None and run != credentials.run:
+            log.error("robot %d: --run %s, but the credentials are of run %s", rid, run, credentials.run)
+            return 2
+        run = credentials.run
 
     stop = threading.Event()
 
@@ -229,7 +240,7 @@ def main(rid: int, connect: str, run: str | None = None, out: Path | None = None
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
     try:
-        with ZenohBus(connect=connect) as bus:
+        with ZenohBus(connect=connect, credentials=credentials) as bus:
             if cfg is None:
                 cfg = fetch_config(bus, run)
             if not 0 <= rid < cfg.run.robots:
@@ -272,6 +283,13 @@ def main(rid: int, connect: str, run: str | None = None, out: Path | None = None
                     robot.after_answer()
             summary = robot.summary()
             robot.close()
+    except RefusedError as exc:
+        if credentials is None:
+            log.error("robot %d: the router at %s requires credentials: copy RUN_DIR/credentials/%s.json from "
+                      "the run's host and pass --credentials FILE", rid, connect, access.robot_role(rid))
+        else:
+            log.error("robot %d: %s", rid, exc)
+        return 2
     except TransportError as exc:
         log.error("robot %d: %s", rid, exc)
         return 2

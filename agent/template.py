@@ -36,7 +36,7 @@ def preload(modules=PRELOAD) -> None:
             pass
 
 
-def _child(rid: int, connect: str, run_toml: Path, out: Path, log_dir: Path) -> int:
+def _child(rid: int, connect: str, run_toml: Path, out: Path, log_dir: Path, creds_dir: Path | None) -> int:
     os.setsid()
     for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGCHLD):
         signal.signal(sig, signal.SIG_DFL)
@@ -50,10 +50,16 @@ def _child(rid: int, connect: str, run_toml: Path, out: Path, log_dir: Path) -> 
     from flowfl import config, log
 
     log.setup(f"robot-{rid}")
-    return main(rid, connect, out=out, cfg=config.load(run_toml))
+    creds = None
+    if creds_dir is not None:  # robot N's own session uses robot N's credentials
+        from flowfl.procs.credentials import load_credentials
+        from flowfl.wire.access import robot_role
+
+        creds = load_credentials(creds_dir / f"{robot_role(rid)}.json")
+    return main(rid, connect, out=out, cfg=config.load(run_toml), credentials=creds)
 
 
-def serve(connect: str, run_toml: Path, out: Path, log_dir: Path) -> int:
+def serve(connect: str, run_toml: Path, out: Path, log_dir: Path, creds_dir: Path | None = None) -> int:
     """Read spawn requests on stdin until it closes; report pids and exits on stdout."""
     preload()
     children: dict[int, int] = {}  # pid -> robot id
@@ -100,7 +106,7 @@ def serve(connect: str, run_toml: Path, out: Path, log_dir: Path) -> int:
                 if pid == 0:
                     code = 1
                     try:
-                        code = _child(rid, connect, run_toml, out, log_dir)
+                        code = _child(rid, connect, run_toml, out, log_dir, creds_dir)
                     except BaseException:
                         import traceback
 

@@ -26,6 +26,20 @@ def _add_zenoh(p: argparse.ArgumentParser, connect_required: bool = True) -> Non
     )
 
 
+def _add_credentials(p: argparse.ArgumentParser, what: str = "this process's role") -> None:
+    p.add_argument("--credentials", type=Path, metavar="FILE",
+                   help=f"credentials file of {what} (RUN_DIR/credentials/...json), when the run has access control")
+
+
+def _credentials(path: Path | None):
+    """The credentials in `path`, or None."""
+    if path is None:
+        return None
+    from flowfl.procs.credentials import load_credentials
+
+    return load_credentials(path)
+
+
 def _add_exit_with(p: argparse.ArgumentParser) -> None:
     p.add_argument("--exit-with", type=int, metavar="PID", help=argparse.SUPPRESS)
 
@@ -106,33 +120,40 @@ def build_parser() -> argparse.ArgumentParser:
     _add_zenoh(p)
     p.add_argument("--run", help="run name (default: the only run on the router)")
     p.add_argument("--out", type=Path, help="directory for this robot's summary")
+    _add_credentials(p, "this robot: copy RUN_DIR/credentials/robot-N.json from the run's host")
 
     p = sub.add_parser("world", help="run the world process (the launcher starts it)")
     p.add_argument("--config", type=Path, required=True)
     _add_zenoh(p)
     p.add_argument("--out", type=Path, required=True)
+    _add_credentials(p)
     _add_exit_with(p)
 
     p = sub.add_parser("server", help="run the FL server process (mode fl; the launcher starts it)")
     p.add_argument("--config", type=Path, required=True)
     _add_zenoh(p)
     p.add_argument("--out", type=Path, required=True)
+    _add_credentials(p)
     _add_exit_with(p)
 
     p = sub.add_parser("router", help="run a Zenoh router (the launcher starts it)")
     p.add_argument("--listen", required=True, metavar="ENDPOINT")
     p.add_argument("--lease-ms", type=int, default=1000)
+    p.add_argument("--zenoh-config", type=Path, metavar="FILE",
+                   help="JSON object of Zenoh config path -> JSON5 value (RUN_DIR/credentials/router.json)")
     _add_exit_with(p)
 
     p = _add_hidden_parser(sub, "viewer-feed")
     p.add_argument("--config", type=Path, required=True)
     _add_zenoh(p)
+    _add_credentials(p)
     _add_exit_with(p)
 
     p = _add_hidden_parser(sub, "template")
     p.add_argument("--config", type=Path, required=True)
     _add_zenoh(p)
     p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--credentials-dir", type=Path, metavar="DIR", help="robot N uses DIR/robot-N.json")
     _add_exit_with(p)
 
     p = sub.add_parser("rounds", help="per-round federated loss and barrier time of a learning run")
@@ -262,37 +283,45 @@ def _dispatch(args: argparse.Namespace) -> int:
         from agent.main import main as agent_main
 
         flog.setup(f"robot-{args.id}", args.log_level)
-        return agent_main(args.id, args.connect, run=args.run, out=args.out)
+        return agent_main(args.id, args.connect, run=args.run, out=args.out,
+                          credentials=_credentials(args.credentials))
     if args.cmd == "world":
         from world.main import main as world_main
 
         flog.setup("world", args.log_level)
         _exit_with(args.exit_with)
-        return world_main(config.load(args.config), args.out, args.connect)
+        return world_main(config.load(args.config), args.out, args.connect,
+                          credentials=_credentials(args.credentials))
     if args.cmd == "server":
         from flowfl.procs.server import main as server_main
 
         flog.setup("server", args.log_level)
         _exit_with(args.exit_with)
-        return server_main(config.load(args.config), args.out, args.connect)
+        return server_main(config.load(args.config), args.out, args.connect,
+                           credentials=_credentials(args.credentials))
     if args.cmd == "router":
         from flowfl.procs.router import main as router_main
 
         flog.setup("router", args.log_level)
         _exit_with(args.exit_with)
-        return router_main(args.listen, args.lease_ms)
+        extra = None
+        if args.zenoh_config is not None:
+            from flowfl.procs.credentials import load_router_json
+
+            extra = load_router_json(args.zenoh_config)
+        return router_main(args.listen, args.lease_ms, extra_json5=extra)
     if args.cmd == "viewer-feed":
         from world.viewing import main as feed_main
 
         flog.setup("viewer-feed", args.log_level)
         _exit_with(args.exit_with)
-        return feed_main(config.load(args.config), args.connect)
+        return feed_main(config.load(args.config), args.connect, credentials=_credentials(args.credentials))
     if args.cmd == "template":
         from agent.template import serve
 
         flog.setup("template", args.log_level)
         _exit_with(args.exit_with)
-        return serve(args.connect, args.config, args.out, args.out / "logs")
+        return serve(args.connect, args.config, args.out, args.out / "logs", args.credentials_dir)
     if args.cmd == "view":
         from flowfl.viewer import serve as viewer
 

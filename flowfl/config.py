@@ -171,6 +171,17 @@ class ZenohSection:
     """Router endpoint; port 0 picks a free port. Use the host's address for robots on other hosts."""
     lease_ms: int = 1000
     """Transport lease: a frozen process is declared dead after about this long."""
+    auth: bool = True
+    """Per-run credentials and an access-control list on the router (README "Access control");
+    false: anyone who reaches the router can read and write every key of the run."""
+    tls: bool = False
+    """TLS on the router's listener (runs across machines; needs auth): listen's tcp/ becomes tls/."""
+    tls_cert: str = ""
+    """With tls: the router's certificate (PEM path); empty: a CA and certificate made for this run."""
+    tls_key: str = ""
+    """With tls_cert: the router's private key (PEM path)."""
+    tls_ca: str = ""
+    """With tls_cert: the CA certificate (PEM path) the clients trust, copied into their credentials."""
 
 
 @dataclass(frozen=True)
@@ -361,6 +372,17 @@ def _validate(cfg: Config, origin: _Origins) -> None:
         raise bad("zenoh", "listen", "expected an endpoint like tcp/127.0.0.1:7447")
     if cfg.zenoh.lease_ms < 100:
         raise bad("zenoh", "lease_ms", "expected >= 100")
+    z = cfg.zenoh
+    if z.tls and not z.auth:
+        raise bad("zenoh", "tls", "needs auth = true (the clients' CA travels in their credentials files)")
+    if z.tls and not z.listen.startswith("tcp/"):
+        raise bad("zenoh", "tls", "needs a tcp/HOST:PORT listen endpoint (it becomes tls/HOST:PORT)")
+    given = [n for n in ("tls_cert", "tls_key", "tls_ca") if getattr(z, n)]
+    if given and not z.tls:
+        raise bad("zenoh", given[0], "is only used with tls = true")
+    if given and len(given) < 3:
+        missing = sorted({"tls_cert", "tls_key", "tls_ca"} - set(given))
+        raise bad("zenoh", given[0], f"needs {' and '.join(missing)} too (or none of them: generated per run)")
 
 
 def from_dict(data: dict[str, Any], source: str = "<config>",

@@ -423,8 +423,8 @@ class World:
                  self.steps_done, wall, summary.steps_per_s, self.samples_written, summary.dropped or "nothing")
 
 
-def main(cfg: Config, out: Path, connect: str) -> int:
-    """Run the world of `cfg` against the router at `connect`, writing into `out`."""
+def main(cfg: Config, out: Path, connect: str, credentials=None) -> int:
+    """Run the world of `cfg` against the router at `connect`, writing into `out` (`credentials`: the world's)."""
     from flowfl.errors import TransportError
     from flowfl.wire.transport import ZenohBus
 
@@ -438,7 +438,7 @@ def main(cfg: Config, out: Path, connect: str) -> int:
     signal.signal(signal.SIGINT, on_signal)
     out.mkdir(parents=True, exist_ok=True)
     try:
-        with ZenohBus(connect=connect, lease_ms=cfg.zenoh.lease_ms) as bus:
+        with ZenohBus(connect=connect, lease_ms=cfg.zenoh.lease_ms, credentials=credentials) as bus:
             world = World(cfg, bus, out, stop)
             world.connect()
             world.wait_for_robots()

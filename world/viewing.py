@@ -67,7 +67,7 @@ class WorldFeed:
         self.out.flush()
 
 
-def main(cfg: Config, connect: str) -> int:
+def main(cfg: Config, connect: str, credentials=None) -> int:
     """Feed the world's frames of `cfg`'s run into its recording until the world is gone."""
     from flowfl.wire.transport import ZenohBus
 
@@ -97,7 +97,7 @@ def main(cfg: Config, connect: str) -> int:
         (world_seen if alive else world_gone).set()
 
     try:
-        with ZenohBus(connect=connect) as bus:
+        with ZenohBus(connect=connect, credentials=credentials) as bus:
             bus.subscribe(keys.world_frame(cfg.run.name), on_frame)
             bus.watch_alive(keys.world_alive(cfg.run.name), on_world)
             while not stop.is_set():

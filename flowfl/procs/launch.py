@@ -10,7 +10,9 @@ then stops them in order (world first, so that it can tell the robots and flush 
     robot N    forked from the template; its own Zenoh session
 
 The run directory gets `run.toml` (the resolved configuration), `processes.json` (pids and the
-endpoint, for fault injection), and `logs/` (one log per process).
+endpoint, for fault injection), `logs/` (one log per process) and, with [zenoh] auth,
+`credentials/` (fresh per run: the router's dictionary and ACL, one file per role; see
+flowfl.procs.credentials). Every process opens its session with its own role's credentials.
 """
 
 from __future__ import annotations
@@ -124,6 +126,9 @@ class Launch:
         self.out = out
         self.agents = list(range(cfg.run.robots)) if agents is None else agents
         self.endpoint = resolve_endpoint(cfg.zenoh.listen)
+        if cfg.zenoh.tls:
+            self.endpoint = "tls/" + self.endpoint.partition("/")[2]
+        self.access = None  # credentials.RunAccess, with [zenoh] auth
         self.logs = out / "logs"
         self.procs: dict[str, subprocess.Popen] = {}
         self.robot_pids: dict[int, int] = {}
@@ -150,30 +155,26 @@ class Launch:
         run_toml = self.out / rundir.RUN_TOML
         rundir.write_run_toml(run_toml, self.cfg.to_dict())
         me = str(os.getpid())
-        router = self._popen(
-            "router",
-            _cli(
-                "router",
-                "--listen",
-                self.endpoint,
-                "--lease-ms",
-                str(self.cfg.zenoh.lease_ms),
-                "--exit-with",
-                me,
-            ),
-        )
+        router_args = ["--listen", self.endpoint, "--lease-ms", str(self.cfg.zenoh.lease_ms), "--exit-with", me]
+        if self.cfg.zenoh.auth:
+            from flowfl.procs import credentials
+
+            self.access = credentials.prepare(self.cfg, self.out, self.endpoint)
+            router_args += ["--zenoh-config", str(self.access.router_json)]
+        router = self._popen("router", _cli("router", *router_args))
         wait_for_port(self.endpoint, 15.0, router)
         common = ("--config", str(run_toml), "--connect", self.endpoint, "--out", str(self.out), "--exit-with", me)
         if self.viewer is not None:
             self._popen("viewer-feed", _cli("viewer-feed", "--config", str(run_toml), "--connect", self.endpoint,
-                                            "--exit-with", me))
+                                            *self._creds("feed"), "--exit-with", me))
         if self.cfg.learning.mode == "fl":  # up before the world, which waits for its token
-            self._popen("server", _cli("server", *common))
-        self._popen("world", _cli("world", *common))
+            self._popen("server", _cli("server", *common, *self._creds("server")))
+        self._popen("world", _cli("world", *common, *self._creds("world")))
         if self.agents:
             tpl = self._popen(
                 "template",
-                _cli("template", *common),
+                _cli("template", *common,
+                     *(("--credentials-dir", str(self.access.directory)) if self.access else ())),
                 stdin=subprocess.PIPE,
                 stdout=subprocess.PIPE,
                 text=True,
@@ -187,6 +188,18 @@ class Launch:
             self._spawned.set()
         self._spawned.wait(timeout=120)
         self.write_processes()
+
+    def _creds(self, role: str) -> tuple[str, ...]:
+        """The `--credentials FILE` arguments of `role`'s process (none without access control)."""
+        return ("--credentials", str(self.access.file(role))) if self.access is not None else ()
+
+    def credentials(self, role: str):
+        """The credentials of `role` in this run, or None without access control."""
+        if self.access is None:
+            return None
+        from flowfl.procs.credentials import load_credentials
+
+        return load_credentials(self.access.file(role))
 
     def _start_viewer(self) -> None:
         """Start the run's Rerun server; every process logs into one recording on it."""
@@ -256,7 +269,7 @@ class Launch:
             if progress:
                 progress.update(st)
 
-        with ZenohBus(connect=self.endpoint) as bus:
+        with ZenohBus(connect=self.endpoint, credentials=self.credentials("observer")) as bus:
             bus.subscribe(keys.world_status(self.cfg.run.name), on_status)
             while world.poll() is None:
                 if stop.wait(0.2):
@@ -368,11 +381,13 @@ def up(
     try:
         log.info("run directory: %s", out)
         launch.start()
-        log.info(
-            "router on %s; robots join from other hosts with: flowfl agent --connect %s --id N",
-            launch.endpoint,
-            launch.endpoint,
-        )
+        if launch.access is not None:
+            log.info("router on %s with access control; a robot joins from another host with its own "
+                     "credentials (copy %s there): flowfl agent --connect %s --id N --credentials robot-N.json",
+                     launch.endpoint, launch.access.file("robot-N"), launch.endpoint)
+        else:
+            log.info("router on %s; robots join from other hosts with: flowfl agent --connect %s --id N",
+                     launch.endpoint, launch.endpoint)
         code = launch.watch(stop, Progress() if progress else None)
         if stop.is_set():
             log.info("stopping (Ctrl-C)")

@@ -61,7 +61,7 @@ def write_outputs(core: FLServer, out: Path, hidden: int, kind: str, extra: dict
     log.info("final model: round %d -> %s", final_round, out / rundir.FINAL_MODEL)
 
 
-def main(cfg: Config, out: Path, connect: str) -> int:
+def main(cfg: Config, out: Path, connect: str, credentials=None) -> int:
     """Serve the rounds of `cfg`'s run against the router at `connect` until the run ends."""
     from flowfl.core import model
     from flowfl.wire.transport import ZenohBus
@@ -81,7 +81,7 @@ def main(cfg: Config, out: Path, connect: str) -> int:
     name = cfg.run.name
     how = "stopped"
     try:
-        with ZenohBus(connect=connect, lease_ms=cfg.zenoh.lease_ms) as bus:
+        with ZenohBus(connect=connect, lease_ms=cfg.zenoh.lease_ms, credentials=credentials) as bus:
             watch = WorldWatch(cfg.clock.startup_timeout_s + WORLD_GRACE_S)
             bus.watch_alive(keys.world_alive(name), watch.on_alive)
             bus.subscribe(keys.server_down(name), lambda _k, payload: watch.put(payload))

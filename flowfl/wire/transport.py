@@ -12,11 +12,15 @@ from __future__ import annotations
 
 import json
 import re
+import socket
 import threading
 from collections.abc import Callable
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
 from flowfl.errors import TransportError
+
+if TYPE_CHECKING:
+    from flowfl.wire.access import Credentials
 
 Handler = Callable[[str, bytes], None]
 AliveHandler = Callable[[str, bool], None]
@@ -54,6 +58,23 @@ def zenoh_cause(exc: BaseException) -> str:
     return text.rstrip(".") or type(exc).__name__
 
 
+def port_open(endpoint: str, timeout_s: float = 1.0) -> bool:
+    """Whether something accepts TCP connections at `endpoint` (tcp/HOST:PORT or tls/HOST:PORT)."""
+    proto, _, addr = endpoint.partition("/")
+    host, _, port = addr.rpartition(":")
+    if proto not in ("tcp", "tls") or not port.isdigit():
+        return False
+    try:
+        with socket.create_connection((host.strip("[]"), int(port)), timeout=timeout_s):
+            return True
+    except OSError:
+        return False
+
+
+class RefusedError(TransportError):
+    """The router is there but refused the session (no, wrong or stale credentials; TLS trust)."""
+
+
 def zenoh_config(
     mode: str,
     listen: str | None = None,
@@ -62,7 +83,7 @@ def zenoh_config(
     connect_timeout_ms: int = 3000,
     extra_json5: dict[str, str] | None = None,
 ):
-    """A zenoh.Config for a flowfl router or client."""
+    """A zenoh.Config for a flowfl router or client; `extra_json5` (path -> JSON5) goes in last, untouched."""
     import zenoh
 
     cfg = zenoh.Config()
@@ -90,11 +111,16 @@ class ZenohBus:
         mode: str = "client",
         lease_ms: int = 1000,
         connect_timeout_ms: int = 3000,
+        credentials: Credentials | None = None,
+        extra_json5: dict[str, str] | None = None,
     ) -> None:
+        """`credentials`: this client's user, password (and CA) on a run with access control;
+        `extra_json5`: more Zenoh config entries (the router's auth, ACL and TLS)."""
         import zenoh
 
         self._z = zenoh
         self.endpoint = connect or listen or ""
+        extra = dict(credentials.zenoh_json5() if credentials is not None else {}, **(extra_json5 or {}))
         try:
             self._session = zenoh.open(
                 zenoh_config(
@@ -103,11 +129,20 @@ class ZenohBus:
                     connect=connect,
                     lease_ms=lease_ms,
                     connect_timeout_ms=connect_timeout_ms,
+                    extra_json5=extra,
                 )
             )
         except zenoh.ZError as exc:
             where = connect or listen
             cause = zenoh_cause(exc)
+            if connect and port_open(connect):
+                raise RefusedError(
+                    f"the Zenoh router at {connect} refused this session ({cause}): "
+                    + ("it requires credentials: pass the credentials file of this process's role "
+                       "(RUN_DIR/credentials/ROLE.json)" if credentials is None else
+                       f"the credentials of {credentials.role} are not this run's (a new run makes new "
+                       "ones: copy the file again from its run directory)")
+                ) from None
             raise TransportError(
                 f"cannot {'reach the Zenoh router at' if connect else 'listen on'} {where}: {cause}"
                 + ("" if cause.endswith(("!", "?")) else ".") + " "
