@@ -179,6 +179,25 @@ def flowfl(*args: str) -> list[str]:
     return [sys.executable, "-m", "flowfl.cli", *args]
 
 
+def open_bus(endpoint: str, run_dir: Path | None = None, role: str = "observer", timeout: float = 30.0):
+    """A ZenohBus on a `flowfl up` router, retried until it is up; with `role`'s credentials when the
+    run has them (RUN_DIR/credentials/ROLE.json, written before the router starts)."""
+    from flowfl.errors import TransportError
+    from flowfl.procs.credentials import credentials_file, load_credentials
+    from flowfl.wire.transport import ZenohBus
+
+    t_end = time.monotonic() + timeout
+    while True:
+        path = credentials_file(run_dir, role) if run_dir is not None else None
+        creds = load_credentials(path) if path is not None and path.exists() else None
+        try:
+            return ZenohBus(connect=endpoint, credentials=creds, connect_timeout_ms=1000)
+        except TransportError:
+            if time.monotonic() > t_end:
+                raise
+            time.sleep(0.2)
+
+
 def write_config(path: Path, text: str) -> Path:
     path.write_text(text)
     return path

@@ -11,7 +11,7 @@ import time
 
 import numpy as np
 import pytest
-from conftest import ROOT, flowfl, free_port
+from conftest import ROOT, flowfl, free_port, open_bus
 
 from flowfl import rundir
 from flowfl.errors import MessageError
@@ -121,19 +121,9 @@ class Tap:
     """A passive Zenoh client that records every view the world sends (who got which packets)."""
 
     def __init__(self, endpoint: str, run: str) -> None:
-        from flowfl.wire.transport import ZenohBus
-
         self.views: dict[tuple[int, int], list[int]] = {}
         self.lock = threading.Lock()
-        t_end = time.monotonic() + 30
-        while True:
-            try:
-                self.bus = ZenohBus(connect=endpoint)
-                break
-            except Exception:
-                if time.monotonic() > t_end:
-                    raise
-                time.sleep(0.2)
+        self.bus = open_bus(endpoint)  # the run has no access control: a tap is what the ACL forbids
         self.bus.subscribe(keys.all_down(run), self.on_view)
 
     def on_view(self, key: str, payload: bytes) -> None:
@@ -153,7 +143,7 @@ def test_radio_reaches_exactly_the_robots_in_range(run_factory, tmp_path):
     placement = "[[0.0, 0.0, 0.0], [0.6, 0.0, 1.5], [0.0, 0.7, 3.0], [8.0, 8.0, 0.0]]"
     text = cfg_text("radio", 4, 300, extra=f"\n[arena]\nsize = 20.0\nboxes = 0\ncylinders = 0\nplacement = {placement}\n")
     port = free_port()
-    run = run_factory(text, "radio", "--listen", f"tcp/127.0.0.1:{port}")
+    run = run_factory(text, "radio", "--listen", f"tcp/127.0.0.1:{port}", "--set", "zenoh.auth=false")
     tap = Tap(f"tcp/127.0.0.1:{port}", "radio")
     try:
         run.check()
@@ -178,19 +168,12 @@ def test_radio_reaches_exactly_the_robots_in_range(run_factory, tmp_path):
     assert checked > 500
 
 
-def wait_for_step(endpoint: str, run: str, step: int, timeout: float = 90) -> int:
-    """Block until the world's status says it reached `step`; return the step seen."""
-    from flowfl.wire.transport import ZenohBus
-
+def wait_for_step(endpoint: str, run: str, step: int, timeout: float = 90, run_dir=None) -> int:
+    """Block until the world's status says it reached `step`; return the step seen (as the run's
+    observer when `run_dir` has credentials)."""
     seen = []
     t_end = time.monotonic() + timeout
-    while True:
-        try:
-            bus = ZenohBus(connect=endpoint)
-            break
-        except Exception:
-            assert time.monotonic() < t_end, "no router"
-            time.sleep(0.2)
+    bus = open_bus(endpoint, run_dir, "observer", timeout)
     try:
         bus.subscribe(keys.world_status(run), lambda _k, b: seen.append(codec.decode_status(b)["step"]))
         while not seen or seen[-1] < step:
@@ -209,7 +192,7 @@ def test_sigkill_of_a_robot_does_not_stop_the_world(run_factory):
     assert info.get("robots"), "the launcher writes the robots' pids"
     victim = int(info["robots"]["2"])
     # Wait until the world is stepping, then kill robot 2 hard.
-    wait_for_step(ep, "kill", 200)
+    wait_for_step(ep, "kill", 200, run_dir=run.out)
     os.kill(victim, signal.SIGKILL)
     run.check()
     world = json.loads((run.out / "world.json").read_text())
@@ -228,20 +211,13 @@ def test_sigkill_of_a_robot_does_not_stop_the_world(run_factory):
 
 
 def test_garbage_on_every_key_is_dropped_and_counted(run_factory):
-    from flowfl.wire.transport import ZenohBus
-
+    # Without access control anyone may put anywhere; with it, only robot 1 on its up and the world
+    # on downs and status (tests/test_access_e2e.py): the decoders must hold either way.
     port = free_port()
     ep = f"tcp/127.0.0.1:{port}"
-    run = run_factory(cfg_text("garbage", 3, 3000), "garbage", "--listen", ep)
+    run = run_factory(cfg_text("garbage", 3, 3000), "garbage", "--listen", ep, "--set", "zenoh.auth=false")
     wait_for_step(ep, "garbage", 20)
-    bus = None
-    t_end = time.monotonic() + 30
-    while bus is None:
-        try:
-            bus = ZenohBus(connect=ep)
-        except Exception:
-            assert time.monotonic() < t_end
-            time.sleep(0.2)
+    bus = open_bus(ep)
     try:
         from flowfl.wire.messages import Command
 
@@ -271,7 +247,8 @@ def test_a_robot_joins_from_elsewhere_with_connect(run_factory, tmp_path):
     ep = f"tcp/127.0.0.1:{port}"
     run = run_factory(cfg_text("remote", 3, 400), "remote", "--listen", ep, "--agents", "0-1")
     run.processes(timeout=60)
-    remote = subprocess.Popen(flowfl("agent", "--connect", ep, "--id", "2", "--out", str(tmp_path / "remote")),
+    remote = subprocess.Popen(flowfl("agent", "--connect", ep, "--id", "2", "--out", str(tmp_path / "remote"),
+                                     "--credentials", str(run.out / "credentials" / "robot-2.json")),
                               cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         run.check()
@@ -325,7 +302,7 @@ def test_ctrl_c_stops_every_process_and_keeps_the_files(run_factory):
     port = free_port()
     ep = f"tcp/127.0.0.1:{port}"
     run = run_factory(cfg_text("stop", 3, 20000), "stop", "--listen", ep)
-    wait_for_step(ep, "stop", 100)
+    wait_for_step(ep, "stop", 100, run_dir=run.out)
     info = run.processes()
     os.kill(run.proc.pid, signal.SIGINT)
     code = run.wait(60)
@@ -378,7 +355,8 @@ def test_radio_loss_and_delay_are_applied_by_the_world(run_factory):
     extra = ("loss = 0.5\ndelay_steps = 3\n"
              f"\n[arena]\nsize = 20.0\nboxes = 0\ncylinders = 0\nplacement = {placement}\n")
     port = free_port()
-    run = run_factory(cfg_text("lossy", 3, 400, extra=extra), "lossy", "--listen", f"tcp/127.0.0.1:{port}")
+    run = run_factory(cfg_text("lossy", 3, 400, extra=extra), "lossy", "--listen", f"tcp/127.0.0.1:{port}",
+                      "--set", "zenoh.auth=false")  # the tap reads every down
     tap = BeaconTap(f"tcp/127.0.0.1:{port}", "lossy")
     try:
         run.check()

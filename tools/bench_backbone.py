@@ -191,8 +191,9 @@ class Result:
 class StatusWatch:
     """Follows the world's status over Zenoh (optional: needs the zenoh package)."""
 
-    def __init__(self, endpoint: str, run: str, k: int, t0: float) -> None:
+    def __init__(self, endpoint: str, run: str, k: int, t0: float, run_dir: Path | None = None) -> None:
         self.endpoint, self.run, self.k, self.t0 = endpoint, run, k, t0
+        self.run_dir = run_dir  # its credentials/observer.json, when the run has access control
         self.last: dict = {}
         self.t_all_up: float | None = None
         self.error: str | None = None
@@ -221,7 +222,13 @@ class StatusWatch:
         bus = None
         while bus is None and not self._stop.is_set():
             try:
-                bus = ZenohBus(connect=self.endpoint, connect_timeout_ms=1000)
+                creds = None
+                if self.run_dir is not None:
+                    from flowfl.procs.credentials import credentials_file, load_credentials
+
+                    path = credentials_file(self.run_dir, "observer")
+                    creds = load_credentials(path) if path.exists() else None
+                bus = ZenohBus(connect=self.endpoint, connect_timeout_ms=1000, credentials=creds)
             except FlowflError:
                 self._stop.wait(0.2)  # the router is not listening yet
         if bus is None:
@@ -276,7 +283,7 @@ def run_one(args: argparse.Namespace, k: int, passthrough: list[str], scratch: P
     wall0 = time.time()
     with open(launcher_log, "wb") as lf:
         launcher = subprocess.Popen(cmd, cwd=ROOT, stdout=lf, stderr=subprocess.STDOUT)
-    watch = StatusWatch(endpoint, run_name, k, t0) if not args.no_status else None
+    watch = StatusWatch(endpoint, run_name, k, t0, out) if not args.no_status else None
     procs: dict[int, Proc] = {}
     procs[launcher.pid] = Proc("launcher", launcher.pid)
     log_pos = 0
