@@ -99,10 +99,12 @@ def decode_array(
 ) -> np.ndarray:
     """Decode [dtype, shape, bytes]; check dtype and shape when given (None in shape = any)."""
     dt, shp, raw = _list(v, what, 3)
+    if not isinstance(dt, str):  # numpy reads lists and maps as structured dtypes, raising anything
+        raise MessageError(f"{what}: dtype must be a string, got {type(dt).__name__}")
     try:
         d = np.dtype(dt)
-    except TypeError:
-        raise MessageError(f"{what}: unknown dtype {dt!r}") from None
+    except Exception:  # numpy's dtype parser raises TypeError, ValueError, SyntaxError, ...
+        raise MessageError(f"{what}: unknown dtype {dt!r:.20}") from None
     if d.kind not in "fiu" or (dtype is not None and d != np.dtype(dtype)):
         raise MessageError(f"{what}: dtype {dt!r} not accepted")
     dims = tuple(_int(x, f"{what} shape") for x in _list(shp, f"{what} shape"))
@@ -111,8 +113,10 @@ def decode_array(
         or any(s is not None and s != x for s, x in zip(shape, dims, strict=True))
     ):
         raise MessageError(f"{what}: shape {dims} does not match {shape}")
+    if any(x > MAX_MESSAGE_BYTES for x in dims):  # also on empty arrays: numpy cannot shape those
+        raise MessageError(f"{what}: shape {dims} has an axis longer than {MAX_MESSAGE_BYTES}")
     raw = _bytes(raw, what)
-    if len(raw) != int(np.prod(dims, dtype=np.int64)) * d.itemsize:
+    if len(raw) != math.prod(dims) * d.itemsize:  # Python ints: no int64 overflow
         raise MessageError(f"{what}: {len(raw)} bytes do not fill shape {dims} of {d}")
     return np.frombuffer(raw, dtype=d).reshape(dims)
 
@@ -373,8 +377,8 @@ def decode_vs(data: bytes):
     o = _unpack(data, TAG_VS)
     _list(o, "vs", 6)
     kind, key, value = o[1], o[2], o[3]
-    if kind not in _VS_KINDS:
-        raise MessageError(f"vs: unknown kind {kind!r}")
+    if not isinstance(kind, str) or kind not in _VS_KINDS:  # a list or map is unhashable: no `in` on it
+        raise MessageError(f"vs: unknown kind {kind!r:.20}")
     if not isinstance(key, str) or not key:
         raise MessageError("vs.key: expected a non-empty string")
     ts = _int(o[4], "vs.timestamp")
