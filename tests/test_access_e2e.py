@@ -217,7 +217,8 @@ def test_the_issues_attacks_fail_against_an_access_controlled_run(run_factory):
     for f in COMPARED:
         assert (attacked.out / f).read_bytes() == (clean.out / f).read_bytes(), f
     wa, wb = (json.loads((r.out / rundir.WORLD_JSON).read_text()) for r in (attacked, clean))
-    assert wa["dropped"] == wb["dropped"] and wa["membership"] == wb["membership"]
+    assert wa["dropped"] == wb["dropped"] and wa["live_at_end"] == wb["live_at_end"] == list(range(k))
+    assert sorted(map(tuple, wa["membership"])) == sorted(map(tuple, wb["membership"]))  # the order robots come up in varies
     assert wa["late_commands"] == wb["late_commands"] and wa["missed_answers"] == wb["missed_answers"] == 0
     for rid in range(k):
         a, b = (json.loads((r.out / rundir.agent_json(rid)).read_text()) for r in (attacked, clean))
