@@ -25,8 +25,8 @@ def _covers(expr: str, key: str) -> bool:
     """Whether key expression `expr` (chunks, `*`, a final `**`) includes `key`."""
     e, k = expr.split("/"), key.split("/")
     if e and e[-1] == "**":
-        return len(k) >= len(e) - 1 and all(a in ("*", b) for a, b in zip(e[:-1], k))
-    return len(e) == len(k) and all(a in ("*", b) for a, b in zip(e, k))
+        return len(k) >= len(e) - 1 and all(a in ("*", b) for a, b in zip(e[:-1], k[:len(e) - 1], strict=True))
+    return len(e) == len(k) and all(a in ("*", b) for a, b in zip(e, k, strict=True))
 
 
 RUN = "r1"

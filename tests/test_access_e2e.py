@@ -177,7 +177,7 @@ def test_the_issues_attacks_fail_against_an_access_controlled_run(run_factory):
     assert connect_refused(ep_a, stale), "another run's credentials connected"
 
     # Robot 1's credentials (stolen, or robot 1 turned hostile) against robot 2 and robot 0.
-    r1 = creds(attacked.out, "robot-1")
+    assert creds(attacked.out, "robot-1").role == "robot-1"
     observer = open_bus(ep_a, attacked.out, "observer")
     follow = StatusFollower(observer, name)
     forger, spy = open_bus(ep_a, attacked.out, "robot-1"), open_bus(ep_a, attacked.out, "robot-1")
