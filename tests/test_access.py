@@ -198,3 +198,8 @@ def test_bad_tls_settings_name_the_field(zen, field):
 
 def test_auth_is_on_by_default():
     assert config.Config().zenoh.auth is True and config.Config().zenoh.tls is False
+
+
+def test_credentials_never_show_their_password():
+    c = access.Credentials(RUN, "robot-1", "u", "s3cret-pw")
+    assert "s3cret-pw" not in repr(c) and "s3cret-pw" not in str(c)

@@ -160,8 +160,8 @@ class Credentials:
     run: str
     role: str
     user: str
-    password: str
-    ca_pem: str | None = None
+    password: str = field(repr=False)  # never in a log line
+    ca_pem: str | None = field(default=None, repr=False)
     """TLS: the run's CA certificate (PEM text) the client trusts; None on a tcp router."""
 
     def to_json(self) -> str:
