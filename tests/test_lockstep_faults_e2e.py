@@ -15,7 +15,7 @@ import time
 
 import numpy as np
 import pytest
-from conftest import ROOT, flowfl, free_port
+from conftest import ROOT, flowfl, free_port, open_bus
 from test_backbone_e2e import cfg_text, wait_for_step
 
 from flowfl import rundir
@@ -41,9 +41,9 @@ def connect(ep: str):
 class StepWatch:
     """Follows the world's status: the newest step it reported."""
 
-    def __init__(self, ep: str, run: str) -> None:
+    def __init__(self, ep: str, run: str, run_dir=None) -> None:
         self.step = -1
-        self.bus = connect(ep)
+        self.bus = open_bus(ep, run_dir, "observer", 60)  # as the run's observer (access control)
         self.bus.subscribe(keys.world_status(run), self._on)
 
     def _on(self, _k: str, payload: bytes) -> None:
@@ -68,8 +68,9 @@ def test_a_silent_robot_is_suspended_and_taken_back_and_a_bad_step_poisons_nobod
     session up), then answers: it is suspended once, after [clock] suspend_after_s, and taken back
     once; robot 1 gets a forged view of step 10^9 and answers every real view anyway."""
     ep = f"tcp/127.0.0.1:{free_port()}"
+    # Without access control: the test plays a hung robot 3 and forges a world's view to robot 1.
     run = run_factory(cfg_text("silent", 4, 1500, extra="[clock]\nsuspend_after_s = 1.0\n"), "silent",
-                      "--listen", ep, "--agents", "0-2")
+                      "--listen", ep, "--agents", "0-2", "--set", "zenoh.auth=false")
     fake = connect(ep)
     answering = threading.Event()
 
@@ -113,7 +114,7 @@ def test_a_frozen_robot_costs_little_and_rejoins_and_a_killed_one_restarts(run_f
     the kill with its code, restarts robot 1, and the world counts it live again."""
     ep = f"tcp/127.0.0.1:{free_port()}"
     run = run_factory(cfg_text("freeze", 4, 100000), "freeze", "--listen", ep)
-    watch = StepWatch(ep, "freeze")
+    watch = StepWatch(ep, "freeze", run.out)
     try:
         run.processes(timeout=60)
         watch.wait(200)
@@ -188,7 +189,7 @@ def test_a_dead_router_stops_the_run_with_its_own_exit_code(run_factory):
     ep = f"tcp/127.0.0.1:{free_port()}"
     run = run_factory(cfg_text("norouter", 3, 50000), "norouter", "--listen", ep)
     info = run.processes(timeout=60)
-    wait_for_step(ep, "norouter", 150)
+    wait_for_step(ep, "norouter", 150, run_dir=run.out)
     os.kill(int(info["router"]), signal.SIGKILL)
     code = run.wait(120)
     out = run.output()
