@@ -276,7 +276,9 @@ class Launch:
                 self._exited_at[rid] = time.monotonic()
                 self._record("exit", rid, code=code)
                 how = f"was killed by signal {-code}" if code < 0 else f"exited with code {code}"
-                (log.info if code == 0 else log.warning)(
+                # A clean exit at the run's end is the normal case: said once, in the final summary.
+                at_end = code == 0 and self.step >= self.cfg.run.steps - 1
+                (log.debug if at_end else log.info if code == 0 else log.warning)(
                     "robot %d %s at step ~%d (see %s)", rid, how, self.step, self.logs / f"robot-{rid}.log")
             elif parts and parts[0] == "error":
                 log.error("template: %s", line.strip())
