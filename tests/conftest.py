@@ -33,6 +33,11 @@ SESSION_VAR = "FLOWFL_TEST_SESSION"
 ME = os.getpid()
 SESSION = str(ME)
 os.environ[SESSION_VAR] = SESSION  # before any test: every child, grandchild, daemon inherits it
+# A suite started in the background of a non-interactive shell (`cmd &`) inherits SIGINT
+# ignored, and so would every process it starts: the tests that stop a process with Ctrl-C
+# (SIGINT) would find it ignored. Restore the default, which children inherit.
+if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 #: How long a test's processes may take to end after it (children with --exit-with poll each 1 s).
 LEAK_GRACE_S = float(os.environ.get("FLOWFL_LEAK_GRACE_S", "10"))
 
