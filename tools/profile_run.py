@@ -87,6 +87,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--sample", type=int, default=3, help="how many robots to sample")
     ap.add_argument("--rate", type=int, default=200, help="py-spy samples per second")
     ap.add_argument("--out", type=Path, default=None, help="keep the raw stacks here")
+    ap.add_argument("--gil", action="store_true",
+                    help="only sample threads that hold the GIL (Python work, without waits py-spy counts as active)")
     args, extra = ap.parse_known_args(argv)
     spy = shutil.which("py-spy") or str(Path(sys.executable).with_name("py-spy"))
     if not Path(spy).exists():
@@ -112,7 +114,7 @@ def main(argv: list[str] | None = None) -> int:
         for rid in sorted(robots, key=int)[: args.sample]:
             targets[f"robot-{rid}"] = robots[rid]
         spies = {name: subprocess.Popen([spy, "record", "--pid", str(pid), "--duration", str(int(args.duration)),
-                                         "--rate", str(args.rate), "--format", "raw", "--nonblocking",
+                                         "--rate", str(args.rate), "--format", "raw", "--nonblocking", *(["--gil"] if args.gil else []),
                                          "--output", str(out / f"{name}.txt")],
                                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
                  for name, pid in targets.items()}
