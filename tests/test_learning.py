@@ -43,12 +43,21 @@ class Swarm:
         self.records = []
         self.step = 0
 
+    def live(self) -> list:
+        """The tiers stepped this step (all of them here)."""
+        return self.tiers
+
+    def pairs(self, t: int) -> set:
+        """This step's radio links."""
+        return self.links(t)
+
     def run(self, steps: int) -> None:
         for _ in range(steps):
             t = self.step
-            pairs = self.links(t)
+            pairs = self.pairs(t)
             nxt: list[list[Packet]] = [[] for _ in range(self.k)]
-            for i, tier in enumerate(self.tiers):
+            for tier in self.live():
+                i = tier.robot
                 nbs = tuple(Neighbour(j, 0.0, 0.0) for (a, j) in sorted(pairs) if a == i)
                 new = [sample(i, t)] if self.every[i] and t % self.every[i] == 0 else []
                 out = tier.on_step(View(t, i, (0.0, 0.0, 0.0), nbs), self.inbox[i], new)

@@ -42,29 +42,11 @@ class FaultySwarm(Swarm):
                                        np.zeros(SIZE, np.float32))
         self.down.discard(i)
 
-    def run(self, steps: int) -> None:
-        for _ in range(steps):
-            self._step_some([t for t in self.tiers if t.robot not in self.down])
+    def live(self) -> list:
+        return [t for t in self.tiers if t.robot not in self.down]
 
-    def _step_some(self, live) -> None:
-        t = self.step
-        pairs = {(a, b) for (a, b) in self.links(t) if a not in self.down and b not in self.down}
-        nxt = [[] for _ in range(self.k)]
-        from test_learning import sample
-
-        from flowfl.wire.messages import Neighbour, Packet, View
-
-        for tier in live:
-            i = tier.robot
-            nbs = tuple(Neighbour(j, 0.0, 0.0) for (a, j) in sorted(pairs) if a == i)
-            new = [sample(i, t)] if self.every[i] and t % self.every[i] == 0 else []
-            out = tier.on_step(View(t, i, (0.0, 0.0, 0.0), nbs), self.inbox[i], new)
-            for (a, j) in pairs:
-                if a == i:
-                    nxt[j].extend(Packet(i, b) for b in out.radio)
-            self.records.extend(tier.take_records())
-        self.inbox = nxt
-        self.step += 1
+    def pairs(self, t: int) -> set:
+        return {(a, b) for (a, b) in self.links(t) if a not in self.down and b not in self.down}
 
 
 def live_tiers(sw: FaultySwarm):
