@@ -173,6 +173,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--q-f", type=float, help="quorum fraction q_F (default: the run's)")
     p.add_argument("--quota", type=int, help="sample quota (default: the run's)")
     p.add_argument("--model", help="forecaster: paper or delta (default: the run's)")
+    p.add_argument("--set", action="append", default=[], metavar="learning.FIELD=VALUE",
+                   help="override another [learning] field, e.g. learning.lr=0.003 (repeatable)")
     p.add_argument("--out", type=Path, help="output directory (default RUN_DIR/replays/<settings>)")
     p.add_argument("--no-progress", action="store_true")
 
@@ -210,6 +212,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--report-dir", type=Path, help="reports go to REPORT_DIR/NAME (default reports)")
     p.add_argument("--steps", type=int, help="steps of datasets recorded now (default the compose file's 50,000)")
     p.add_argument("--no-record", action="store_true", help="never record a missing dataset")
+    p.add_argument("--set", action="append", default=[], metavar="learning.FIELD=VALUE",
+                   help="replay every cell with this [learning] override, e.g. learning.lr_decay_rounds=20 "
+                        "(repeatable; give the sweep its own --name: cells of another name's settings are reused)")
     p.add_argument("--report-only", action="store_true",
                    help="run nothing: write the report of what the cells hold now")
 
@@ -364,7 +369,7 @@ def _dispatch(args: argparse.Namespace) -> int:
 
         flog.setup("replay", args.log_level)
         return replay.main(str(args.run_dir), str(args.out) if args.out else None, args.mode, args.q_f,
-                           args.quota, args.model, progress=not args.no_progress)
+                           args.quota, args.model, progress=not args.no_progress, sets=args.set)
     if args.cmd == "evaluate":
         flog.setup("flowfl", args.log_level)
         from flowfl.eval import evaluate
@@ -384,7 +389,7 @@ def _dispatch(args: argparse.Namespace) -> int:
             raise FlowflError(f"--robots: expected comma-separated integers, got {args.robots!r}") from None
         return sweep.main(args.name, args.out, args.datasets, args.behaviors.split(","), robots,
                           sweep.parse_settings(args.settings), args.models.split(","), args.steps,
-                          not args.no_record, args.report_dir, report_only=args.report_only)
+                          not args.no_record, args.report_dir, report_only=args.report_only, sets=args.set)
     if args.cmd == "dataset":
         from flowfl import rundir
         from flowfl.core import dataset

@@ -142,6 +142,14 @@ class LearningSection:
     """Minibatch size of local training."""
     batches_per_epoch: int = -1
     """-1: as many minibatch steps as training samples (the authors' scripts); 0: one pass; N: N steps."""
+    keep_samples: int = 0
+    """0: a learner forgets its samples once it trained on them (the paper); N > 0: it keeps its
+    newest N trained-on samples and trains each round on them plus its new quota (a local replay
+    memory: the data never leaves the robot, the model sees it in more than one round)."""
+    lr_decay_rounds: int = 0
+    """0: a constant learning rate (the paper); tau > 0: round r trains at lr * tau / (tau + r - 1),
+    so late rounds move the shared model less and the final model is less the noise of its last
+    few learners (the centralized baseline decays per epoch the same way)."""
     epoch_steps: int = 5
     """Control steps a local epoch is accounted for: a learner shares its weights this many steps
     after it saw the quorum (lockstep; in realtime mode it shares when training is done)."""
@@ -403,6 +411,10 @@ def _validate(cfg: Config, origin: _Origins) -> None:
         raise bad("learning", "batch_size", "expected >= 1")
     if lc.batches_per_epoch < -1:
         raise bad("learning", "batches_per_epoch", "expected -1, 0 or a count")
+    if lc.keep_samples < 0:
+        raise bad("learning", "keep_samples", "expected 0 (forget after training) or a sample count")
+    if lc.lr_decay_rounds < 0:
+        raise bad("learning", "lr_decay_rounds", "expected 0 (constant) or a number of rounds")
     if lc.epoch_steps < 1:
         raise bad("learning", "epoch_steps", "expected >= 1")
     if lc.share_timeout_steps < 1:

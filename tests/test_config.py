@@ -91,3 +91,11 @@ def test_an_error_about_an_override_names_the_override_not_the_file(tmp_path):
     bad = write(tmp_path, "[radio]\nloss = 2.0\n")
     with pytest.raises(ConfigError, match=rf"^{bad}: \[radio\] loss"):
         config.load(bad, ["radio.delay_steps=1"])
+
+
+def test_negative_lr_decay_is_refused() -> None:
+    from flowfl.config import from_dict
+    from flowfl.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="lr_decay_rounds"):
+        from_dict({"learning": {"lr_decay_rounds": -1}}, "t.toml")

@@ -22,17 +22,20 @@ def sample(robot: int, t: int) -> Sample:
 class Swarm:
     """K tiers; robot i gets a sample every `every[i]` steps (0: never); links given per step."""
 
-    def __init__(self, k: int, links, quota=3, q_f=0.5, epoch_steps=2, every=None, train=None):
+    def __init__(self, k: int, links, quota=3, q_f=0.5, epoch_steps=2, every=None, train=None, keep=0):
         self.k = k
         self.links = links  # step -> set of (i, j) ordered pairs
         cfg = LearningSection(mode="flowfl", quota=quota, q_f=q_f, epoch_steps=epoch_steps,
-                              share_timeout_steps=10_000)
+                              share_timeout_steps=10_000, keep_samples=keep)
         self.every = every or [1 + i % 3 for i in range(k)]
         self.trained: list[tuple[int, int, np.ndarray, int]] = []  # (robot, round seed, base, n)
+
+        self.batches: list[tuple[int, int, list[Sample]]] = []  # (robot, round seed, samples)
 
         def make_train(rid):
             def fake(base, samples, seed):
                 self.trained.append((rid, seed, base.copy(), len(samples)))
+                self.batches.append((rid, seed, list(samples)))
                 return (base + (rid + 1)).astype(np.float32), 1.0 / seed
             return fake
 
@@ -96,6 +99,25 @@ def test_rounds_complete_and_every_replica_agrees():
     for rec in sw.records:
         if rec.role == LEARNER:
             assert rec.step_ready <= rec.step_quorum_seen <= rec.step_shared <= rec.step_done
+
+
+@pytest.mark.parametrize("keep", [0, 4])
+def test_a_learner_forgets_its_samples_or_keeps_the_newest(keep):
+    """keep 0 (the paper): every sample is trained on in one round only; keep N: each round
+    trains on the new quota plus the newest N samples of the rounds before, never on more."""
+    sw = Swarm(4, full(4), quota=3, q_f=0.5, keep=keep)
+    sw.run(200)
+    for rid in range(4):
+        mine = [b for (r, _s, b) in sw.batches if r == rid]
+        assert len(mine) >= 3, f"robot {rid} learned in {len(mine)} rounds only"
+        seen: list = []
+        for batch in mine:
+            starts = [s.start for s in batch]
+            old = [t for t in starts if t in {s.start for s in seen}]
+            fresh = [t for t in starts if t not in old]
+            assert len(fresh) >= 3, "every round trains on a new quota"
+            assert old == [s.start for s in seen][-keep:] if keep else not old
+            seen.extend(batch[len(old):])
 
 
 def codec_digest(w):

@@ -119,3 +119,27 @@ def test_test_period_samples_are_refused() -> None:
     assert epoch.run(base, [*samples, edge], 1).n_train == 9
     free = training.LocalEpoch(training.Recipe.of(cfg.learning), 0)  # no guard: the caller filters
     assert free.run(base, [*samples, late], 1).n_train == 9
+
+
+def test_lr_decay_is_a_function_of_the_round_only() -> None:
+    constant = training.Recipe(lr=0.002)
+    assert [constant.lr_at(r) for r in (1, 2, 50)] == [0.002] * 3
+    decay = training.Recipe(lr=0.002, lr_decay_rounds=10)
+    assert decay.lr_at(1) == 0.002
+    assert decay.lr_at(11) == pytest.approx(0.001)  # halved after tau rounds
+    assert decay.lr_at(21) == pytest.approx(0.002 / 3)
+    rates = [decay.lr_at(r) for r in range(1, 200)]
+    assert all(a > b for a, b in zip(rates, rates[1:]))
+    assert training.Recipe.of(Config().replace("learning", lr_decay_rounds=10).learning).lr_decay_rounds == 10
+
+
+def test_a_decayed_round_trains_at_its_rate() -> None:
+    """Round r of a decaying recipe gives the bits of a constant recipe at lr_at(r)."""
+    samples = _line_samples(25, seed=5)
+    base = model.initial_weights(7, kind="delta")
+    decayed = training.make_train(2, _cfg("delta").replace("learning", lr_decay_rounds=4)).run(base, samples, 9)
+    cfg = _cfg("delta").replace("learning", lr=0.001 * 4 / (4 + 9 - 1))
+    plain = training.make_train(2, cfg).run(base, samples, 9)
+    assert decayed.weights.tobytes() == plain.weights.tobytes()
+    undecayed = training.make_train(2, _cfg("delta")).run(base, samples, 9)
+    assert np.abs(decayed.weights - base).sum() < np.abs(undecayed.weights - base).sum()

@@ -377,11 +377,12 @@ class Trainer:
 
     def train_epoch(
         self, weights_flat: np.ndarray, train_X: np.ndarray, train_Y: np.ndarray, epoch_seed: int,
-        steps: int | None = None,
+        steps: int | None = None, lr: float | None = None,
     ) -> tuple[np.ndarray, float]:
         """Train one local epoch from `weights_flat`; return the new flat weights and the loss.
 
-        `steps` overrides the Trainer's minibatch steps for this epoch (None keeps it).
+        `steps` overrides the Trainer's minibatch steps for this epoch (None keeps it), `lr` its
+        learning rate (None keeps it).
 
         The loss is the sample-weighted mean of the minibatch MSEs seen during the epoch (in
         training mode, with dropout), as Keras reports it. Raise ValueError on empty data.
@@ -409,7 +410,7 @@ class Trainer:
                 p.grad = None
             loss = F.mse_loss(self.model(xb, generator=generator), yb)
             loss.backward()
-            _rmsprop_step(params, square_avg, self.lr)
+            _rmsprop_step(params, square_avg, self.lr if lr is None else lr)
             losses.append(loss.detach())
             sizes.append(len(idx))
         total, seen = 0.0, 0

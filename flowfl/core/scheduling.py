@@ -16,7 +16,8 @@ the control loop never waits for it except where lockstep accounting says it mus
   is complete here -> LEARNING; the robot is a learner of that round.
 - LEARNING: start from the round's base model (Flow-FL: FedAvg of the previous round's updates
   in the replica, round 1 from the common seeded weights; FL: the global model the server sent),
-  train one local epoch on the samples held (`flowfl.core.training`), forget them. In lockstep
+  train one local epoch on the samples held (`flowfl.core.training`), forget them (or keep the
+  newest `keep_samples` of them for later rounds, besides the next quota). In lockstep
   mode the epoch is accounted `epoch_steps` control steps, so that a seeded run repeats exactly;
   in realtime mode the update is shared as soon as training is done -> SHARING.
 - SHARING: put the update (weights, sample count, validation loss) on the board; wait until the
@@ -249,6 +250,8 @@ class RoundScheduler:
         self.round = 1  # the round being worked on, or the next one to mark ready for
         self.completed = 0
         self.samples: list[Sample] = []
+        self.kept: list[Sample] = []
+        """Samples trained on before and kept for later rounds (`[learning] keep_samples`), oldest first."""
         self.withheld = 0
         """Test-period samples seen and not kept."""
         self.rounds: dict[int, _Round] = {}
@@ -407,7 +410,9 @@ class RoundScheduler:
                 if base is None:
                     base = self.global_weights if r > 1 else self.initial
                 self.global_weights = base
-                batch, self.samples = self.samples, []
+                batch, self.samples = self.kept + self.samples, []
+                keep = self.cfg.keep_samples
+                self.kept = batch[-keep:] if keep > 0 else []
                 info.n_samples = len(batch)
                 seed = r
                 self._job = self.submit(lambda: self.train(base, batch, seed))

@@ -2,7 +2,7 @@
 
 A learner holding samples and a round's base weights: splits its samples in time (the first
 80% train, the last 20% validate, `model.split`), trains one local epoch of RMSProp from the
-base weights (`model.Trainer`), and reports the new weights and the validation MSE. Robots in
+base weights (`model.Trainer`) at the round's learning rate (`Recipe.lr_at`), and reports the new weights and the validation MSE. Robots in
 Flow-FL and FL mode, the FL server's learners, the centralized baseline
 (`flowfl.eval.centralized`) and replay all call this module, so the same inputs give
 bit-identical weights in any process.
@@ -61,11 +61,27 @@ class Recipe:
     batch_size: int = model.BATCH_SIZE
     batches_per_epoch: int = -1
     """The `[learning] batches_per_epoch` rule (`batch_steps`)."""
+    lr_decay_rounds: int = 0
+    """`[learning] lr_decay_rounds` (`lr_at`): 0 keeps the learning rate constant."""
 
     @classmethod
     def of(cls, lc: LearningSection) -> Recipe:
         """The recipe a run's `[learning]` section configures."""
-        return cls(lc.model, lc.hidden, lc.dropout, lc.lr, lc.batch_size, lc.batches_per_epoch)
+        return cls(lc.model, lc.hidden, lc.dropout, lc.lr, lc.batch_size, lc.batches_per_epoch, lc.lr_decay_rounds)
+
+    def lr_at(self, round_: int) -> float:
+        """The learning rate of round (or centralized epoch) `round_`, counted from 1.
+
+        Constant (`lr`) when `lr_decay_rounds` is 0, the paper's setting; else
+        lr * tau / (tau + round - 1) with tau = `lr_decay_rounds`: halved after tau rounds, a
+        third after 2 tau. A function of the round number only, so every learner of a round,
+        every replica, the server mode, replay and the centralized baseline (epoch = round) use
+        the same rate.
+        """
+        tau = self.lr_decay_rounds
+        if tau <= 0:
+            return self.lr
+        return self.lr * tau / (tau + max(round_, 1) - 1)
 
     def initial_weights(self, seed: int) -> np.ndarray:
         """The common initial weights drawn from `seed` (`[learning] seed`)."""
@@ -111,7 +127,8 @@ class LocalEpoch:
                     val_y: np.ndarray, epoch_seed: int) -> EpochResult:
         """One epoch on windows already cut and split (`model.windows`); the caller filtered them."""
         steps = batch_steps(self.recipe.batches_per_epoch, len(x))
-        weights, loss = self.trainer.train_epoch(base, x, y, epoch_seed, steps=steps)
+        weights, loss = self.trainer.train_epoch(base, x, y, epoch_seed, steps=steps,
+                                                 lr=self.recipe.lr_at(epoch_seed))
         return EpochResult(weights, loss, self.trainer.evaluate(weights, val_x, val_y), len(x), len(val_x))
 
     def __call__(self, base: np.ndarray, samples: list[Sample], epoch_seed: int) -> tuple[np.ndarray, float]:

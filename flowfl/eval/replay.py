@@ -28,14 +28,14 @@ import logging
 import sys
 import time
 from collections import defaultdict
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from flowfl import rundir
-from flowfl.config import Config, from_dict
+from flowfl.config import Config, apply_override, from_dict
 from flowfl.core.agreement import final_agreement
 from flowfl.core.radio import Radio
 from flowfl.core.scheduling import InlineJob, RoundScheduler, digest
@@ -114,6 +114,17 @@ def replay_config(cfg: Config, mode: str | None = None, q_f: float | None = None
         raise ConfigError("replay settings: [learning] mode: a replay needs a learning mode (flowfl or fl); "
                           "the run did not learn: give --mode flowfl or --mode fl")
     return out
+
+
+def learning_overrides(sets: Sequence[str]) -> dict:
+    """`learning.field=value` strings as a {field: value} dict; ConfigError on another section."""
+    data: dict = {}
+    for item in sets:
+        sec, _ = apply_override(data, item, f"--set {item}")
+        if sec != "learning":
+            raise ConfigError(f"--set {item}: a replay replays the recorded world; only [learning] fields "
+                              "can be changed (e.g. --set learning.lr=0.003)")
+    return data.get("learning", {})
 
 
 @dataclass(frozen=True)
@@ -399,11 +410,15 @@ def default_out(run_dir: Path, cfg: Config) -> Path:
 
 
 def main(run_dir: str, out: str | None = None, mode: str | None = None, q_f: float | None = None,
-         quota: int | None = None, model: str | None = None, progress: bool = True) -> int:
-    """`flowfl replay`: replay RUN_DIR's learning with these settings; 0 on success, 2 on bad input."""
+         quota: int | None = None, model: str | None = None, progress: bool = True,
+         sets: Sequence[str] = ()) -> int:
+    """`flowfl replay`: replay RUN_DIR's learning with these settings; 0 on success, 2 on bad input.
+
+    `sets`: `learning.field=value` overrides of the other [learning] fields (lr, hidden, ...).
+    """
     try:
         rec = load_recording(run_dir)
-        cfg = replay_config(rec.cfg, mode, q_f, quota, model)
+        cfg = replay_config(rec.cfg, mode, q_f, quota, model, learning_overrides(sets))
     except (RunDirError, ConfigError) as exc:
         log.error("%s", exc)
         return 2

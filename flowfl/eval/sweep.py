@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from flowfl import rundir
-from flowfl.errors import FlowflError, RunDirError
+from flowfl.errors import ConfigError, FlowflError, RunDirError
 from flowfl.eval import paper
 
 log = logging.getLogger("flowfl.sweep")
@@ -72,6 +72,8 @@ class Plan:
     steps: int | None = None
     """Record missing datasets with this many steps (default: the compose file's 50,000)."""
     record: bool = True
+    sets: Sequence[str] = ()
+    """`learning.field=value` overrides every replay (and so the centralized baseline) runs with."""
     cells: list[Cell] = field(default_factory=list)
 
     def __post_init__(self) -> None:
@@ -183,7 +185,8 @@ class Runner:
                     d = plan.cell_dir(c, mode)
                     return (f"{c.dataset}/{c.name(mode)} replay", [d / "replay.json"],
                             _flowfl("replay", str(ds), "--mode", mode, "--q-f", f"{c.q_f:g}", "--quota",
-                                    str(c.quota), "--model", c.model, "--out", str(d)))
+                                    str(c.quota), "--model", c.model, "--out", str(d),
+                                    *(a for item in plan.sets for a in ("--set", item))))
 
                 def evaluate(c: Cell, mode: str) -> tuple[str, list[Path], list[str]]:
                     d = plan.cell_dir(c, mode)
@@ -238,10 +241,15 @@ def _compose(cell: Cell) -> Path:
 
 def main(name: str, out: Path | None, datasets: Path | None, behaviors: Sequence[str], robots: Sequence[int],
          settings: Sequence[tuple[float, int]], models: Sequence[str], steps: int | None, record: bool,
-         report_dir: Path | None, report_only: bool = False) -> int:
+         report_dir: Path | None, report_only: bool = False, sets: Sequence[str] = ()) -> int:
     """`flowfl sweep`: run (or resume) the grid, then write reports/<name>/report.md."""
     from flowfl.eval import report
+    from flowfl.eval.replay import learning_overrides
 
+    try:
+        learning_overrides(sets)
+    except ConfigError as exc:
+        raise FlowflError(str(exc)) from None
     for b in behaviors:
         if b not in BEHAVIORS:
             raise FlowflError(f"--behaviors: unknown behaviour {b!r}: expected some of {', '.join(BEHAVIORS)}")
@@ -252,7 +260,8 @@ def main(name: str, out: Path | None, datasets: Path | None, behaviors: Sequence
         raise FlowflError(f"--datasets {datasets}: not a directory (it holds the datasets, DIR/<behavior>-<K>)")
     root = Path.cwd()
     plan = Plan(out=out or root / "runs" / "sweeps" / name, datasets=datasets or root / "runs" / "datasets",
-                behaviors=behaviors, robots=robots, settings=settings, models=models, steps=steps, record=record)
+                behaviors=behaviors, robots=robots, settings=settings, models=models, steps=steps, record=record,
+                sets=tuple(sets))
     plan.out.mkdir(parents=True, exist_ok=True)
     code = 0 if report_only else Runner(plan).run()
     dest = (report_dir or root / "reports") / name
