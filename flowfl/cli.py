@@ -213,6 +213,25 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--report-only", action="store_true",
                    help="run nothing: write the report of what the cells hold now")
 
+    p = sub.add_parser("bench", help="benchmark whole runs: speed, start-up, CPU and memory per process, "
+                                     "Zenoh messages and bytes per step, local epochs, barrier times")
+    p.add_argument("--robots", default="15,60", help="comma-separated K values (default 15,60)")
+    p.add_argument("--steps", type=int, default=1500, help="lockstep steps per run (default 1500)")
+    p.add_argument("--behavior", default="avoidance", help="runs compose/BEHAVIOR-K.toml (default avoidance)")
+    p.add_argument("--mode", choices=("flowfl", "fl", "none"), default="flowfl",
+                   help="learning mode (default flowfl; none: the backbone alone)")
+    p.add_argument("--quota", type=int, default=20, help="sample quota (default 20)")
+    p.add_argument("--q-f", type=float, default=0.2, help="quorum fraction q_F (default 0.2)")
+    p.add_argument("--set", action="append", default=[], metavar="SECTION.FIELD=VALUE",
+                   help="more config overrides for `flowfl up` (repeatable)")
+    p.add_argument("--json", type=Path, metavar="FILE", help="also write the figures to FILE as JSON")
+    p.add_argument("--keep", action="store_true", help="keep the run directories")
+    p.add_argument("--scratch", type=Path, metavar="DIR", help="where run directories go (default a temp dir)")
+    p.add_argument("--timeout", type=float, default=1800.0, help="seconds before a run is stopped (default 1800)")
+    p.add_argument("--mem-samples", type=int, default=10,
+                   help="memory rounds per run, evenly spaced over the steps (default 10)")
+    p.add_argument("--no-progress", action="store_true")
+
     p = sub.add_parser("dataset", help="federated dataset tools")
     dsub = p.add_subparsers(dest="dataset_cmd", required=True)
     s = dsub.add_parser("stats", help="print the paper's Table II for a run directory")
@@ -385,6 +404,19 @@ def _dispatch(args: argparse.Namespace) -> int:
         return sweep.main(args.name, args.out, args.datasets, args.behaviors.split(","), robots,
                           sweep.parse_settings(args.settings), args.models.split(","), args.steps,
                           not args.no_record, args.report_dir, report_only=args.report_only)
+    if args.cmd == "bench":
+        from flowfl.procs import bench
+
+        try:
+            ks = [int(x) for x in args.robots.split(",") if x.strip()]
+        except ValueError:
+            raise FlowflError(f"--robots: expected comma-separated integers, got {args.robots!r}") from None
+        passthrough = bench.learning_overrides(args.mode, args.quota, args.q_f)
+        for item in args.set:
+            passthrough += ["--set", item]
+        opts = bench.Options(steps=args.steps, behavior=args.behavior, timeout=args.timeout,
+                             mem_samples=args.mem_samples)
+        return bench.bench(ks, opts, passthrough, args.json, args.scratch, args.keep, not args.no_progress)
     if args.cmd == "dataset":
         from flowfl import rundir
         from flowfl.core import dataset
