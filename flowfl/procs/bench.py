@@ -380,8 +380,9 @@ def run_one(args: argparse.Namespace, k: int, passthrough: list[str], scratch: P
     bench_cpu0 = resource.getrusage(resource.RUSAGE_SELF)
 
     t0 = time.monotonic()
-    wall0 = time.time()
     with open(launcher_log, "wb") as lf:
+        # The launch's wall-clock instant, on the clock that stamps the run's files and logs.
+        wall0 = os.fstat(lf.fileno()).st_mtime
         launcher = subprocess.Popen(cmd, cwd=ROOT, stdout=lf, stderr=subprocess.STDOUT)
     watch = StatusWatch(endpoint, run_name, k, t0, out) if not args.no_status else None
     procs: dict[int, Proc] = {}
@@ -886,7 +887,8 @@ def format_measure(m: dict) -> str:
                     f"over {tcp['steps']} steps)" if tcp else z.get("router_tcp_note", "")))
     lines.append(f"radio per step: {z['radio_broadcasts_per_step']:.2f} broadcasts, "
                  f"{z['radio_deliveries_per_step']:.2f} deliveries, {z['radio_bytes_sent_per_step'] / 1024:.1f} KiB "
-                 f"sent, {z['radio_bytes_received_per_step'] / 1024:.1f} KiB received by the robots")
+                 f"sent, {z['radio_bytes_received_per_step'] / 1024:.1f} KiB received by the robots (payload bytes per "
+                 f"packet; identical payloads in one view cross the router once)")
     ln = m["learning"]
     if ln is None:
         lines.append("learning: off")
