@@ -192,7 +192,9 @@ def test_robots_on_two_other_hosts_learn_as_on_one(hosts, tmp_path):
         if one.proc.poll() is None:
             one.kill()
 
-    # Each robot left its summary and model on its own host; gathered on W, they vote the final model.
+    # Each robot left its summary and model on its own host (the launcher says so); gathered on W,
+    # they vote the final model.
+    assert "robots 0-3 ran elsewhere" in (many / "launcher.out").read_text()
     agents = many / rundir.AGENTS
     agents.mkdir(exist_ok=True)
     for host, ids in HOSTS.items():

@@ -457,6 +457,17 @@ class Launch:
         return code if code is not None else -1
 
 
+def _ids(ids: list[int]) -> str:
+    """[0, 1, 2, 5] -> '0-2,5'."""
+    parts: list[str] = []
+    for i in sorted(ids):
+        if parts and parts[-1].rpartition("-")[2] == str(i - 1):
+            parts[-1] = f"{parts[-1].partition('-')[0]}-{i}"
+        else:
+            parts.append(str(i))
+    return ",".join(parts)
+
+
 def _pid_alive(pid: int) -> bool:
     try:
         os.kill(pid, 0)
@@ -529,11 +540,23 @@ def kill(out: Path, rid: int, sig: str = "KILL", restart_after_s: float | None =
     return 0
 
 
-def write_final_model(out: Path) -> Path | None:
-    """Write the run's final model: the newest round's aggregate that most robots agree on."""
+def write_final_model(out: Path, elsewhere: list[int] | None = None) -> Path | None:
+    """Write the run's final model: the newest round's aggregate that most robots agree on.
+
+    `elsewhere`: robots this launcher did not start (on other hosts); their summaries are not
+    here unless copied in, so the vote is of the others' (said in the log).
+    """
+    if elsewhere:
+        have = [r for r in elsewhere if (out / rundir.agent_json(r)).exists()]
+        missing = [r for r in elsewhere if r not in have]
+        if missing:
+            log.info("robots %s ran elsewhere: their summaries and models stay on their hosts (agents/ under their "
+                     "--out); copy them into %s and vote the final model again (README \"Robots on other hosts\")",
+                     _ids(missing), out / rundir.AGENTS)
     vote = rundir.write_final_model(out)
     if vote is None:
-        log.warning("no final model: no robot left a learning summary with a model file")
+        (log.info if elsewhere else log.warning)("no final model: no robot left a learning summary with a model file"
+                                                 + (" here" if elsewhere else ""))
         return None
     for line in vote.refused:
         log.warning("final model vote: %s", line)
@@ -595,7 +618,7 @@ def up(
             world_code = launch.stop_all()
             launch.write_faults()
             if cfg.learning.mode == "flowfl":  # in mode fl the server wrote it
-                write_final_model(out)
+                write_final_model(out, sorted(set(range(cfg.run.robots)) - set(launch.agents)))
         finally:  # whatever failed above, the viewer's rerun child is stopped
             launch.close_viewer(stop, keep=sys.stdin.isatty())
             for s, h in old.items():
