@@ -27,7 +27,7 @@ def test_tcp_counters_read_the_kernel_counters_of_a_real_connection():
                     got += len(conn.recv(65536))
                 conn.sendall(b"y" * 777)
                 cli.recv(1000)
-                peer = "%s:%d" % cli.getsockname()
+                peer = "{}:{}".format(*cli.getsockname())
                 counters = bench.tcp_counters(port)
     if counters is None:
         pytest.skip("no `ss` (iproute2) here")

@@ -43,10 +43,22 @@ from pathlib import Path
 # The measuring code lives in flowfl.procs.bench (`flowfl bench` uses it too); these names stay
 # importable from here.
 from flowfl.procs.bench import (  # noqa: F401
-    CLK_TCK, KIND_ORDER, MEM_FROM_FRACTION, ROOT, Proc, Result, StatusWatch, _log_time, free_port,
-    meminfo_total_gib, read_rollup, read_stat, report, run_one, summary,
+    CLK_TCK,
+    KIND_ORDER,
+    MEM_FROM_FRACTION,
+    ROOT,
+    Proc,
+    Result,
+    StatusWatch,
+    _log_time,
+    free_port,
+    meminfo_total_gib,
+    read_rollup,
+    read_stat,
+    report,
+    run_one,
+    summary,
 )
-
 
 # ---------------------------------------------------------------------------- main
 
