@@ -168,7 +168,7 @@ COMPOSE = Path(__file__).resolve().parents[1] / "compose"
 
 def test_every_compose_file_turns_line_of_sight_on() -> None:
     files = sorted(COMPOSE.glob("*.toml"))
-    assert len(files) == 10  # the eight datasets, smoke and faults
+    assert len(files) == 11  # the eight datasets, smoke, faults and multihost
     for f in files:
         assert config.load(f).sensing.line_of_sight, f.name
     assert not config.Config().sensing.line_of_sight  # code default: off

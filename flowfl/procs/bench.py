@@ -346,7 +346,7 @@ def _log_time(hms: tuple[str, str, str, str], launch_wall: float) -> float:
     return t.timestamp() - launch_wall
 
 
-def run_one(args: argparse.Namespace, k: int, passthrough: list[str], scratch: Path,
+def run_one(args: Options | argparse.Namespace, k: int, passthrough: list[str], scratch: Path,
             progress: Callable[[int, dict], None] | None = None) -> Result:
     """Run `flowfl up` with K = `k` robots and watch it (`progress(k, status)` on each new status)."""
     compose = ROOT / "compose" / f"{args.behavior}-{k}.toml"
