@@ -36,6 +36,48 @@ def preload(modules=PRELOAD) -> None:
             pass
 
 
+def warm_up(run_toml: Path) -> None:
+    """Run one local epoch and one evaluation of the run's model kind, so that the children share the result.
+
+    torch initialises much lazily on the first forward, backward and optimiser step (its
+    dispatcher tables, autograd's engine, kernel caches, the allocator's first blocks); done
+    here once, those pages are shared copy-on-write by every robot instead of being made again
+    in each of them. The epoch's model and data are thrown away: nothing of it reaches a robot's
+    learning (a robot builds its own trainer, seeds its own streams).
+    """
+    from flowfl import config
+
+    try:
+        cfg = config.load(run_toml)
+    except Exception:  # the children load it again and say what is wrong
+        return
+    if cfg.learning.mode == "none":
+        return
+    import numpy as np
+
+    from flowfl.core import model, training
+
+    recipe = training.Recipe.of(cfg.learning)
+    epoch = training.LocalEpoch(recipe, seed=0)
+    rng = np.random.default_rng(0)
+    n = 2 * recipe.batch_size
+    x = rng.normal(size=(n, model.OBSERVED, 2)).astype(np.float32)
+    y = rng.normal(size=(n, model.PREDICTED, 2)).astype(np.float32)
+    epoch.run_windows(recipe.initial_weights(0), x, y, x[:4], y[:4], 0)
+
+
+def freeze_heap() -> None:
+    """Move every object made so far out of the garbage collector's reach (`gc.freeze`).
+
+    A collection in a child would otherwise walk (and so write to) the template's objects and
+    un-share their pages; frozen, they stay shared for the child's whole life.
+    """
+    import gc
+
+    gc.collect()
+    gc.freeze()
+
+
 def _child(rid: int, connect: str, run_toml: Path, out: Path, log_dir: Path, creds_dir: Path | None) -> int:
     os.setsid()
     for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGCHLD):
@@ -62,6 +104,8 @@ def _child(rid: int, connect: str, run_toml: Path, out: Path, log_dir: Path, cre
 def serve(connect: str, run_toml: Path, out: Path, log_dir: Path, creds_dir: Path | None = None) -> int:
     """Read spawn requests on stdin until it closes; report pids and exits on stdout."""
     preload()
+    warm_up(run_toml)
+    freeze_heap()
     children: dict[int, int] = {}  # pid -> robot id
 
     def say(line: str) -> None:
