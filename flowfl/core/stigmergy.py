@@ -299,6 +299,20 @@ class Stigmergy:
             self._on_conflict_lost(key, local, winner)
         return True
 
+    def receive_known(self, key: str, entry: Entry) -> bool:
+        """Take a `Put` of `entry` under `key` again, if the replica holds exactly that entry.
+
+        A received `Put` equal to the local entry changes nothing and answers nothing (see
+        `receive`); a caller that remembers an entry it already took in (a flood brings the same
+        one from every neighbour) skips decoding and validating it again. Return False, doing
+        nothing, when the local entry is another one: the caller then uses `receive`.
+        """
+        local = self._entries.get(key)
+        if local is None or (local is not entry and local != entry):
+            return False
+        self._received += 1
+        return True
+
     def outgoing(self) -> list[Message]:
         """Drain the outgoing queue: one message per key, ordered by key."""
         messages = [self._queue[k] for k in sorted(self._queue)]

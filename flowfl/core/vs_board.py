@@ -81,6 +81,8 @@ ANNOUNCE_PERIOD = 50
 RECENT_ROUNDS = 3
 #: The key of a rejoin request (a `Query` no replica stores: the board answers it).
 SYNC_KEY = "sync"
+#: Bytes of received `Put` payloads a board remembers, to skip decoding the ones it holds.
+KNOWN_BYTES = 2 * 1024 * 1024
 
 
 class StigmergyBoard:
@@ -120,6 +122,9 @@ class StigmergyBoard:
         """round -> (weights stamp, model) of `aggregate_round`."""
         self._sync_asked = False
         self._invalid_before: dict[str, int] = {}
+        self._known: dict[bytes, tuple[str, Entry]] = {}
+        """Payload -> (key, entry) of received `Put`s whose entry the replica took in (oldest first)."""
+        self._known_bytes = 0
 
     def reset(self) -> None:
         """Empty the replica (a robot that rejoins after a restart or a gap); counters are kept."""
@@ -137,20 +142,29 @@ class StigmergyBoard:
     def receive(self, step: Step, view: View, inbox: list[Packet], completed: int) -> None:
         if inbox:
             seen: set[bytes] = set()
+            known = self._known
             for p in inbox:
-                if p.payload in seen:
+                payload = p.payload
+                if payload in seen:
                     continue  # the same entry from another neighbour: receiving it again is a no-op
-                seen.add(p.payload)
+                seen.add(payload)
+                held = known.get(payload)
+                if held is not None and self.vs.receive_known(*held):
+                    continue  # flooded again: an entry this replica holds, already checked
                 try:
-                    msg = self.decode(p.payload)
+                    msg = self.decode(payload)
                 except MessageError as exc:
                     self.malformed += 1
                     log.warning("dropped a malformed stigmergy payload from robot %d: %s", p.sender, exc)
                     continue
-                if type(msg) is Query and msg.key == SYNC_KEY:
-                    self._sync_asked = True
+                if type(msg) is Query:
+                    if msg.key == SYNC_KEY:
+                        self._sync_asked = True
+                        continue
+                    self.vs.receive(msg)
                     continue
                 self.vs.receive(msg)
+                self._remember(payload, msg)
         if view.neighbours is self._neighbour_views:
             neighbours = self._neighbours
         else:
@@ -164,6 +178,20 @@ class StigmergyBoard:
                     self.vs.announce(barrier_prefix(r))
                     self.vs.announce(drop_prefix(r))
         self._neighbours = neighbours
+
+    def _remember(self, payload: bytes, msg: object) -> None:
+        """Remember a received `Put` whose entry the replica now holds (the oldest go past `KNOWN_BYTES`)."""
+        if type(msg) is not Put or payload in self._known:
+            return
+        held = self.vs.peek(msg.key)
+        if held is None or held.timestamp != msg.timestamp or held.writer != msg.writer or held.value != msg.value:
+            return  # refused, or older than what is held: decoded and answered again next time
+        self._known[payload] = (msg.key, held)
+        self._known_bytes += len(payload)
+        while self._known_bytes > KNOWN_BYTES:
+            oldest = next(iter(self._known))
+            del self._known[oldest]
+            self._known_bytes -= len(oldest)
 
     def outgoing(self, step: Step, completed: int) -> Outgoing:
         if self.syncing:
