@@ -160,7 +160,7 @@ def _encode_inbox(inbox) -> list:
 
 
 def _decode_inbox(v: Any) -> tuple[Packet, ...]:
-    return tuple(Packet(s, b) for s, b in _decode_grouped(v, "view.inbox", "sender"))
+    return tuple(map(Packet._make, _decode_grouped(v, "view.inbox", "sender")))
 
 
 def _encode_grouped(pairs) -> list:
@@ -175,19 +175,39 @@ def _encode_grouped(pairs) -> list:
 
 def _decode_grouped(v: Any, what: str, role: str) -> list[tuple[int, bytes]]:
     """The (robot id, payload) pairs of `_encode_grouped`, in their original order."""
-    slots: dict[int, tuple[int, bytes]] = {}
+    groups = _list(v, what)
     total = 0
-    for g in _list(v, what):
-        pos, ids, payload = _list(g, f"{what}[]", 3)
-        pos, ids, payload = _list(pos, f"{what}.positions"), _list(ids, f"{what}.{role}s"), _bytes(payload, f"{what}.payload")
+    for g in groups:
+        if type(g) is not list or len(g) != 3:
+            _list(g, f"{what}[]", 3)  # raises, naming what is wrong
+        pos, ids, payload = g
+        _list(pos, f"{what}.positions")
+        _list(ids, f"{what}.{role}s")
+        _bytes(payload, f"{what}.payload")
         if len(pos) != len(ids):
             raise MessageError(f"{what}: positions and {role}s differ in length")
         total += len(pos)
-        for i, s in zip(pos, ids, strict=True):
-            slots[_int(i, f"{what}.position")] = (_int(s, f"{what}.{role}"), payload)
-    if total != len(slots) or sorted(slots) != list(range(total)):
-        raise MessageError(f"{what}: positions are not 0..n-1 exactly once")
-    return [slots[i] for i in range(len(slots))]
+    out: list[Any] = [None] * total
+    for pos, ids, payload in groups:
+        for i, s in zip(pos, ids):
+            if type(i) is not int or not 0 <= i < total:
+                raise MessageError(f"{what}: positions are not 0..n-1 exactly once (got {i!r:.20})")
+            if type(s) is not int or s < 0:
+                _int(s, f"{what}.{role}")
+            if out[i] is not None:
+                raise MessageError(f"{what}: positions are not 0..n-1 exactly once")
+            out[i] = (s, payload)
+    return out
+
+
+def _check_floats(values: list, what: str) -> None:
+    """Raise MessageError unless every item is a finite int or float (not a bool)."""
+    for x in values:
+        if type(x) is float:
+            if x - x != 0.0:  # NaN or infinite
+                _float(x, what)
+        elif type(x) is not int:
+            _float(x, what)
 
 
 def decode_view(data: bytes) -> View:
@@ -195,25 +215,26 @@ def decode_view(data: bytes) -> View:
     _list(o, "view", 9)
     step = _int(o[1], "view.step")
     robot = _int(o[2], "view.robot")
-    pose = tuple(_float(x, "view.pose") for x in _list(o[3], "view.pose", 3))
+    pose_list = _list(o[3], "view.pose", 3)
+    _check_floats(pose_list, "view.pose")
+    pose = tuple(map(float, pose_list))
     nb = _list(o[4], "view.neighbours")
     if len(nb) % 3:
         raise MessageError("view.neighbours: length is not a multiple of 3")
-    neighbours = tuple(
-        Neighbour(
-            _int(nb[i], "neighbour.id"),
-            _float(nb[i + 1], "neighbour.x"),
-            _float(nb[i + 2], "neighbour.y"),
-        )
-        for i in range(0, len(nb), 3)
-    )
-    ids = [n.id for n in neighbours]
+    ids = nb[0::3]
+    for x in ids:
+        if type(x) is not int or x < 0:
+            _int(x, "neighbour.id")
+    xs, ys = nb[1::3], nb[2::3]
+    _check_floats(xs, "neighbour.x")
+    _check_floats(ys, "neighbour.y")
+    neighbours = tuple(map(Neighbour._make, zip(ids, map(float, xs), map(float, ys))))
     if len(set(ids)) != len(ids) or robot in ids:
         raise MessageError(f"view.neighbours: repeated ids or the robot itself in {ids}")
     so = _list(o[5], "view.sensors", 6)
-    prox = tuple(
-        _float(x, "sensors.proximity") for x in _list(so[0], "sensors.proximity", N_PROXIMITY)
-    )
+    prox_list = _list(so[0], "sensors.proximity", N_PROXIMITY)
+    _check_floats(prox_list, "sensors.proximity")
+    prox = tuple(map(float, prox_list))
     if not isinstance(so[3], bool) or not isinstance(so[4], bool):
         raise MessageError("view.sensors: on_nest and carrying must be booleans")
     sensors = Sensors(

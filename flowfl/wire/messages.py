@@ -18,6 +18,7 @@ payloads on it are the FL messages `FlReady`, `FlUpdate` (robot -> server), `FlS
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 
@@ -31,9 +32,10 @@ N_PROXIMITY = 8
 NO_ZONE, ZONE_AVOIDANCE, ZONE_FLOCKING, ZONE_FORAGING = -1, 0, 1, 2
 
 
-@dataclass(frozen=True)
-class Neighbour:
-    """A neighbour seen by range-and-bearing: its id and noisy position in the robot's frame."""
+class Neighbour(NamedTuple):
+    """A neighbour seen by range-and-bearing: its id and noisy position in the robot's frame.
+
+    A named tuple, as `Packet`: a robot decodes a dozen of them every step."""
 
     id: RobotId
     x: float
@@ -56,9 +58,11 @@ class Sensors:
     """Behaviour zone of the mixed arena the robot is in, or NO_ZONE."""
 
 
-@dataclass(frozen=True)
-class Packet:
-    """A radio packet as delivered: who broadcast it, and its opaque payload."""
+class Packet(NamedTuple):
+    """A radio packet as delivered: who broadcast it, and its opaque payload.
+
+    A named tuple (immutable, compared by value like the frozen messages): a robot's inbox
+    holds dozens per step, and a tuple is made several times faster than a frozen dataclass."""
 
     sender: RobotId
     payload: bytes
