@@ -202,3 +202,41 @@ def test_hop_diameter_matches_bfs(pos) -> None:
             frontier = nxt
         best = max(best, *dist.values())
     assert hop_diameter(pairs, range(k)) == best
+
+
+def _flooding_radio(seed: int) -> tuple[Radio, Radio, list[int]]:
+    """Two radios fed the same seeded traffic: a few payloads re-broadcast by many senders, with loss and delay."""
+    rng = np.random.default_rng(seed)
+    pos = rng.uniform(-2, 2, (12, 2))
+    pairs = in_range_pairs(pos, 1.5)
+    radios = [Radio(1.5, loss=0.2, delay_steps=1, rng=np.random.default_rng(seed)) for _ in range(2)]
+    pool = [bytes([i]) * n for i, n in enumerate((3, 40, 12_000, 7))]
+    for step in range(4):
+        for sender in range(12):
+            sent = [bytes(pool[j]) for j in rng.choice(len(pool), size=int(rng.integers(0, 4)))]
+            for radio in radios:
+                radio.send(step, sender, sent, pairs)  # equal payloads as distinct objects, as decoded
+    return radios[0], radios[1], list(range(12))
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_deliver_grouped_groups_exactly_what_deliver_delivers(seed) -> None:
+    from flowfl.wire import codec
+    from flowfl.wire.messages import Sensors
+
+    plain, grouped, robots = _flooding_radio(seed)
+    for step in range(1, 7):
+        packets, groups = plain.deliver(step), grouped.deliver_grouped(step)
+        assert sorted(groups) == sorted(packets)
+        for r in robots:
+            got = groups.get(r, [])
+            assert [g[2] for g in got] == list(dict.fromkeys(p.payload for p in packets.get(r, [])))
+            slots = {i: Packet(s, g[2]) for g in got for i, s in zip(g[0], g[1], strict=True)}
+            assert [slots[i] for i in range(len(slots))] == packets.get(r, [])
+            # The world's view bytes are the same whichever form the inbox comes in.
+            a = codec.encode_view_parts(step, r, (0.0, 0.0, 0.0), [], Sensors(), packets.get(r, ()), False)
+            b = codec.encode_view_parts(step, r, (0.0, 0.0, 0.0), [], Sensors(), (), False, grouped=got)
+            assert a == b
+        for g in (g for v in groups.values() for g in v):  # equal payloads are one object per step
+            assert all(h[2] is g[2] for v in groups.values() for h in v if h[2] == g[2])
+    assert plain.stats() == grouped.stats()

@@ -340,13 +340,13 @@ class World:
         sensors = self.sim.sensors()
         noise = self.noise_rng.normal(0.0, self.cfg.sensing.noise, (len(sense_pairs), 2))
         seen = neighbour_views(poses, sense_pairs, noise)
-        inbox = self.radio.deliver(step)
+        inbox = self.radio.deliver_grouped(step)
         down = self.relay.downlinks(step, self.members.live) if self.relay is not None and not stop else {}
         views = {}
         pose_list = poses.tolist()
         for i in sorted(self.members.live):
             views[i] = codec.encode_view_parts(step, i, pose_list[i], seen.get(i, []), sensors[i],
-                                               inbox.get(i, ()), stop, down.get(i, ()))
+                                               (), stop, down.get(i, ()), grouped=inbox.get(i, ()))
         return views
 
     def _collect(self, views: dict[int, bytes], tick_end: float | None) -> dict[int, list[Command]]:

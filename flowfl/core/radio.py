@@ -93,6 +93,9 @@ class RadioStats:
     """With a bandwidth: bytes waiting in the senders' queues."""
 
 
+#: One receiver's packets of a step grouped by identical payload: (positions, senders, payload) each.
+Grouped = list[tuple[list[int], list[RobotId], bytes]]
+
 #: One payload's surviving copies: (send step, sender, order sent, receivers, packet).
 _Copies = tuple[Step, RobotId, int, list[RobotId], Packet]
 
@@ -251,15 +254,48 @@ class Radio:
         self._links_step, self._links_key = step, pairs
         return self._links
 
+    def _pop_ready(self, step: Step) -> list[_Copies]:
+        """The copies due at `step` (and any overdue), ordered by (send step, sender id, order sent)."""
+        ready: list[_Copies] = []
+        for due in sorted(s for s in self._due if s <= step):
+            ready.extend(self._due.pop(due))
+        ready.sort(key=lambda e: (e[0], e[1], e[2]))
+        return ready
+
+    def deliver_grouped(self, step: Step) -> dict[RobotId, Grouped]:
+        """`deliver`, each receiver's packets grouped by identical payload, as a view carries them.
+
+        A receiver's groups are (positions in its packet order, senders, payload), ordered by
+        their first position: a flood brings the same entry from many neighbours, and each
+        payload is then handled once per receiver. Equal payloads are one bytes object (the
+        first one sent), across receivers too. The counters move exactly as with `deliver`.
+        """
+        canonical: dict[bytes, bytes] = {}
+        inbox: dict[RobotId, dict[int, tuple[list[int], list[RobotId], bytes]]] = {}
+        counts: dict[RobotId, int] = {}
+        for _s, sender, _seq, receivers, packet in self._pop_ready(step):
+            payload = canonical.setdefault(packet.payload, packet.payload)
+            ident = id(payload)
+            for r in receivers:
+                n = counts.get(r, 0)
+                counts[r] = n + 1
+                groups = inbox.get(r)
+                if groups is None:
+                    inbox[r] = groups = {}
+                group = groups.get(ident)
+                if group is None:
+                    groups[ident] = group = ([], [], payload)
+                group[0].append(n)
+                group[1].append(sender)
+            self._counts[self.classify(payload)]["delivered"] += len(receivers)
+        return {r: list(inbox[r].values()) for r in sorted(inbox)}
+
     def deliver(self, step: Step) -> dict[RobotId, list[Packet]]:
         """Pop the packets due at `step` (and any overdue), per receiver in ascending id order.
 
         Each receiver's packets are ordered by (send step, sender id, order sent).
         """
-        ready: list[_Copies] = []
-        for due in sorted(s for s in self._due if s <= step):
-            ready.extend(self._due.pop(due))
-        ready.sort(key=lambda e: (e[0], e[1], e[2]))
+        ready = self._pop_ready(step)
         inbox: dict[RobotId, list[Packet]] = defaultdict(list)
         for _s, _sender, _seq, receivers, packet in ready:
             for r in receivers:

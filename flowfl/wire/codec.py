@@ -130,9 +130,12 @@ def encode_view(v: View) -> bytes:
 
 
 def encode_view_parts(step: int, robot: int, pose, neighbours_flat: list, sensors: Sensors,
-                      inbox, stop: bool, downlink=()) -> bytes:
+                      inbox, stop: bool, downlink=(), grouped=None) -> bytes:
     """`encode_view` without building the View: neighbours as a flat [id, x, y, ...] list (the
-    world's hot path; `decode_view` reads both the same)."""
+    world's hot path; `decode_view` reads both the same).
+
+    `grouped`, if given, is the inbox already grouped by payload (`Radio.deliver_grouped`) and
+    `inbox` is ignored: the same bytes as the packets it groups."""
     s = sensors
     return _pack(
         [
@@ -142,7 +145,7 @@ def encode_view_parts(step: int, robot: int, pose, neighbours_flat: list, sensor
             list(pose),
             neighbours_flat,
             [list(s.proximity), s.light[0], s.light[1], s.on_nest, s.carrying, s.zone],
-            _encode_inbox(inbox),
+            _encode_inbox(inbox) if grouped is None else grouped,
             stop,
             list(downlink),
         ]
