@@ -202,3 +202,45 @@ def test_a_failed_epoch_shares_an_empty_update_and_the_round_goes_on():
     others = [(u.weights, u.n_samples) for j, u in ups.items() if j != 1]
     from flowfl.core.fedavg import fedavg
     assert sw.tiers[0].board.aggregate_round(1).tobytes() == fedavg(others).tobytes()
+
+
+def _run_line(steps: int):
+    sw = Swarm(6, line(6))
+    sw.run(steps)
+    return sw
+
+
+def test_a_bounded_replica_learns_exactly_what_an_unbounded_one_learns(monkeypatch):
+    """Pruning old rounds' weights changes no record, no model and no summary of a round."""
+    from flowfl.core import vs_board
+    from flowfl.core.barrier import WEIGHTS
+
+    monkeypatch.setattr(vs_board, "KEEP_ROUNDS", 10**9)
+    full_sw = _run_line(600)
+    monkeypatch.setattr(vs_board, "KEEP_ROUNDS", 4)
+    bounded = _run_line(600)
+    assert min(t.completed for t in bounded.tiers) >= 10  # enough rounds that most were pruned
+    assert bounded.records == full_sw.records
+    for a, b in zip(full_sw.tiers, bounded.tiers, strict=True):
+        assert a.summary()["final_digest"] == b.summary()["final_digest"]
+        assert a.summary()["rounds"] == b.summary()["rounds"]
+        assert b.summary()["pruned_rounds"] == b.completed - 4
+        assert a.rejoins == b.rejoins == 0
+        held = [k for k in b.board.vs.snapshot() if k.startswith(WEIGHTS)]
+        rounds_held = {int(k.split("/")[1]) for k in held}
+        assert min(rounds_held) > b.completed - 4, "weights of pruned rounds are still held"
+        assert len(held) < len([k for k in a.board.vs.snapshot() if k.startswith(WEIGHTS)])
+
+
+def test_a_robot_far_behind_the_rounds_it_hears_of_rejoins(monkeypatch):
+    """A replica that knows of a round more than KEEP_ROUNDS ahead of its own rejoins (syncs)."""
+    from flowfl.core import vs_board
+    from flowfl.core.barrier import barrier_key, READY
+    from flowfl.core.stigmergy import Put
+
+    monkeypatch.setattr(vs_board, "KEEP_ROUNDS", 3)
+    sw = Swarm(3, full(3))
+    tier = sw.tiers[0]
+    ahead = codec.encode_vs(Put(barrier_key(9, 1), READY, 1, 1))
+    tier.on_step(View(0, 0, (0.0, 0.0, 0.0)), [Packet(1, ahead)], [])
+    assert tier.rejoins == 1 and tier.state is State.SYNCING

@@ -283,6 +283,9 @@ class RoundScheduler:
             self.rejoin(step, f"{step - last} steps since the last one")
         self.bytes_received += sum(len(p.payload) for p in inbox) + sum(len(b) for b in view.downlink)
         self.board.receive(step, view, inbox, self.completed)
+        far_behind = getattr(self.board, "far_behind", None)
+        if not self.syncing and far_behind is not None and far_behind(self.completed):
+            self.rejoin(step, f"round {self.completed + 1} is too far behind the rounds its neighbours hold")
         if self.test_start is None:
             self.samples.extend(new_samples)
         else:

@@ -35,6 +35,15 @@ steps the ready lists and drop entries of the last `RECENT_ROUNDS` complete roun
 missing a learner's weights of a recent round, or behind on a round, asks for the keys it lacks
 (stigmergy `get`) every `QUERY_PERIOD` steps.
 
+Bounded replica: a replica keeps the weights of its last `KEEP_ROUNDS` complete rounds. When
+round c completes here, the updates of round c - KEEP_ROUNDS are forgotten (their model's digest
+and learner list are kept for the summary, and the newest pruned model for `final_model`), and
+entries of pruned rounds' weights that arrive again are ignored (counted, never stored or
+re-broadcast: no repair needs them, since repair asks only for the last `RECENT_ROUNDS`). A robot
+that finds itself more than `KEEP_ROUNDS` rounds behind the newest round it knows of
+(`far_behind`) cannot repair those rounds from neighbours that pruned them: it rejoins, as below.
+Barrier and drop entries are small and kept.
+
 Rejoin: a robot that starts late or comes back after a gap has an empty replica (`reset`). It
 sends `SYNC_KEY` queries; a neighbour that hears one re-broadcasts the ready list, drop entries
 and updates of its newest complete round and the ready list of its open round, so the rejoining
@@ -81,6 +90,9 @@ ANNOUNCE_PERIOD = 50
 RECENT_ROUNDS = 3
 #: The key of a rejoin request (a `Query` no replica stores: the board answers it).
 SYNC_KEY = "sync"
+#: Complete rounds whose weights a replica keeps (the bounded replica, module docstring); more
+#: than RECENT_ROUNDS plus the rounds a neighbour may lag behind, or repair would miss them.
+KEEP_ROUNDS = 20
 #: Bytes of received `Put` payloads a board remembers, to skip decoding the ones it holds.
 KNOWN_BYTES = 2 * 1024 * 1024
 
@@ -106,6 +118,8 @@ class StigmergyBoard:
         self.rejected_updates = 0
         self.rejections: dict[str, int] = {}
         self.syncs_answered = 0
+        self.ignored_pruned = 0
+        """Received weight entries (and queries) of pruned rounds, ignored."""
         self.syncing = False
         """Set by the scheduler while this robot rejoins: it asks for a complete round, nothing else."""
         self._fresh()
@@ -125,6 +139,12 @@ class StigmergyBoard:
         self._known: dict[bytes, tuple[str, Entry]] = {}
         """Payload -> (key, entry) of received `Put`s whose entry the replica took in (oldest first)."""
         self._known_bytes = 0
+        self._pruned_to = 0
+        """Rounds up to this one have had their weights forgotten (`_prune`)."""
+        self._pruned: dict[int, tuple[list[int], str | None]] = {}
+        """Pruned round -> (learners with a positive sample count, digest of its model or None)."""
+        self._pruned_model: tuple[int, np.ndarray] | None = None
+        """(round, model) of the newest pruned round that had a model."""
 
     def reset(self) -> None:
         """Empty the replica (a robot that rejoins after a restart or a gap); counters are kept."""
@@ -157,14 +177,15 @@ class StigmergyBoard:
                     self.malformed += 1
                     log.warning("dropped a malformed stigmergy payload from robot %d: %s", p.sender, exc)
                     continue
-                if type(msg) is Query:
-                    if msg.key == SYNC_KEY:
-                        self._sync_asked = True
-                        continue
-                    self.vs.receive(msg)
+                if type(msg) is Query and msg.key == SYNC_KEY:
+                    self._sync_asked = True
+                    continue
+                if self._pruned_to and self._is_pruned(msg.key):
+                    self.ignored_pruned += 1
                     continue
                 self.vs.receive(msg)
-                self._remember(payload, msg)
+                if type(msg) is Put:
+                    self._remember(payload, msg)
         if view.neighbours is self._neighbour_views:
             neighbours = self._neighbours
         else:
@@ -179,9 +200,37 @@ class StigmergyBoard:
                     self.vs.announce(drop_prefix(r))
         self._neighbours = neighbours
 
-    def _remember(self, payload: bytes, msg: object) -> None:
+    def _is_pruned(self, key: object) -> bool:
+        """Whether `key` is a weights key of a round whose weights this replica forgot."""
+        parsed = parse_weights_key(key) if isinstance(key, str) else None
+        return parsed is not None and parsed[0] <= self._pruned_to
+
+    def _prune(self, completed: int) -> None:
+        """Forget the weights of the rounds more than `KEEP_ROUNDS` before `completed` (module docstring)."""
+        upto = completed - KEEP_ROUNDS
+        if upto <= self._pruned_to:
+            return
+        for r in range(self._pruned_to + 1, upto + 1):
+            model = self.aggregate_round(r)
+            learners = sorted(j for j, u in self.updates(r).items() if u.n_samples != 0)
+            self._pruned[r] = (learners, digest(model) if model is not None else None)
+            if model is not None:
+                self._pruned_model = (r, model)
+            self._models.pop(r, None)
+            self.vs.prune(weights_prefix(r))
+        self._pruned_to = upto
+        if self._known:  # payloads of the pruned entries are of no more use
+            kept = {p: h for p, h in self._known.items() if not self._is_pruned(h[0])}
+            self._known_bytes = sum(len(p) for p in kept)
+            self._known = kept
+
+    def far_behind(self, completed: int) -> bool:
+        """Whether this replica knows of a round more than `KEEP_ROUNDS` after `completed` (then it rejoins)."""
+        return self.barrier.last_known_round() > completed + KEEP_ROUNDS
+
+    def _remember(self, payload: bytes, msg: Put) -> None:
         """Remember a received `Put` whose entry the replica now holds (the oldest go past `KNOWN_BYTES`)."""
-        if type(msg) is not Put or payload in self._known:
+        if payload in self._known:
             return
         held = self.vs.peek(msg.key)
         if held is None or held.timestamp != msg.timestamp or held.writer != msg.writer or held.value != msg.value:
@@ -203,6 +252,8 @@ class StigmergyBoard:
             if step % QUERY_PERIOD == 0:
                 self._ask_for_missing(completed)
         self._sync_asked = False
+        if not self.syncing:
+            self._prune(completed)
         return Outgoing(radio=tuple(codec.encode_vs(m) for m in self.vs.outgoing()))
 
     def _answer_sync(self, completed: int) -> None:
@@ -315,9 +366,14 @@ class StigmergyBoard:
         return out
 
     def aggregate_round(self, r: int) -> np.ndarray | None:
-        """FedAvg of round r's updates with a positive sample count in this replica (None: none)."""
+        """FedAvg of round r's updates with a positive sample count in this replica (None: none).
+
+        A pruned round's model is gone, but for the newest pruned one that had a model."""
         if r < 1:
             return None
+        if r <= self._pruned_to:
+            kept = self._pruned_model
+            return kept[1] if kept is not None and kept[0] == r else None
         stamp = self.vs.changed(weights_prefix(r))
         cached = self._models.get(r)
         if cached is not None and cached[0] == stamp:
@@ -349,11 +405,16 @@ class StigmergyBoard:
     def summary(self, completed: int) -> dict:
         rounds = {}
         for r, ready in self.barrier.rounds().items():
-            w = self.aggregate_round(r) if r <= completed else None
+            if r in self._pruned:
+                learners, model_digest = self._pruned[r]
+            else:
+                w = self.aggregate_round(r) if r <= completed else None
+                learners = sorted(j for j, u in self.updates(r).items() if u.n_samples != 0)
+                model_digest = digest(w) if w is not None else None
             rounds[str(r)] = {"ready": sorted(ready), "complete": r <= completed,
-                              "dropped": sorted(self.dropped(r)),
-                              "updates": sorted(j for j, u in self.updates(r).items() if u.n_samples != 0),
-                              "aggregate": digest(w) if w is not None else None}
+                              "dropped": sorted(self.dropped(r)), "updates": learners,
+                              "aggregate": model_digest}
         return {"rounds": rounds, "rejected_updates": self.rejected_updates, "malformed": self.malformed,
                 "refused": self.refused(), "syncs_answered": self.syncs_answered,
+                "pruned_rounds": self._pruned_to, "ignored_pruned": self.ignored_pruned,
                 "stigmergy": self.vs.stats().__dict__}
