@@ -96,8 +96,8 @@ class RadioStats:
 #: One receiver's packets of a step grouped by identical payload: (positions, senders, payload) each.
 Grouped = list[tuple[list[int], list[RobotId], bytes]]
 
-#: One payload's surviving copies: (send step, sender, order sent, receivers, packet).
-_Copies = tuple[Step, RobotId, int, list[RobotId], Packet]
+#: One payload's surviving copies: (send step, sender, order sent, receivers, packet, kind).
+_Copies = tuple[Step, RobotId, int, list[RobotId], Packet, str]
 
 _NOBODY = np.empty(0, dtype=np.int64)
 
@@ -171,16 +171,17 @@ class Radio:
             return
         fit = []
         for payload in payloads:
-            c = self._counts[self.classify(payload)]
+            kind = self.classify(payload)
+            c = self._counts[kind]
             c["broadcast"] += 1
             if self.max_payload is not None and len(payload) > self.max_payload:
                 c["oversize"] += 1
             elif not self.bandwidth:
-                fit.append(payload)
+                fit.append((payload, kind))
             elif self._queued_bytes[sender] + len(payload) > self.queue_bytes:
                 c["queue_full"] += 1
             else:
-                self._queues.setdefault(sender, deque()).append((step, payload))
+                self._queues.setdefault(sender, deque()).append((step, payload, kind))
                 self._queued_bytes[sender] += len(payload)
         if fit:
             self._transmit(step, sender, fit, pairs)
@@ -194,19 +195,19 @@ class Radio:
             self._credit[sender] += self.bandwidth
             out = []
             while q and len(q[0][1]) <= self._credit[sender]:
-                queued_at, payload = q.popleft()
+                queued_at, payload, kind = q.popleft()
                 self._credit[sender] -= len(payload)
                 self._queued_bytes[sender] -= len(payload)
-                self._counts[self.classify(payload)]["queue_steps"] += step - queued_at
-                out.append(payload)
+                self._counts[kind]["queue_steps"] += step - queued_at
+                out.append((payload, kind))
             if not q:
                 del self._queues[sender]
                 self._credit[sender] = 0  # an idle link saves no budget
             if out:
                 self._transmit(step, sender, out, pairs)
 
-    def _transmit(self, step: Step, sender: RobotId, payloads: Sequence[bytes], pairs: np.ndarray) -> None:
-        """Put `payloads` of `sender` on the air over this step's links `pairs`."""
+    def _transmit(self, step: Step, sender: RobotId, payloads: Sequence[tuple[bytes, str]], pairs: np.ndarray) -> None:
+        """Put `payloads` ((payload, kind) each) of `sender` on the air over this step's links `pairs`."""
         receivers = self._receivers(step, pairs).get(sender, _NOBODY)
         cut = 0
         if self.blocked is not None and receivers.size:
@@ -214,8 +215,8 @@ class Radio:
             cut, receivers = int(receivers.size - open_.sum()), receivers[open_]
         n = int(receivers.size)
         due = self._due.setdefault(step + 1 + self.delay_steps, [])
-        for payload in payloads:
-            c = self._counts[self.classify(payload)]
+        for payload, kind in payloads:
+            c = self._counts[kind]
             c["blocked"] += cut
             c["sent"] += n
             if self.loss >= 1.0 or n == 0:
@@ -228,7 +229,7 @@ class Radio:
                 kept = receivers
             c["lost"] += n - int(kept.size)
             if kept.size:
-                due.append((step, sender, self._seq, kept.tolist(), Packet(sender, payload)))
+                due.append((step, sender, self._seq, kept.tolist(), Packet(sender, payload), kind))
             self._seq += 1
 
     def _receivers(self, step: Step, pairs: np.ndarray) -> dict[RobotId, np.ndarray]:
@@ -273,7 +274,7 @@ class Radio:
         canonical: dict[bytes, bytes] = {}
         inbox: dict[RobotId, dict[int, tuple[list[int], list[RobotId], bytes]]] = {}
         counts: dict[RobotId, int] = {}
-        for _s, sender, _seq, receivers, packet in self._pop_ready(step):
+        for _s, sender, _seq, receivers, packet, kind in self._pop_ready(step):
             payload = canonical.setdefault(packet.payload, packet.payload)
             ident = id(payload)
             for r in receivers:
@@ -287,7 +288,7 @@ class Radio:
                     groups[ident] = group = ([], [], payload)
                 group[0].append(n)
                 group[1].append(sender)
-            self._counts[self.classify(payload)]["delivered"] += len(receivers)
+            self._counts[kind]["delivered"] += len(receivers)
         return {r: list(inbox[r].values()) for r in sorted(inbox)}
 
     def deliver(self, step: Step) -> dict[RobotId, list[Packet]]:
@@ -297,10 +298,10 @@ class Radio:
         """
         ready = self._pop_ready(step)
         inbox: dict[RobotId, list[Packet]] = defaultdict(list)
-        for _s, _sender, _seq, receivers, packet in ready:
+        for _s, _sender, _seq, receivers, packet, kind in ready:
             for r in receivers:
                 inbox[r].append(packet)
-            self._counts[self.classify(packet.payload)]["delivered"] += len(receivers)
+            self._counts[kind]["delivered"] += len(receivers)
         return dict(sorted(inbox.items()))
 
     def stats(self) -> RadioStats:
