@@ -235,7 +235,7 @@ def test_a_bounded_replica_learns_exactly_what_an_unbounded_one_learns(monkeypat
 def test_a_robot_far_behind_the_rounds_it_hears_of_rejoins(monkeypatch):
     """A replica that knows of a round more than KEEP_ROUNDS ahead of its own rejoins (syncs)."""
     from flowfl.core import vs_board
-    from flowfl.core.barrier import barrier_key, READY
+    from flowfl.core.barrier import READY, barrier_key
     from flowfl.core.stigmergy import Put
 
     monkeypatch.setattr(vs_board, "KEEP_ROUNDS", 3)

@@ -14,6 +14,10 @@ its view within `[clock] suspend_after_s` wall seconds is suspended from the ste
 its views; the first answer to a current view takes it back. So no robot, alive or dead, silent
 or hung, holds the others for longer than that. A world whose Zenoh session has had no router
 for `[clock] router_lost_s` stops and exits with code 3 (`ROUTER_LOST`).
+
+What a step computes (physics, pairs, views, radio, membership, suspensions) is the pure
+`world.step.StepCore`; `World` is its Zenoh node: it collects the commands, publishes the views,
+and writes the run's files on writer threads.
 """
 
 from __future__ import annotations
@@ -24,7 +28,6 @@ import queue
 import signal
 import threading
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -32,14 +35,13 @@ import numpy as np
 from flowfl import rundir
 from flowfl.config import Config
 from flowfl.core import faults
-from flowfl.core.radio import Radio
 from flowfl.errors import FlowflError, MessageError
 from flowfl.log import Drops
 from flowfl.wire import codec, keys
 from flowfl.wire.messages import Command, Frame
 from flowfl.wire.transport import Bus
 from world.server_relay import SERVER, ServerRelay
-from world.sim import ArenaParams, Sim, neighbour_views
+from world.step import Links, StepCore
 
 log = logging.getLogger("flowfl.world")
 
@@ -77,82 +79,6 @@ class RouterCheck:
             self.since = now
             log.warning("the Zenoh router is unreachable: waiting up to %.1f s for it", self.limit_s)
         return now - self.since >= self.limit_s
-
-
-@dataclass
-class Suspensions:
-    """Robots suspended from the step barrier for not answering in time, and the counts."""
-
-    suspended: set[int] = field(default_factory=set)
-    suspensions: int = 0
-    resumptions: int = 0
-    suspended_steps: int = 0
-    events: list[tuple[int, int, str]] = field(default_factory=list)  # (step, robot, "suspended"/"resumed")
-
-    def suspend(self, robots, step: int, after_s: float) -> None:
-        """Suspend `robots` (they missed this step's answer by `after_s`)."""
-        for r in sorted(robots):
-            if r not in self.suspended:
-                self.suspended.add(r)
-                self.suspensions += 1
-                self.events.append((step, r, "suspended"))
-                log.warning("step %d: robot %d did not answer within %.1f s: suspended from the step "
-                            "barrier (it stops; the world steps on without it)", step, r, after_s)
-
-    def resume(self, robot: int, step: int) -> None:
-        """Take `robot` back: it answered a current view."""
-        if robot in self.suspended:
-            self.suspended.discard(robot)
-            self.resumptions += 1
-            self.events.append((step, robot, "resumed"))
-            log.info("step %d: robot %d answered again: back in the step barrier", step, robot)
-
-    def forget(self, robot: int) -> None:
-        """Drop `robot` (its process is gone: a new one starts unsuspended)."""
-        self.suspended.discard(robot)
-
-    def summary(self) -> dict:
-        return {"suspensions": self.suspensions, "resumptions": self.resumptions,
-                "suspended_steps": self.suspended_steps, "suspended_at_end": sorted(self.suspended),
-                "events": [list(e) for e in self.events]}
-
-
-@dataclass
-class Membership:
-    """Which robots have a live process (liveliness tokens), and when each change happened."""
-
-    k: int
-    live: set[int] = field(default_factory=set)
-    events: list[tuple[int, int, str]] = field(default_factory=list)  # (step, robot, "up"/"down")
-
-    def update(self, robot: int, alive: bool, step: int) -> bool:
-        """Apply a token change; True if membership changed."""
-        if not 0 <= robot < self.k:
-            return False
-        if alive and robot not in self.live:
-            self.live.add(robot)
-            self.events.append((step, robot, "up"))
-            log.info("robot %d is up (step %d)", robot, step)
-            return True
-        if not alive and robot in self.live:
-            self.live.discard(robot)
-            self.events.append((step, robot, "down"))
-            log.warning("robot %d is gone (step %d): it stops moving", robot, step)
-            return True
-        return False
-
-
-def arena_params(cfg: Config) -> ArenaParams:
-    a = cfg.arena
-    return ArenaParams(
-        size_m=a.size or None,
-        n_boxes=None if a.boxes < 0 else a.boxes,
-        n_cylinders=None if a.cylinders < 0 else a.cylinders,
-        n_food=None if a.food < 0 else a.food,
-        placement=tuple(tuple(float(x) for x in p) for p in a.placement) or None,
-        box_placement=tuple(tuple(float(x) for x in b) for b in a.box_placement) or None,
-        cylinder_placement=tuple(tuple(float(x) for x in c) for c in a.cylinder_placement) or None,
-    )
 
 
 class Background:
@@ -202,30 +128,19 @@ class World:
         r = cfg.run
         self.k = r.robots
         self.run = r.name
-        self.sim = Sim(r.behavior, r.robots, r.seed, arena_params(cfg),
-                       line_of_sight=cfg.sensing.line_of_sight, robots_block=cfg.sensing.robots_block)
-        self.noise_rng = np.random.default_rng([r.seed, 1])
-        self.radio = Radio(
-            radius=cfg.radio.range, loss=cfg.radio.loss, delay_steps=cfg.radio.delay_steps,
-            rng=np.random.default_rng([r.seed, 2]), max_payload=cfg.radio.max_payload,
-            bandwidth=cfg.radio.bandwidth, queue_bytes=cfg.radio.queue_bytes,
-            classify=lambda payload: codec.payload_tag(payload) or "unknown",
-        )
-        self.members = Membership(self.k)
-        self.susp = Suspensions()
-        self.partition_steps = 0
+        self.drops = Drops(log)
+        self.core = StepCore(cfg, self.drops)
+        self.sim, self.radio = self.core.sim, self.core.radio
+        self.members, self.susp = self.core.members, self.core.susp
+        self.wheels, self.applied, self.states = self.core.wheels, self.core.applied, self.core.states
         self.fault_steps = {e.step for e in faults.schedule(cfg.faults, r.robots, r.steps, r.seed)}
         self.router = RouterCheck(getattr(bus, "connected", lambda: True), cfg.clock.router_lost_s, clock)
-        self.drops = Drops(log)
         self.inq: queue.Queue = queue.Queue()
-        self.wheels = np.zeros((self.k, 2))
         self.step = 0
         self.steps_done = 0
         self.samples_written = 0
         self.rounds_seen = 0  # highest learning round any robot reported complete
         self.late_commands = 0
-        self.applied: dict[int, int] = {}  # robot -> step of the last command applied
-        self.states: dict[int, str] = {}  # robot -> learning-tier state it last reported
         self.showing = cfg.viewer.mode != "none"
         self._frame_rounds: list = []  # round records not yet sent to the viewer feed
         self.missed = 0  # robot-steps that passed without the robot's answer (lockstep)
@@ -326,28 +241,9 @@ class World:
 
     # ---------------------------------------------------------------- one step
 
-    def _pairs(self, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Return this step's sensing pairs and radio links (the live robots among them when the
-        two ranges are equal: one range-and-bearing medium, as in ARGoS)."""
-        live = np.zeros(self.k, dtype=bool)
-        live[list(self.members.live)] = True
-        sense = self.sim.pairs(self.cfg.sensing.range, poses)
-        if self.cfg.radio.range == self.cfg.sensing.range:
-            return sense, sense[live[sense[:, 0]] & live[sense[:, 1]]]
-        return sense, self.sim.pairs(self.cfg.radio.range, poses, live)
-
-    def _views(self, step: int, poses: np.ndarray, sense_pairs: np.ndarray, stop: bool = False) -> dict[int, bytes]:
-        sensors = self.sim.sensors()
-        noise = self.noise_rng.normal(0.0, self.cfg.sensing.noise, (len(sense_pairs), 2))
-        seen = neighbour_views(poses, sense_pairs, noise)
-        inbox = self.radio.deliver_grouped(step)
+    def _views(self, step: int, links: Links, stop: bool = False) -> dict[int, bytes]:
         down = self.relay.downlinks(step, self.members.live) if self.relay is not None and not stop else {}
-        views = {}
-        pose_list = poses.tolist()
-        for i in sorted(self.members.live):
-            views[i] = codec.encode_view_parts(step, i, pose_list[i], seen.get(i, []), sensors[i],
-                                               (), stop, down.get(i, ()), grouped=inbox.get(i, ()))
-        return views
+        return self.core.views(step, links, down, stop)
 
     def _collect(self, views: dict[int, bytes], tick_end: float | None) -> dict[int, list[Command]]:
         """Gather this step's commands: lockstep until all live answered, realtime until the tick."""
@@ -395,45 +291,16 @@ class World:
                         self.step, self.cfg.clock.deadline_s)
         return commands
 
-    def _apply(self, step: int, commands: dict[int, list[Command]], pairs: np.ndarray, traj, rounds) -> None:
-        for i in sorted(commands):
-            for cmd in sorted(commands[i], key=lambda c: c.step):
-                self.applied[i] = cmd.step
-                self.wheels[i] = cmd.wheels
-                if cmd.state:
-                    self.states[i] = cmd.state
-                self.radio.send(step, i, cmd.broadcast, pairs)
-                if self.relay is not None:
-                    self.relay.send_up(step, i, cmd.uplink)
-                elif cmd.uplink:
-                    self.drops.drop("uplink without an FL server", f"robot {i}")
-                for s in cmd.samples:
-                    traj.write(s)
-                    self.samples_written += 1
-                for r in cmd.rounds:
-                    rounds.write(r)
-                    self.rounds_seen = max(self.rounds_seen, r.round)
-                    if self.showing:
-                        self._frame_rounds.append(r)
-        self.radio.tick(step, pairs)
-        if self.relay is not None:
-            self.relay.apply(step)
-        dead = np.ones(self.k, dtype=bool)
-        dead[list(self.members.live - self.susp.suspended)] = False
-        self.wheels[dead] = 0.0  # dead and suspended robots stand still
-        self.susp.suspended_steps += len(self.susp.suspended & self.members.live)
-
-    def _partition(self, step: int, poses: np.ndarray) -> None:
-        """Cut the radio links across the arena's midline while `[faults]` says the arena is split."""
-        if faults.partitioned(self.cfg.faults, step):
-            if self.radio.blocked is None:
-                log.warning("step %d: the arena is partitioned in two (radio links across x = 0 cut)", step)
-            x = poses[:, 0].copy()
-            self.radio.blocked = lambda a, b: faults.across(x, a, b)
-            self.partition_steps += 1
-        elif self.radio.blocked is not None:
-            self.radio.blocked = None
-            log.info("step %d: the partition is over", step)
+    def _apply(self, step: int, commands: dict[int, list[Command]], links: Links, traj, rounds) -> None:
+        done = self.core.apply(step, commands, links, self.relay)
+        for sample in done.samples:
+            traj.write(sample)
+        self.samples_written += len(done.samples)
+        for r in done.rounds:
+            rounds.write(r)
+            self.rounds_seen = max(self.rounds_seen, r.round)
+        if self.showing:
+            self._frame_rounds.extend(done.rounds)
 
     def _publish_frame(self, step: int, poses: np.ndarray, pairs: np.ndarray) -> None:
         """Hand the viewer feed what it shows of this step (lossy; Rerun work is the feed's)."""
@@ -480,22 +347,21 @@ class World:
                     self.stop.wait(0.1)  # no router: nobody hears this world; do not step alone
                     if self.router.lost():
                         raise RouterLost(f"no Zenoh router for {cfg.clock.router_lost_s:.1f} s at step {step}")
-                poses = self.sim.poses()
-                self._partition(step, poses)
-                sense_pairs, pairs = self._pairs(poses)
-                views = self._views(step, poses, sense_pairs)
+                links = self.core.links(step)
+                poses, pairs = links.poses, links.radio
+                views = self._views(step, links)
                 for i, payload in views.items():
                     self.pubs[i].put(payload)
                 if self.relay is not None and self.relay.view(step) is not None:
                     views[SERVER] = b""  # waited for like a robot (its view lives in the relay)
                 tick_end = None if lockstep else self.t_start + (step + 1) * tick
                 commands = self._collect(views, tick_end)
-                self._apply(step, commands, pairs, traj, rounds)
+                self._apply(step, commands, links, traj, rounds)
                 posef.write(step, poses)
                 graph.write(step, pairs)
                 if self.showing:
                     self._publish_frame(step, poses, pairs)
-                self.sim.step(self.wheels)
+                self.core.advance()
                 self.steps_done = step + 1
                 now = self.clock()
                 if step in self.fault_steps:
@@ -510,8 +376,7 @@ class World:
 
     def finish(self) -> None:
         """Tell every live robot the run is over, publish a final status, write the summary."""
-        poses = self.sim.poses()
-        for i, payload in self._views(self.step, poses, self._pairs(poses)[0], stop=True).items():
+        for i, payload in self._views(self.step, self.core.links(self.step, partition=False), stop=True).items():
             self.pubs[i].put(payload)
         if self.relay is not None:
             self.relay.view(self.step, stop=True)
@@ -525,7 +390,7 @@ class World:
             missed_answers=self.missed, dropped=self.drops.as_dict(),
             radio=dataclasses.asdict(self.radio.stats()),
             link=self.relay.summary() if self.relay is not None else {},
-            faults={**self.susp.summary(), "partition_steps": self.partition_steps},
+            faults={**self.susp.summary(), "partition_steps": self.core.partition_steps},
         )
         rundir.write_world(self.out / rundir.WORLD_JSON, summary)
 

@@ -192,7 +192,7 @@ def _decode_grouped(v: Any, what: str, role: str) -> list[tuple[int, bytes]]:
         total += len(pos)
     out: list[Any] = [None] * total
     for pos, ids, payload in groups:
-        for i, s in zip(pos, ids):
+        for i, s in zip(pos, ids, strict=True):
             if type(i) is not int or not 0 <= i < total:
                 raise MessageError(f"{what}: positions are not 0..n-1 exactly once (got {i!r:.20})")
             if type(s) is not int or s < 0:
@@ -231,7 +231,7 @@ def decode_view(data: bytes) -> View:
     xs, ys = nb[1::3], nb[2::3]
     _check_floats(xs, "neighbour.x")
     _check_floats(ys, "neighbour.y")
-    neighbours = tuple(map(Neighbour._make, zip(ids, map(float, xs), map(float, ys))))
+    neighbours = tuple(map(Neighbour._make, zip(ids, map(float, xs), map(float, ys), strict=True)))
     if len(set(ids)) != len(ids) or robot in ids:
         raise MessageError(f"view.neighbours: repeated ids or the robot itself in {ids}")
     so = _list(o[5], "view.sensors", 6)
