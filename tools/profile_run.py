@@ -48,7 +48,7 @@ PARTS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("world: physics", ("pymunk",)),
     ("writers", ("flowfl/rundir.py",)),
     ("zenoh", ("zenoh", "flowfl/wire/transport.py")),
-    ("world: step loop", ("world/main.py", "world/server_relay.py")),
+    ("world: step loop", ("world/main.py", "world/step.py", "world/server_relay.py")),
     ("robot: step loop", ("agent/main.py", "flowfl/procs/worldwatch.py")),
     ("numpy", ("numpy/",)),
     ("threading / queue", ("threading.py", "queue.py")),
