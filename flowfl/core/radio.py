@@ -93,8 +93,11 @@ class RadioStats:
     """With a bandwidth: bytes waiting in the senders' queues."""
 
 
-#: One payload's surviving copies: (send step, sender, order sent, receivers, packet).
-_Copies = tuple[Step, RobotId, int, list[RobotId], Packet]
+#: One receiver's packets of a step grouped by identical payload: (positions, senders, payload) each.
+Grouped = list[tuple[list[int], list[RobotId], bytes]]
+
+#: One payload's surviving copies: (send step, sender, order sent, receivers, packet, kind).
+_Copies = tuple[Step, RobotId, int, list[RobotId], Packet, str]
 
 _NOBODY = np.empty(0, dtype=np.int64)
 
@@ -168,16 +171,17 @@ class Radio:
             return
         fit = []
         for payload in payloads:
-            c = self._counts[self.classify(payload)]
+            kind = self.classify(payload)
+            c = self._counts[kind]
             c["broadcast"] += 1
             if self.max_payload is not None and len(payload) > self.max_payload:
                 c["oversize"] += 1
             elif not self.bandwidth:
-                fit.append(payload)
+                fit.append((payload, kind))
             elif self._queued_bytes[sender] + len(payload) > self.queue_bytes:
                 c["queue_full"] += 1
             else:
-                self._queues.setdefault(sender, deque()).append((step, payload))
+                self._queues.setdefault(sender, deque()).append((step, payload, kind))
                 self._queued_bytes[sender] += len(payload)
         if fit:
             self._transmit(step, sender, fit, pairs)
@@ -191,19 +195,19 @@ class Radio:
             self._credit[sender] += self.bandwidth
             out = []
             while q and len(q[0][1]) <= self._credit[sender]:
-                queued_at, payload = q.popleft()
+                queued_at, payload, kind = q.popleft()
                 self._credit[sender] -= len(payload)
                 self._queued_bytes[sender] -= len(payload)
-                self._counts[self.classify(payload)]["queue_steps"] += step - queued_at
-                out.append(payload)
+                self._counts[kind]["queue_steps"] += step - queued_at
+                out.append((payload, kind))
             if not q:
                 del self._queues[sender]
                 self._credit[sender] = 0  # an idle link saves no budget
             if out:
                 self._transmit(step, sender, out, pairs)
 
-    def _transmit(self, step: Step, sender: RobotId, payloads: Sequence[bytes], pairs: np.ndarray) -> None:
-        """Put `payloads` of `sender` on the air over this step's links `pairs`."""
+    def _transmit(self, step: Step, sender: RobotId, payloads: Sequence[tuple[bytes, str]], pairs: np.ndarray) -> None:
+        """Put `payloads` ((payload, kind) each) of `sender` on the air over this step's links `pairs`."""
         receivers = self._receivers(step, pairs).get(sender, _NOBODY)
         cut = 0
         if self.blocked is not None and receivers.size:
@@ -211,8 +215,8 @@ class Radio:
             cut, receivers = int(receivers.size - open_.sum()), receivers[open_]
         n = int(receivers.size)
         due = self._due.setdefault(step + 1 + self.delay_steps, [])
-        for payload in payloads:
-            c = self._counts[self.classify(payload)]
+        for payload, kind in payloads:
+            c = self._counts[kind]
             c["blocked"] += cut
             c["sent"] += n
             if self.loss >= 1.0 or n == 0:
@@ -225,7 +229,7 @@ class Radio:
                 kept = receivers
             c["lost"] += n - int(kept.size)
             if kept.size:
-                due.append((step, sender, self._seq, kept.tolist(), Packet(sender, payload)))
+                due.append((step, sender, self._seq, kept.tolist(), Packet(sender, payload), kind))
             self._seq += 1
 
     def _receivers(self, step: Step, pairs: np.ndarray) -> dict[RobotId, np.ndarray]:
@@ -251,20 +255,53 @@ class Radio:
         self._links_step, self._links_key = step, pairs
         return self._links
 
+    def _pop_ready(self, step: Step) -> list[_Copies]:
+        """The copies due at `step` (and any overdue), ordered by (send step, sender id, order sent)."""
+        ready: list[_Copies] = []
+        for due in sorted(s for s in self._due if s <= step):
+            ready.extend(self._due.pop(due))
+        ready.sort(key=lambda e: (e[0], e[1], e[2]))
+        return ready
+
+    def deliver_grouped(self, step: Step) -> dict[RobotId, Grouped]:
+        """`deliver`, each receiver's packets grouped by identical payload, as a view carries them.
+
+        A receiver's groups are (positions in its packet order, senders, payload), ordered by
+        their first position: a flood brings the same entry from many neighbours, and each
+        payload is then handled once per receiver. Equal payloads are one bytes object (the
+        first one sent), across receivers too. The counters move exactly as with `deliver`.
+        """
+        canonical: dict[bytes, bytes] = {}
+        inbox: dict[RobotId, dict[int, tuple[list[int], list[RobotId], bytes]]] = {}
+        counts: dict[RobotId, int] = {}
+        for _s, sender, _seq, receivers, packet, kind in self._pop_ready(step):
+            payload = canonical.setdefault(packet.payload, packet.payload)
+            ident = id(payload)
+            for r in receivers:
+                n = counts.get(r, 0)
+                counts[r] = n + 1
+                groups = inbox.get(r)
+                if groups is None:
+                    inbox[r] = groups = {}
+                group = groups.get(ident)
+                if group is None:
+                    groups[ident] = group = ([], [], payload)
+                group[0].append(n)
+                group[1].append(sender)
+            self._counts[kind]["delivered"] += len(receivers)
+        return {r: list(inbox[r].values()) for r in sorted(inbox)}
+
     def deliver(self, step: Step) -> dict[RobotId, list[Packet]]:
         """Pop the packets due at `step` (and any overdue), per receiver in ascending id order.
 
         Each receiver's packets are ordered by (send step, sender id, order sent).
         """
-        ready: list[_Copies] = []
-        for due in sorted(s for s in self._due if s <= step):
-            ready.extend(self._due.pop(due))
-        ready.sort(key=lambda e: (e[0], e[1], e[2]))
+        ready = self._pop_ready(step)
         inbox: dict[RobotId, list[Packet]] = defaultdict(list)
-        for _s, _sender, _seq, receivers, packet in ready:
+        for _s, _sender, _seq, receivers, packet, kind in ready:
             for r in receivers:
                 inbox[r].append(packet)
-            self._counts[self.classify(packet.payload)]["delivered"] += len(receivers)
+            self._counts[kind]["delivered"] += len(receivers)
         return dict(sorted(inbox.items()))
 
     def stats(self) -> RadioStats:
