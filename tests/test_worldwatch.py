@@ -161,3 +161,36 @@ def test_a_robot_whose_world_vanished_mid_run_exits_non_zero(router):
     errors = [line for line in log.splitlines() if "ERROR" in line or "WARNING" in line]
     assert len(errors) == 1 and "the world is gone at step 3 of 100 without ending the run" in errors[0], log
     assert "ERROR" in errors[0] and "exit 4" in errors[0]
+
+
+def test_the_inbox_loses_nothing_and_keeps_each_senders_order():
+    """Four transport threads put 5,000 items each while the reader takes them with timeouts."""
+    watch = WorldWatch(give_up_s=60.0)
+    n, senders = 5_000, 4
+    start = threading.Barrier(senders + 1)
+
+    def send(s: int) -> None:
+        start.wait()
+        for i in range(n):
+            watch.put(f"{s}:{i}".encode())
+            if i % 500 == 0:
+                time.sleep(0.002)  # let the reader find the inbox empty and wait
+
+    threads = [threading.Thread(target=send, args=(s,)) for s in range(senders)]
+    for t in threads:
+        t.start()
+    start.wait()
+    got: list[bytes] = []
+    deadline = time.monotonic() + 60
+    while len(got) < n * senders and time.monotonic() < deadline:
+        item = watch.get()
+        if item is not None:
+            got.append(item)
+            got.extend(watch.drain())
+    for t in threads:
+        t.join()
+    assert len(got) == n * senders
+    for s in range(senders):
+        mine = [int(x.split(b":")[1]) for x in got if x.startswith(f"{s}:".encode())]
+        assert mine == list(range(n))
+    assert watch.get() is None and watch.inq.empty()
