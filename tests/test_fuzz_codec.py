@@ -78,7 +78,9 @@ def _reencodes_frame(f):
     assert isinstance(f, Frame)
     g = codec.decode_frame(codec.encode_frame(f))
     assert _same_array(g.poses, f.poses) and _same_array(g.pairs, f.pairs)
-    assert (g.step, g.live, g.states, g.rounds, g.geometry) == (f.step, f.live, f.states, f.rounds, f.geometry)
+    assert (g.step, g.live, g.states, g.rounds) == (f.step, f.live, f.states, f.rounds)
+    # geometry is a free map (the viewer's): compared by its encoding, so that a NaN in it equals itself
+    assert _pack(g.geometry) == _pack(f.geometry)
 
 
 def _reencodes_server_view(v):
