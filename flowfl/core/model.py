@@ -160,13 +160,20 @@ class DeltaForecaster(Forecaster):
         return anchor[:, None, :] + ahead * velocity[:, None, :] + CORRECTION_SCALE * correction
 
 
+@cache
 def _line_fit(n: int, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
-    """Weights giving a least-squares line's value at the last of `n` points, and its slope."""
-    t = torch.arange(n, dtype=torch.float64)
-    centred = t - t.mean()
-    slope = centred / (centred**2).sum()
-    at_last = 1.0 / n + centred[-1] * slope
-    return at_last.to(dtype), slope.to(dtype)
+    """Weights giving a least-squares line's value at the last of `n` points, and its slope.
+
+    Constants, made once per (n, dtype) and only read afterwards (they were recomputed on every
+    forward pass, about 5% of a replay). Made outside inference mode, so that a first call from
+    `Trainer.evaluate` does not give training an inference tensor.
+    """
+    with torch.inference_mode(False):
+        t = torch.arange(n, dtype=torch.float64)
+        centred = t - t.mean()
+        slope = centred / (centred**2).sum()
+        at_last = 1.0 / n + centred[-1] * slope
+        return at_last.to(dtype), slope.to(dtype)
 
 
 _CLASSES: dict[str, type[Forecaster]] = {"paper": Forecaster, "delta": DeltaForecaster}
