@@ -164,6 +164,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--credentials-dir", type=Path, metavar="DIR", help="robot N uses DIR/robot-N.json")
     _add_exit_with(p)
 
+    p = sub.add_parser("vote", help="vote a run's final model from the robot summaries in RUN_DIR/agents/ "
+                                    "(after copying in those of robots that ran on other hosts)")
+    p.add_argument("run_dir", type=Path)
+
     p = sub.add_parser("rounds", help="per-round federated loss and barrier time of a learning run")
     p.add_argument("run_dir", type=Path)
 
@@ -277,7 +281,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 #: Subcommands that read run directories: the arguments that name them.
-RUN_DIR_ARGS = {"rounds": ("run_dir",), "replay": ("run_dir",), "evaluate": ("run_dir", "test"),
+RUN_DIR_ARGS = {"rounds": ("run_dir",), "vote": ("run_dir",), "replay": ("run_dir",), "evaluate": ("run_dir", "test"),
                 "centralized": ("run_dir", "more_run_dirs"), "dataset": ("run_dir",)}
 
 
@@ -381,6 +385,10 @@ def _dispatch(args: argparse.Namespace) -> int:
         finally:
             v.close()
         return 0
+    if args.cmd == "vote":
+        from flowfl.procs import launch
+
+        return 0 if launch.write_final_model(args.run_dir) is not None else 1
     if args.cmd == "rounds":
         return _rounds(args.run_dir)
     if args.cmd == "replay":

@@ -210,3 +210,13 @@ def test_agent_without_router_keeps_the_cause_drops_the_source_path():
     assert f"cannot reach the Zenoh router at tcp/127.0.0.1:{port}: Unable to connect" in line, line
     assert ".rs:" not in line and ".cargo" not in line, line
     assert "Is `flowfl up` running" in line
+
+
+def test_vote_on_what_is_not_a_run_or_holds_no_model_says_so_in_one_line(tmp_path):
+    for kind, (target, expect) in _targets(tmp_path).items():
+        p = cli("vote", target, timeout=60)
+        line = one_line(p)
+        if kind == "only-toml":  # a run, but no robot summary in agents/: no model, exit 1
+            assert p.returncode == 1 and "no final model" in line, f"{kind}: {line}"
+        else:
+            assert p.returncode == 2 and expect in line, f"{kind}: exit {p.returncode}: {line}"

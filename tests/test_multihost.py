@@ -201,8 +201,8 @@ def test_robots_on_two_other_hosts_learn_as_on_one(hosts, tmp_path):
         for rid in ids:
             for name in (rundir.agent_json(rid), rundir.agent_model(rid)):
                 shutil.copy(tmp_path / host / name, many / name)
-    vote = rundir.write_final_model(many)
-    assert vote is not None and vote.agreed == K, vote
+    p = subprocess.run(flowfl("vote", str(many)), capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0 and f"agreed by {K} of {K} robots" in p.stderr, p.stderr
 
     rounds_one = (one.out / rundir.ROUNDS).read_bytes()
     rounds_many = (many / rundir.ROUNDS).read_bytes()

@@ -551,8 +551,8 @@ def write_final_model(out: Path, elsewhere: list[int] | None = None) -> Path | N
         missing = [r for r in elsewhere if r not in have]
         if missing:
             log.info("robots %s ran elsewhere: their summaries and models stay on their hosts (agents/ under their "
-                     "--out); copy them into %s and vote the final model again (README \"Robots on other hosts\")",
-                     _ids(missing), out / rundir.AGENTS)
+                     "--out); copy them into %s and run `flowfl vote %s`",
+                     _ids(missing), out / rundir.AGENTS, out)
     vote = rundir.write_final_model(out)
     if vote is None:
         (log.info if elsewhere else log.warning)("no final model: no robot left a learning summary with a model file"
