@@ -3,32 +3,11 @@
     python -m tools.bench_backbone [--robots 15,60] [--steps 2000] [--behavior avoidance]
                                    [--keep] [--timeout S] [FLOWFL-UP-ARGS...]
 
-For each K it runs, as a child process,
-
-    flowfl up compose/<behavior>-<K>.toml --steps N --out <tmp>/run \\
-        --listen tcp/127.0.0.1:<free port> --no-progress [FLOWFL-UP-ARGS...]
-
-(any argument this tool does not know is passed through to `flowfl up`, e.g. `--set
+For each K it runs `flowfl up compose/<behavior>-<K>.toml` as a child and watches it from
+outside; any argument this tool does not know is passed through to `flowfl up` (e.g. `--set
 radio.range=3` or a viewer flag, so that one setting can be compared on and off; a lone `--`
-also ends this tool's own arguments) and watches it from outside, without psutil:
-
-* start-up: seconds from launching `flowfl up` until the robots' pids are known (the launcher's
-  `processes.json` appears) and until all K robots are up (the world's `N of K robots up` log
-  line, timed by its own time stamp, or the first world status with live == K, whichever is
-  first);
-* stepping: steps per wall second of the stepping phase as the world measured it (`world.json`)
-  and the x-real-time factor (one step is 0.1 simulated seconds);
-* per process kind (router, world, template, launcher, robots): CPU seconds (utime + stime from
-  /proc/PID/stat, sampled every `--cpu-interval` s, the last value before the process exited),
-  the share of one core each kind used during the stepping phase, and resident memory RSS and
-  PSS from /proc/PID/smaps_rollup, the peak over `--mem-samples` rounds taken during the
-  stepping phase only (evenly spaced from 10 % to 95 % of the steps, by the world's status),
-  because that is when memory is at its working size. PSS divides each page shared by n processes by n, so it is the honest figure
-  for robots forked from the template; RSS counts shared pages once per process. The run's total
-  PSS is the largest sum over all its processes at one sampling instant.
-
-A robot that dies early keeps the last figures sampled before it exited; the report says which
-robots exited before the world finished (and with what code, from the launcher's log).
+also ends this tool's own arguments). Where each figure comes from is said once, in
+`flowfl.procs.bench`, which holds the measuring code this tool and `flowfl bench` share.
 """
 
 from __future__ import annotations
