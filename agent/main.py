@@ -24,6 +24,7 @@ from __future__ import annotations
 import logging
 import signal
 import threading
+import time
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -36,7 +37,7 @@ from flowfl.errors import MessageError
 from flowfl.log import Drops
 from flowfl.procs.worldwatch import WorldWatch
 from flowfl.wire import codec, keys
-from flowfl.wire.messages import Command, Packet, Sample, View
+from flowfl.wire.messages import Command, Heard, Sample, View
 
 log = logging.getLogger("flowfl.agent")
 
@@ -51,7 +52,7 @@ WORLD_GRACE_S = 30.0
 class RadioTier(Protocol):
     """A tier that reads radio packets and broadcasts; called once per step, in step order."""
 
-    def on_step(self, view: View, inbox: list[Packet], new_samples: list[Sample]) -> list[bytes]: ...
+    def on_step(self, view: View, heard: list[Heard], new_samples: list[Sample]) -> list[bytes]: ...
 
 
 class Beacon:
@@ -64,9 +65,9 @@ class Beacon:
         self.period = period
         self.heard: Counter[int] = Counter()
 
-    def on_step(self, view: View, inbox: list[Packet], new_samples: list[Sample]) -> list[bytes]:
-        for p in inbox:
-            self.heard[p.sender] += 1
+    def on_step(self, view: View, heard: list[Heard], new_samples: list[Sample]) -> list[bytes]:
+        for h in heard:
+            self.heard.update(h.senders)
         if self.period and view.step % self.period == 0:
             return [codec.encode_beacon(self.robot, view.step)]
         return []
@@ -87,6 +88,13 @@ class AgentStats:
     bytes_in: int = 0
     bytes_out: int = 0
     heard_from: dict[int, int] = field(default_factory=dict)
+    main_cpu_s: dict[str, float] = field(default_factory=lambda: dict.fromkeys(MAIN_PARTS, 0.0))
+    """CPU seconds of the robot's main thread by part of its loop (`MAIN_PARTS`), for `flowfl bench`."""
+
+
+#: The parts of a robot's main loop whose thread CPU time `AgentStats.main_cpu_s` keeps: waiting for
+#: the world's message (the queue hand-off), decoding the view, `Robot.handle`, publishing the command.
+MAIN_PARTS = ("wait", "decode", "handle", "publish")
 
 
 class Robot:
@@ -139,15 +147,12 @@ class Robot:
         wheels = self.controller.step(view)
         samples = self.recorder.observe(view.step, view.pose, view.neighbours)
         self.stats.samples += len(samples)
-        self.stats.packets_in += len(view.inbox)
-        self.stats.bytes_in += sum(len(p.payload) for p in view.inbox)
-        by_tag: dict[str | None, list[Packet]] = {}
-        tags: dict[bytes, str | None] = {}  # a flooded payload arrives from many neighbours
-        for p in view.inbox:
-            tag = tags.get(p.payload, "")
-            if tag == "":
-                tag = tags[p.payload] = codec.payload_tag(p.payload)
-            by_tag.setdefault(tag, []).append(p)
+        inbox = view.inbox
+        self.stats.packets_in += inbox.n
+        self.stats.bytes_in += inbox.nbytes()
+        by_tag: dict[str | None, list[Heard]] = {}
+        for h in inbox.groups:  # one per payload: a flooded payload arrives from many neighbours
+            by_tag.setdefault(codec.payload_tag(h.payload), []).append(h)
         out: list[bytes] = []
         for tag, tier in self.tiers:
             out.extend(tier.on_step(view, by_tag.pop(tag, []), samples))
@@ -156,8 +161,8 @@ class Robot:
             sent = self.learning.on_step(view, by_tag.pop(codec.TAG_VS, []), samples)
             out.extend(sent.radio)
             uplink = sent.uplink
-        for tag, packets in by_tag.items():
-            self.drops.drop("radio payload nobody reads", f"tag {tag!r}, {len(packets)} packets")
+        for tag, unread in by_tag.items():
+            self.drops.drop("radio payload nobody reads", f"tag {tag!r}, {sum(len(h.senders) for h in unread)} packets")
         self.stats.packets_out += len(out)
         self.stats.bytes_out += sum(len(b) for b in out)
         records = tuple(self.learning.take_records()) if self.learning is not None else ()
@@ -277,8 +282,12 @@ def main(rid: int, connect: str, run: str | None = None, out: Path | None = None
             bus.declare_alive(keys.robot_alive(name, rid))
             log.info("robot %d up in run %s", rid, name)
             code = 0
+            cpu = robot.stats.main_cpu_s
+            now = time.thread_time
             while not stop.is_set():
+                t0 = now()
                 item = watch.get()
+                cpu["wait"] += now() - t0
                 if item is None:
                     if watch.router_lost:
                         log.error("robot %d: the Zenoh router at %s has been unreachable for %.1f s at step %d: "
@@ -299,15 +308,21 @@ def main(rid: int, connect: str, run: str | None = None, out: Path | None = None
                                   cfg.clock.startup_timeout_s + WORLD_GRACE_S)
                         return 2
                     continue
+                t0 = now()
                 view = newest_view(robot, [item, *watch.drain()])
+                t1 = now()
+                cpu["decode"] += t1 - t0
                 if view is None:
                     continue
                 if view.stop:
                     log.info("the world ended the run at step %d", view.step)
                     break
                 answer = robot.handle(view)
+                t2 = now()
+                cpu["handle"] += t2 - t1
                 if answer is not None:
                     pub.put(answer)
+                    cpu["publish"] += now() - t2
                     robot.after_answer()
             summary = robot.summary()
             robot.close()

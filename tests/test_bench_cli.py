@@ -92,6 +92,11 @@ def test_flowfl_bench_writes_every_figure(tmp_path):
     # Every view and command crosses the router: at least a few dozen bytes each way per robot.
     assert tcp["bytes_in"] > 3 * 20 and tcp["bytes_out"] > 3 * 20
     assert z["bytes_per_step"] == pytest.approx(tcp["bytes_in"] + tcp["bytes_out"])
+    main = z["robot_main_us_per_step"]  # the robots' own thread CPU, by part of their loop
+    assert set(main) == {"wait", "decode", "handle", "publish", "total"}
+    assert all(main[p] > 0 for p in ("decode", "handle", "publish"))
+    assert main["total"] == pytest.approx(sum(v for p, v in main.items() if p != "total"))
+    assert "robot main thread CPU per step: wait" in res.stdout
 
     ln = m["learning"]
     assert ln["rounds_completed"] >= 1 and ln["local_epochs"] >= 2

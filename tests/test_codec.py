@@ -20,6 +20,8 @@ from flowfl.wire.messages import (
     FlReady,
     FlStart,
     FlUpdate,
+    Heard,
+    Inbox,
     Neighbour,
     Packet,
     RoundRecord,
@@ -184,10 +186,34 @@ def test_identical_payloads_travel_once_and_come_back_in_order():
     assert back.inbox == inbox
 
 
-def test_inbox_positions_must_be_a_permutation():
+def test_a_decoded_inbox_is_grouped_by_payload_in_order_of_first_arrival():
+    inbox = (Packet(4, b"a"), Packet(2, b"b"), Packet(9, b"a"), Packet(1, b"c"), Packet(2, b"a"))
+    back = codec.decode_view(codec.encode_view(a_view(inbox=inbox))).inbox
+    assert back.groups == (Heard(b"a", (4, 9, 2)), Heard(b"b", (2,)), Heard(b"c", (1,)))
+    assert list(back) == list(inbox) and back[3] == Packet(1, b"c") and len(back) == 5
+    assert back.nbytes() == 5 and back == Inbox.of(inbox) and hash(back) == hash(Inbox.of(inbox))
+    assert not codec.decode_view(codec.encode_view(a_view(inbox=()))).inbox
+    # Made in the world from the radio's groups, an inbox encodes to the same bytes as from packets.
+    radio_groups = [[[0, 2, 4], [4, 9, 2], b"a"], [[1], [2], b"b"], [[3], [1], b"c"]]
+    assert codec.inbox_of(radio_groups) == inbox
+    assert codec.encode_view(a_view(inbox=codec.inbox_of(radio_groups))) == codec.encode_view(a_view(inbox=inbox))
+
+
+@pytest.mark.parametrize("groups, what", [
+    ([[[0, 0], [1, 2], b"x"]], "positions"),  # a position twice
+    ([[[0, 2], [1, 2], b"x"]], "positions"),  # a gap
+    ([[[0.0], [1], b"x"]], "positions"),  # not an integer
+    ([[[0], [True], b"x"]], "sender"),
+    ([[[0], [-1], b"x"]], "sender"),
+    ([[[], [], b"x"]], "empty"),
+    ([[[0, 1], [3], b"x"]], "differ"),
+    ([[[0], [3], "x"]], "payload"),
+    ([[[0], [3]]], "inbox"),
+])
+def test_a_malformed_inbox_is_refused_naming_what_is_wrong(groups, what):
     raw = msgpack.unpackb(codec.encode_view(a_view()), raw=False)
-    raw[6] = [[[0, 0], [1, 2], b"x"]]
-    with pytest.raises(MessageError, match="positions"):
+    raw[6] = groups
+    with pytest.raises(MessageError, match=what):
         codec.decode_view(msgpack.packb(raw, use_bin_type=True))
 
 

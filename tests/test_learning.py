@@ -10,7 +10,7 @@ from flowfl.core.barrier import weights_key
 from flowfl.core.scheduling import InlineJob, RoundScheduler, State
 from flowfl.core.vs_board import StigmergyBoard
 from flowfl.wire import codec
-from flowfl.wire.messages import LEARNER, Neighbour, Packet, Sample, View
+from flowfl.wire.messages import LEARNER, Heard, Inbox, Neighbour, Packet, Sample, View
 
 SIZE = 6
 
@@ -63,7 +63,7 @@ class Swarm:
                 i = tier.robot
                 nbs = tuple(Neighbour(j, 0.0, 0.0) for (a, j) in sorted(pairs) if a == i)
                 new = [sample(i, t)] if self.every[i] and t % self.every[i] == 0 else []
-                out = tier.on_step(View(t, i, (0.0, 0.0, 0.0), nbs), self.inbox[i], new)
+                out = tier.on_step(View(t, i, (0.0, 0.0, 0.0), nbs), Inbox.of(self.inbox[i]).groups, new)
                 for (a, j) in pairs:
                     if a == i:
                         nxt[j].extend(Packet(i, b) for b in out.radio)
@@ -264,5 +264,5 @@ def test_a_robot_far_behind_the_rounds_it_hears_of_rejoins(monkeypatch):
     sw = Swarm(3, full(3))
     tier = sw.tiers[0]
     ahead = codec.encode_vs(Put(barrier_key(9, 1), READY, 1, 1))
-    tier.on_step(View(0, 0, (0.0, 0.0, 0.0)), [Packet(1, ahead)], [])
+    tier.on_step(View(0, 0, (0.0, 0.0, 0.0)), [Heard(ahead, (1,))], [])
     assert tier.rejoins == 1 and tier.state is State.SYNCING

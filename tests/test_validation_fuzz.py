@@ -17,7 +17,7 @@ from flowfl.core.stigmergy import Entry, Put, Query, Stigmergy
 from flowfl.core.vs_board import StigmergyBoard
 from flowfl.errors import MessageError
 from flowfl.wire import codec
-from flowfl.wire.messages import Packet, View
+from flowfl.wire.messages import Heard, Inbox, Packet, View
 
 K, SIZE = 5, 4
 LIMITS = v.limits_for(K, SIZE, test_start=800, sample_length=100, quota=3, quorum=2)
@@ -123,7 +123,7 @@ def test_forged_entries_never_reach_a_fedavg_result_nor_the_radio(cases, ts):
         msg = Put(key, entry.value, ts, entry.writer)
         inbox.append(Packet(entry.writer % K, codec.encode_vs(msg)))
         inbox.append(Packet(entry.writer % K, codec.encode_vs(Query(key, entry.value, ts, entry.writer))))
-    board.receive(2, View(2, 4, (0.0, 0.0, 0.0), ()), inbox, 0)
+    board.receive(2, View(2, 4, (0.0, 0.0, 0.0), ()), Inbox.of(inbox).groups, 0)
     assert board.aggregate_round(1).tobytes() == honest.tobytes()
     # Each one is counted: refused by the replica, or (a negative writer) malformed for the codec.
     assert sum(board.refused().values()) + board.malformed == len({p.payload for p in inbox})
@@ -229,6 +229,6 @@ def test_drop_values_decode_canonically_or_not_at_all(data):
 @given(garbage())
 def test_a_board_counts_any_payload_it_cannot_use_and_keeps_going(data):
     board, honest = board_with_round_1()
-    board.receive(5, View(5, 4, (0.0, 0.0, 0.0), ()), [Packet(1, data)], 0)
+    board.receive(5, View(5, 4, (0.0, 0.0, 0.0), ()), [Heard(data, (1,))], 0)
     assert board.malformed + sum(board.refused().values()) + board.vs.stats().received <= 1 + 4
     assert board.aggregate_round(1).tobytes() == honest.tobytes()

@@ -49,7 +49,7 @@ from typing import Protocol
 import numpy as np
 
 from flowfl.config import LearningSection
-from flowfl.wire.messages import LEARNER, OBSERVER, Packet, RobotId, RoundRecord, Sample, Step, View
+from flowfl.wire.messages import LEARNER, OBSERVER, Heard, RobotId, RoundRecord, Sample, Step, View
 
 log = logging.getLogger("flowfl.learning")
 
@@ -138,8 +138,8 @@ class Board(Protocol):
 
     quorum: int
 
-    def receive(self, step: Step, view: View, inbox: list[Packet], completed: int) -> None:
-        """Take in what this step brought (radio or downlink packets)."""
+    def receive(self, step: Step, view: View, heard: list[Heard], completed: int) -> None:
+        """Take in what this step brought (radio payloads, each once with its senders, or the downlink)."""
 
     def outgoing(self, step: Step, completed: int) -> Outgoing:
         """What to send at the end of this step."""
@@ -277,15 +277,16 @@ class RoundScheduler:
 
     # ---------------------------------------------------------------- per step
 
-    def on_step(self, view: View, inbox: list[Packet], new_samples: list[Sample]) -> Outgoing:
+    def on_step(self, view: View, heard: list[Heard], new_samples: list[Sample]) -> Outgoing:
         step = view.step
         last, self._last_step = self._last_step, step
         if last is None and step > self.timeout:
             self.rejoin(step, f"started at step {step}")
         elif last is not None and step - last > self.timeout:
             self.rejoin(step, f"{step - last} steps since the last one")
-        self.bytes_received += sum(len(p.payload) for p in inbox) + sum(len(b) for b in view.downlink)
-        self.board.receive(step, view, inbox, self.completed)
+        self.bytes_received += (sum(len(h.payload) * len(h.senders) for h in heard)
+                                + sum(len(b) for b in view.downlink))
+        self.board.receive(step, view, heard, self.completed)
         far_behind = getattr(self.board, "far_behind", None)
         if not self.syncing and far_behind is not None and far_behind(self.completed):
             self.rejoin(step, f"round {self.completed + 1} is too far behind the rounds its neighbours hold")

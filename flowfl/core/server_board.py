@@ -28,7 +28,7 @@ from flowfl.core.scheduling import Outgoing, Update, digest
 from flowfl.core.validation import DEFAULT_MAX_WEIGHT, NON_FINITE, TOO_LARGE
 from flowfl.errors import MessageError
 from flowfl.wire import codec
-from flowfl.wire.messages import FlDone, FlReady, FlStart, FlUpdate, Packet, RobotId, Step, View
+from flowfl.wire.messages import FlDone, FlReady, FlStart, FlUpdate, Heard, RobotId, Step, View
 
 log = logging.getLogger("flowfl.learning")
 
@@ -70,7 +70,7 @@ class ServerBoard:
 
     # ---------------------------------------------------------------- link
 
-    def receive(self, step: Step, view: View, inbox: list[Packet], completed: int) -> None:
+    def receive(self, step: Step, view: View, heard: list[Heard], completed: int) -> None:
         for payload in view.downlink:
             try:
                 msg = codec.decode_fl(payload)

@@ -78,7 +78,7 @@ from flowfl.core.stigmergy import Entry, Put, Query, Stigmergy
 from flowfl.core.validation import REASONS, Limits, check_entry, check_weights, unbounded
 from flowfl.errors import MessageError
 from flowfl.wire import codec
-from flowfl.wire.messages import Packet, RobotId, Step, View
+from flowfl.wire.messages import Heard, RobotId, Step, View
 
 log = logging.getLogger("flowfl.learning")
 
@@ -159,14 +159,14 @@ class StigmergyBoard:
 
     # ---------------------------------------------------------------- radio
 
-    def receive(self, step: Step, view: View, inbox: list[Packet], completed: int) -> None:
-        if inbox:
+    def receive(self, step: Step, view: View, heard: list[Heard], completed: int) -> None:
+        if heard:
             seen: set[bytes] = set()
             known = self._known
-            for p in inbox:
-                payload = p.payload
+            for h in heard:
+                payload = h.payload
                 if payload in seen:
-                    continue  # the same entry from another neighbour: receiving it again is a no-op
+                    continue  # the same entry in two groups (a forged view): receiving it again is a no-op
                 seen.add(payload)
                 held = known.get(payload)
                 if held is not None and self.vs.receive_known(*held):
@@ -175,7 +175,8 @@ class StigmergyBoard:
                     msg = self.decode(payload)
                 except MessageError as exc:
                     self.malformed += 1
-                    log.warning("dropped a malformed stigmergy payload from robot %d: %s", p.sender, exc)
+                    log.warning("dropped a malformed stigmergy payload heard from robot(s) %s: %s",
+                                ", ".join(map(str, h.senders)), exc)
                     continue
                 if type(msg) is Query and msg.key == SYNC_KEY:
                     self._sync_asked = True

@@ -751,6 +751,7 @@ def _messages(res: Result, steps: int) -> dict:
         "radio_bytes_sent_per_step": total("bytes_out") / n,
         "radio_bytes_received_per_step": total("bytes_in") / n,
         "router_tcp": res.traffic.per_step() if res.traffic else None,
+        "robot_main_us_per_step": _main_cpu(agents),
     }
     if out["router_tcp"] is None:
         out["router_tcp_note"] = ("no `ss` (iproute2) to read the router's TCP counters" if res.traffic and
@@ -758,6 +759,24 @@ def _messages(res: Result, steps: int) -> dict:
     else:
         t = out["router_tcp"]
         out["bytes_per_step"] = t["bytes_in"] + t["bytes_out"]
+    return out
+
+
+def _main_cpu(agents: list[dict]) -> dict[str, float] | None:
+    """A robot main thread's CPU per view answered, by part of its loop (agents' `main_cpu_s`), in us."""
+    parts: dict[str, float] = {}
+    views = 0
+    for a in agents:
+        cpu = a.get("main_cpu_s")
+        if not isinstance(cpu, dict) or not a.get("views"):
+            continue
+        views += int(a["views"])
+        for part, s in cpu.items():
+            parts[part] = parts.get(part, 0.0) + float(s)
+    if not views:
+        return None
+    out = {part: s / views * 1e6 for part, s in parts.items()}
+    out["total"] = sum(out.values())
     return out
 
 
@@ -889,6 +908,11 @@ def format_measure(m: dict) -> str:
                  f"{z['radio_deliveries_per_step']:.2f} deliveries, {z['radio_bytes_sent_per_step'] / 1024:.1f} KiB "
                  f"sent, {z['radio_bytes_received_per_step'] / 1024:.1f} KiB received by the robots (payload bytes per "
                  f"packet; identical payloads in one view cross the router once)")
+    main = z.get("robot_main_us_per_step")
+    if main:
+        lines.append("robot main thread CPU per step: " + ", ".join(
+            f"{part} {us:.0f} us" for part, us in main.items() if part != "total")
+            + f"; {main['total']:.0f} us in all (thread CPU time, the learner's thread and Zenoh's not included)")
     ln = m["learning"]
     if ln is None:
         lines.append("learning: off")

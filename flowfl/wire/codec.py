@@ -15,6 +15,7 @@ import numpy as np
 
 from flowfl.errors import MessageError
 from flowfl.wire.messages import (
+    EMPTY_INBOX,
     LEARNER,
     N_PROXIMITY,
     OBSERVER,
@@ -25,6 +26,8 @@ from flowfl.wire.messages import (
     FlStart,
     FlUpdate,
     Frame,
+    Heard,
+    Inbox,
     Neighbour,
     Packet,
     RoundRecord,
@@ -159,11 +162,48 @@ def _encode_inbox(inbox) -> list:
     robot's inbox holds the same 12 KB of weights from dozens of senders; each payload goes on
     the wire once, and the decoder gives back every packet, in order.
     """
+    if type(inbox) is Inbox:
+        return [[list(pos), list(h.senders), h.payload] for h, pos in zip(inbox.groups, inbox.positions(), strict=True)]
     return _encode_grouped((p.sender, p.payload) for p in inbox)
 
 
-def _decode_inbox(v: Any) -> tuple[Packet, ...]:
-    return tuple(map(Packet._make, _decode_grouped(v, "view.inbox", "sender")))
+def inbox_of(grouped: list) -> Inbox:
+    """The Inbox of groups as `Radio.deliver_grouped` makes them (trusted: nothing is checked)."""
+    if not grouped:
+        return EMPTY_INBOX
+    return Inbox(tuple(Heard(payload, tuple(ids)) for _pos, ids, payload in grouped),
+                 tuple(tuple(pos) for pos, _ids, _payload in grouped))
+
+
+def _decode_inbox(v: Any) -> Inbox:
+    """A view's inbox, checked as `_decode_grouped` checks it, without taking the groups apart."""
+    what = "view.inbox"
+    groups = _list(v, what)
+    if not groups:
+        return EMPTY_INBOX
+    heard = []
+    positions = []
+    flat: list = []
+    for g in groups:
+        if type(g) is not list or len(g) != 3:
+            _list(g, f"{what}[]", 3)  # raises, naming what is wrong
+        pos, ids, payload = g
+        if type(pos) is not list or type(ids) is not list or len(pos) != len(ids) or not ids:
+            _list(pos, f"{what}.positions")
+            _list(ids, f"{what}.senders")
+            raise MessageError(f"{what}: positions and senders differ in length or are empty")
+        if type(payload) is not bytes:
+            _bytes(payload, f"{what}.payload")
+        if set(map(type, ids)) != {int} or min(ids) < 0:
+            for s in ids:
+                _int(s, f"{what}.sender")
+        flat.extend(pos)
+        heard.append(Heard(payload, tuple(ids)))
+        positions.append(tuple(pos))
+    n = len(flat)
+    if set(map(type, flat)) != {int} or set(flat) != set(range(n)):
+        raise MessageError(f"{what}: positions are not 0..n-1 exactly once")
+    return Inbox(tuple(heard), tuple(positions))
 
 
 def _encode_grouped(pairs) -> list:

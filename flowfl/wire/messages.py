@@ -68,6 +68,97 @@ class Packet(NamedTuple):
     payload: bytes
 
 
+class Heard(NamedTuple):
+    """One payload of a view's inbox and every robot it came from this step, in arrival order."""
+
+    payload: bytes
+    senders: tuple[RobotId, ...]
+
+
+class Inbox:
+    """The radio packets of one view, grouped by identical payload, as the radio delivers them.
+
+    In a flood every neighbour re-broadcasts the same stigmergy entry at the same step: a view
+    holds one payload from many senders. A robot reads each payload once (`groups`: one `Heard`
+    per distinct payload, in order of first arrival) and counts senders where it must, so the
+    packets are never taken apart on the hot path. Iterating gives the `Packet`s one by one in
+    arrival order (`packets()`, made on first use); an Inbox equals the tuple of its packets.
+    """
+
+    __slots__ = ("groups", "n", "_positions", "_packets")
+
+    def __init__(self, groups: tuple[Heard, ...] = (), positions: tuple[tuple[int, ...], ...] | None = None) -> None:
+        """`positions[g]`: where group g's packets stand in arrival order (None: group after group)."""
+        self.groups = groups
+        self.n = sum(len(h.senders) for h in groups)
+        """How many packets (one per sender per payload)."""
+        self._positions = positions
+        self._packets: tuple[Packet, ...] | None = None
+
+    @classmethod
+    def of(cls, packets) -> Inbox:
+        """The Inbox of `packets` (in arrival order)."""
+        by: dict[bytes, tuple[list[int], list[RobotId]]] = {}
+        for i, (sender, payload) in enumerate(packets):
+            pos, ids = by.setdefault(payload, ([], []))
+            pos.append(i)
+            ids.append(sender)
+        return cls(tuple(Heard(p, tuple(ids)) for p, (_, ids) in by.items()),
+                   tuple(tuple(pos) for pos, _ in by.values()))
+
+    def positions(self) -> tuple[tuple[int, ...], ...]:
+        """Each group's positions in arrival order."""
+        if self._positions is None:
+            out, i = [], 0
+            for h in self.groups:
+                out.append(tuple(range(i, i + len(h.senders))))
+                i += len(h.senders)
+            self._positions = tuple(out)
+        return self._positions
+
+    def packets(self) -> tuple[Packet, ...]:
+        """Every packet, in arrival order."""
+        if self._packets is None:
+            out: list = [None] * self.n
+            for h, pos in zip(self.groups, self.positions(), strict=True):
+                for i, s in zip(pos, h.senders, strict=True):
+                    out[i] = Packet(s, h.payload)
+            self._packets = tuple(out)
+        return self._packets
+
+    def nbytes(self) -> int:
+        """Payload bytes over all packets (a payload heard from n senders counts n times)."""
+        return sum(len(h.payload) * len(h.senders) for h in self.groups)
+
+    def __iter__(self):
+        return iter(self.packets())
+
+    def __len__(self) -> int:
+        return self.n
+
+    def __bool__(self) -> bool:
+        return bool(self.groups)
+
+    def __getitem__(self, i):
+        return self.packets()[i]
+
+    def __eq__(self, other: object) -> bool:
+        if isinstance(other, Inbox):
+            return self.packets() == other.packets()
+        if isinstance(other, tuple):
+            return self.packets() == other
+        return NotImplemented
+
+    def __hash__(self) -> int:
+        return hash(self.packets())
+
+    def __repr__(self) -> str:
+        return f"Inbox({list(self.packets())!r})"
+
+
+EMPTY_INBOX = Inbox()
+
+
 @dataclass(frozen=True)
 class View:
     """World -> robot, once per step."""
@@ -78,11 +169,16 @@ class View:
     """Own pose (x, y, theta) in the arena frame, from the positioning sensor."""
     neighbours: tuple[Neighbour, ...] = ()
     sensors: Sensors = field(default_factory=Sensors)
-    inbox: tuple[Packet, ...] = ()
+    inbox: Inbox = EMPTY_INBOX
+    """The radio packets delivered at this step (a tuple of `Packet`s given here becomes an Inbox)."""
     stop: bool = False
     """The run is over: the robot flushes what it holds and exits."""
     downlink: tuple[bytes, ...] = ()
     """Payloads from the FL server over the infrastructure link (mode fl), in the server's order."""
+
+    def __post_init__(self) -> None:
+        if type(self.inbox) is not Inbox:
+            object.__setattr__(self, "inbox", Inbox.of(self.inbox) if self.inbox else EMPTY_INBOX)
 
 
 @dataclass(frozen=True, eq=False)
