@@ -606,6 +606,9 @@ class WorldSummary:
     faults: Mapping[str, Any] = dataclasses.field(default_factory=dict)
     """Lockstep under faults: robots suspended from the step barrier and taken back (counts and
     (step, robot, "suspended" | "resumed") events), steps of radio partition."""
+    step_time_s: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+    """Where the world's step loop spent its time: phase -> {"wall": s, "cpu": s} over the run
+    (the world's main thread; "collect" is mostly waiting for the robots' answers)."""
 
 
 def write_world(path: PathArg, w: WorldSummary) -> None:
@@ -636,6 +639,7 @@ def read_world(path: PathArg) -> WorldSummary:
         late_commands=int(d.get("late_commands", 0)), missed_answers=int(d.get("missed_answers", 0)),
         dropped=dict(d.get("dropped") or {}), radio=dict(d.get("radio") or {}),
         link=dict(d.get("link") or {}), faults=dict(d.get("faults") or {}),
+        step_time_s=dict(d.get("step_time_s") or {}),
     )
 
 

@@ -97,6 +97,10 @@ def test_flowfl_bench_writes_every_figure(tmp_path):
     assert all(main[p] > 0 for p in ("decode", "handle", "publish"))
     assert main["total"] == pytest.approx(sum(v for p, v in main.items() if p != "total"))
     assert "robot main thread CPU per step: wait" in res.stdout
+    phases = m["world_step_ms"]  # the world's step loop, from world.json
+    assert list(phases) == ["links", "views", "publish", "collect", "apply", "write", "physics"]
+    assert all(v["wall"] + 1e-3 >= v["cpu"] >= 0 for v in phases.values()), phases
+    assert "world step loop per step (wall / CPU ms): links" in res.stdout
 
     ln = m["learning"]
     assert ln["rounds_completed"] >= 1 and ln["local_epochs"] >= 2

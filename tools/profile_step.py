@@ -69,7 +69,7 @@ def build(config: str, sets: list[str]):
     return cfg, core, robots
 
 
-def run_steps(cfg, core, robots, first: int, n: int, timers: Counter) -> None:
+def run_steps(cfg, core, robots, first: int, n: int, timers: Counter, thrash=None) -> None:
     from agent.main import newest_view
     from flowfl.wire import codec
 
@@ -83,6 +83,8 @@ def run_steps(cfg, core, robots, first: int, n: int, timers: Counter) -> None:
         commands = {}
         for i, payload in views.items():
             r = robots[i]
+            if thrash is not None:
+                thrash[::64] += 1  # evict the caches, as 60 other processes do between two of this robot's steps
             a = clock()
             view = newest_view(r, [payload])
             b = clock()
@@ -111,6 +113,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--top", type=int, default=25, help="functions listed (default 25)")
     ap.add_argument("--no-profile", action="store_true",
                     help="time the parts only, without cProfile (its overhead roughly doubles them)")
+    ap.add_argument("--evict-mib", type=int, default=0,
+                    help="write this many MiB between two robots' steps, evicting the CPU caches as the "
+                         "other processes of a live run do (0: off)")
     ap.add_argument("--callees", action="append", default=[], metavar="FUNCTION",
                     help="also list what FUNCTION calls (a pstats pattern, e.g. 'on_step'; repeatable)")
     args = ap.parse_args(argv)
@@ -128,7 +133,12 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.process_time()
     if not args.no_profile:
         prof.enable()
-    run_steps(cfg, core, robots, args.warmup, args.steps, timers)
+    thrash = None
+    if args.evict_mib:
+        import numpy as np
+
+        thrash = np.zeros(args.evict_mib << 20, dtype=np.uint8)
+    run_steps(cfg, core, robots, args.warmup, args.steps, timers, thrash)
     prof.disable()
     total = time.process_time() - t0
 

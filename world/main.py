@@ -116,6 +116,28 @@ class Background:
 FLUSH = object()
 
 
+class StepTimes:
+    """Wall and CPU time of the world's step loop by phase (`lap` closes the phase begun last)."""
+
+    def __init__(self, wall=time.perf_counter, cpu=time.thread_time) -> None:
+        self._wall, self._cpu = wall, cpu
+        self.totals: dict[str, list[float]] = {}
+        self._w = self._c = 0.0
+
+    def start(self) -> None:
+        self._w, self._c = self._wall(), self._cpu()
+
+    def lap(self, phase: str) -> None:
+        w, c = self._wall(), self._cpu()
+        tot = self.totals.setdefault(phase, [0.0, 0.0])
+        tot[0] += w - self._w
+        tot[1] += c - self._c
+        self._w, self._c = w, c
+
+    def as_dict(self) -> dict[str, dict[str, float]]:
+        return {phase: {"wall": round(w, 6), "cpu": round(c, 6)} for phase, (w, c) in self.totals.items()}
+
+
 class World:
     """One run's world, driven step by step; the process shell in `main` owns the I/O."""
 
@@ -129,6 +151,7 @@ class World:
         self.k = r.robots
         self.run = r.name
         self.drops = Drops(log)
+        self.times = StepTimes()
         self.core = StepCore(cfg, self.drops)
         self.sim, self.radio = self.core.sim, self.core.radio
         self.members, self.susp = self.core.members, self.core.susp
@@ -347,21 +370,30 @@ class World:
                     self.stop.wait(0.1)  # no router: nobody hears this world; do not step alone
                     if self.router.lost():
                         raise RouterLost(f"no Zenoh router for {cfg.clock.router_lost_s:.1f} s at step {step}")
+                t = self.times
+                t.start()
                 links = self.core.links(step)
                 poses, pairs = links.poses, links.radio
+                t.lap("links")
                 views = self._views(step, links)
+                t.lap("views")
                 for i, payload in views.items():
                     self.pubs[i].put(payload)
                 if self.relay is not None and self.relay.view(step) is not None:
                     views[SERVER] = b""  # waited for like a robot (its view lives in the relay)
+                t.lap("publish")
                 tick_end = None if lockstep else self.t_start + (step + 1) * tick
                 commands = self._collect(views, tick_end)
+                t.lap("collect")
                 self._apply(step, commands, links, traj, rounds)
+                t.lap("apply")
                 posef.write(step, poses)
                 graph.write(step, pairs)
                 if self.showing:
                     self._publish_frame(step, poses, pairs)
+                t.lap("write")
                 self.core.advance()
+                t.lap("physics")
                 self.steps_done = step + 1
                 now = self.clock()
                 if step in self.fault_steps:
@@ -391,6 +423,7 @@ class World:
             radio=dataclasses.asdict(self.radio.stats()),
             link=self.relay.summary() if self.relay is not None else {},
             faults={**self.susp.summary(), "partition_steps": self.core.partition_steps},
+            step_time_s=self.times.as_dict(),
         )
         rundir.write_world(self.out / rundir.WORLD_JSON, summary)
 

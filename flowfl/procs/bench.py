@@ -887,6 +887,8 @@ def measure(res: Result) -> dict:
                     "world_done_s": res.t_world_done, "run_ended_s": res.t_end},
         "processes": _kind_rows(res),
         "zenoh": _messages(res, steps),
+        "world_step_ms": {phase: {"wall": v["wall"] / steps * 1e3, "cpu": v["cpu"] / steps * 1e3}
+                          for phase, v in (w.get("step_time_s") or {}).items()} if steps else None,
         "learning": _learning(res),
         "robots_exited_early": res.early_gone,
         "notes": res.notes,
@@ -908,6 +910,11 @@ def format_measure(m: dict) -> str:
                  f"{z['radio_deliveries_per_step']:.2f} deliveries, {z['radio_bytes_sent_per_step'] / 1024:.1f} KiB "
                  f"sent, {z['radio_bytes_received_per_step'] / 1024:.1f} KiB received by the robots (payload bytes per "
                  f"packet; identical payloads in one view cross the router once)")
+    wt = m.get("world_step_ms")
+    if wt:
+        lines.append("world step loop per step (wall / CPU ms): " + ", ".join(
+            f"{phase} {v['wall']:.2f}/{v['cpu']:.2f}" for phase, v in wt.items())
+            + " (collect: waiting for the robots' answers and decoding them)")
     main = z.get("robot_main_us_per_step")
     if main:
         lines.append("robot main thread CPU per step: " + ", ".join(
