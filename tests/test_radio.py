@@ -9,7 +9,7 @@ from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
 from flowfl.core.radio import Radio, RadioCounts, components, hop_diameter, in_range_pairs
-from flowfl.wire.messages import Packet
+from flowfl.wire.messages import Heard, Packet
 
 
 def brute_pairs(pos: np.ndarray, radius: float, live: np.ndarray | None) -> list[tuple[int, int]]:
@@ -240,3 +240,28 @@ def test_deliver_grouped_groups_exactly_what_deliver_delivers(seed) -> None:
         for g in (g for v in groups.values() for g in v):  # equal payloads are one object per step
             assert all(h[2] is g[2] for v in groups.values() for h in v if h[2] == g[2])
     assert plain.stats() == grouped.stats()
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_deliver_heard_is_each_receivers_inbox_by_payload(seed) -> None:
+    from flowfl.wire.messages import Inbox
+
+    plain, heard, robots = _flooding_radio(seed)
+    for step in range(1, 7):
+        packets, groups = plain.deliver(step), heard.deliver_heard(step)
+        assert sorted(groups) == sorted(packets)
+        for r in robots:
+            assert groups.get(r, []) == list(Inbox.of(packets.get(r, [])).groups)
+    assert plain.stats() == heard.stats()
+
+
+def test_deliver_heard_of_one_kind_leaves_the_others_out_but_counts_them() -> None:
+    kinds = {b"a": "vs", b"b": "beacon"}
+    radio = Radio(10.0, classify=lambda p: kinds[p[:1]])
+    pairs = in_range_pairs(np.array([[0.0, 0.0], [1.0, 0.0], [2.0, 0.0]]), 10.0)
+    radio.send(0, 0, [b"a1", b"b1"], pairs)
+    radio.send(0, 2, [b"a1", b"b2"], pairs)
+    got = radio.deliver_heard(1, "vs")
+    assert got == {0: [Heard(b"a1", (2,))], 1: [Heard(b"a1", (0, 2))], 2: [Heard(b"a1", (0,))]}
+    st = radio.stats()
+    assert st.by_kind["vs"].delivered == 4 and st.by_kind["beacon"].delivered == 4

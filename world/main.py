@@ -158,7 +158,7 @@ class World:
         self.wheels, self.applied, self.states = self.core.wheels, self.core.applied, self.core.states
         self.fault_steps = {e.step for e in faults.schedule(cfg.faults, r.robots, r.steps, r.seed)}
         self.router = RouterCheck(getattr(bus, "connected", lambda: True), cfg.clock.router_lost_s, clock)
-        self.inq: queue.Queue = queue.Queue()
+        self.inq: queue.SimpleQueue = queue.SimpleQueue()  # C: no Python-level lock per wait
         self.step = 0
         self.steps_done = 0
         self.samples_written = 0

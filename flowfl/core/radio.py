@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from flowfl.wire.messages import Packet, RobotId, Step
+from flowfl.wire.messages import Heard, Packet, RobotId, Step
 
 #: Link predicate: True when the link sender -> receiver is cut (a partition).
 Blocked = Callable[[RobotId, RobotId], bool]
@@ -290,6 +290,31 @@ class Radio:
                 group[1].append(sender)
             self._counts[kind]["delivered"] += len(receivers)
         return {r: list(inbox[r].values()) for r in sorted(inbox)}
+
+    def deliver_heard(self, step: Step, kind: str | None = None) -> dict[RobotId, list[Heard]]:
+        """`deliver` as each receiver's tier reads it: every payload once, with its senders in order.
+
+        The groups of `deliver_grouped` without positions (a replay has no view to encode).
+        `kind`: deliver only the packets of that kind (what `classify` says); the others are
+        delivered and counted as usual, then left out. Counters move exactly as with `deliver`.
+        """
+        canonical: dict[bytes, bytes] = {}
+        inbox: dict[RobotId, dict[bytes, list[RobotId]]] = {}
+        for _s, sender, _seq, receivers, packet, what in self._pop_ready(step):
+            self._counts[what]["delivered"] += len(receivers)
+            if kind is not None and what != kind:
+                continue
+            payload = canonical.setdefault(packet.payload, packet.payload)
+            for r in receivers:
+                groups = inbox.get(r)
+                if groups is None:
+                    inbox[r] = groups = {}
+                ids = groups.get(payload)
+                if ids is None:
+                    groups[payload] = [sender]
+                else:
+                    ids.append(sender)
+        return {r: [Heard(p, tuple(ids)) for p, ids in inbox[r].items()] for r in sorted(inbox)}
 
     def deliver(self, step: Step) -> dict[RobotId, list[Packet]]:
         """Pop the packets due at `step` (and any overdue), per receiver in ascending id order.

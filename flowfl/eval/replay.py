@@ -272,7 +272,7 @@ def run(rec: Recording, cfg: Config, train_factory: TrainFactory = _default_trai
         for i, at in faults.restart.items():
             if at == step:
                 tiers[i] = new_tier(i)  # a fresh process: empty replica, no memory of its rounds
-        inbox = radio.deliver_grouped(step)
+        packets = radio.deliver_heard(step, codec.TAG_VS)
         downlink = fl.take_down(step) if fl is not None else {}
         if fl is not None:
             fl.server_step(step)
@@ -292,10 +292,10 @@ def run(rec: Recording, cfg: Config, train_factory: TrainFactory = _default_trai
         for i in range(k):
             if down is not None and down[i]:
                 continue
-            mine = codec.inbox_of(inbox.get(i, ()))
-            view = View(step, i, pose, neighbours[i], sensors, inbox=mine, downlink=downlink.get(i, ()))
-            heard = [h for h in mine.groups if tag_of(h.payload) == codec.TAG_VS]
-            out = tiers[i].on_step(view, heard, by_robot.get(i, []))
+            # A tier reads its stigmergy packets grouped by payload (`Heard`); it does not read the
+            # view's inbox, which a replay does not build.
+            view = View(step, i, pose, neighbours[i], sensors, downlink=downlink.get(i, ()))
+            out = tiers[i].on_step(view, packets.get(i, []), by_robot.get(i, []))
             if out.radio:
                 radio.send(step, i, list(out.radio), pairs)
             if fl is not None and out.uplink:

@@ -39,7 +39,7 @@ class WorldWatch:
     def __init__(self, give_up_s: float, grace_s: float = END_GRACE_S, idle_s: float = IDLE_CHECK_S,
                  clock: Callable[[], float] = time.monotonic, connected: Callable[[], bool] | None = None,
                  router_lost_s: float = 5.0) -> None:
-        self.inq: queue.Queue = queue.Queue()
+        self.inq: queue.SimpleQueue = queue.SimpleQueue()  # C: no Python-level lock per wait
         self.alive = threading.Event()
         self.seen = False
         """Whether the world was ever there (its token or a message)."""

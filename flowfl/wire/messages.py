@@ -159,6 +159,7 @@ class Inbox:
 EMPTY_INBOX = Inbox()
 
 
+
 @dataclass(frozen=True)
 class View:
     """World -> robot, once per step."""
