@@ -75,6 +75,10 @@ def test_flowfl_bench_writes_every_figure(tmp_path):
     for kind in ("router", "world", "template", "launcher"):
         assert procs[kind]["n"] == 1 and procs[kind]["cpu_s"] > 0, kind
     assert procs["robot"]["n"] == 3 and procs["robot"]["mem_sampled"] == 3
+    by = procs["robot"]["cores_while_stepping_by_thread"]  # /proc/PID/task, at the window's ends
+    assert set(by) == {"main", "zenoh", "other"} and by["main"] > 0 and by["zenoh"] > 0 and by["other"] >= 0
+    assert sum(by.values()) == pytest.approx(procs["robot"]["cores_while_stepping"], abs=0.15)
+    assert "cores while stepping, by thread" in res.stdout
     assert 0 < procs["robot"]["pss_mib_per_robot"] < 2048
     total = procs["total"]
     assert total["n"] == 7 and 0 < total["pss_gib"] < 16

@@ -93,6 +93,32 @@ def read_stat(pid: int) -> tuple[str, float, int] | None:
     return rest[0].decode(), (int(rest[11]) + int(rest[12])) / CLK_TCK, int(rest[19])
 
 
+#: Thread roles of a flowfl process, by thread name: Zenoh's runtimes name theirs rx-0, tx-0, ...
+ZENOH_THREADS = ("rx-", "tx-", "app-", "acc-", "net-")
+
+
+def read_threads(pid: int) -> dict[str, float]:
+    """CPU seconds of `pid`'s threads by role: "main", "zenoh" (its runtime threads) and "other"
+    (Python threads: a robot's learner, callback threads); {} if it is gone."""
+    out = {"main": 0.0, "zenoh": 0.0, "other": 0.0}
+    try:
+        tids = os.listdir(f"/proc/{pid}/task")
+    except OSError:
+        return {}
+    for tid in tids:
+        try:
+            with open(f"/proc/{pid}/task/{tid}/stat", "rb") as f:
+                data = f.read()
+        except OSError:
+            continue  # the thread ended meanwhile
+        name = data[data.index(b"(") + 1:data.rindex(b")")].decode(errors="replace")
+        rest = data.rsplit(b")", 1)[1].split()
+        cpu = (int(rest[11]) + int(rest[12])) / CLK_TCK
+        role = "main" if tid == str(pid) else "zenoh" if name.startswith(ZENOH_THREADS) else "other"
+        out[role] += cpu
+    return out
+
+
 def read_rollup(pid: int) -> tuple[int, int] | None:
     """(RSS, PSS) in KiB from /proc/PID/smaps_rollup, or None if it is gone or unreadable."""
     try:
@@ -135,6 +161,8 @@ class Proc:
     gone_at: float | None = None  # bench clock when first seen gone
     cpu_at_win_start: float | None = None
     cpu_at_win_end: float | None = None
+    threads_at_win_start: dict[str, float] = field(default_factory=dict)
+    threads_at_win_end: dict[str, float] = field(default_factory=dict)
     rss_peak: int = 0  # KiB, stepping-phase samples only
     pss_peak: int = 0
     mem_samples: int = 0
@@ -472,10 +500,12 @@ def run_one(args: Options | argparse.Namespace, k: int, passthrough: list[str], 
                 win_start = now
                 for p in procs.values():
                     p.cpu_at_win_start = p.cpu_s
+                    p.threads_at_win_start = read_threads(p.pid)
             if win_start is not None and win_end is None and not win:
                 win_end = now
                 for p in procs.values():
                     p.cpu_at_win_end = p.cpu_s
+                    p.threads_at_win_end = read_threads(p.pid)
             # --- the router's TCP counters, each round from the first step to the last
             st = watch.last if watch else {}
             if st.get("step", 0) > 0 and not st.get("final") and res.t_world_done is None:
@@ -530,6 +560,7 @@ def run_one(args: Options | argparse.Namespace, k: int, passthrough: list[str], 
             win_end = time.monotonic()
             for p in procs.values():
                 p.cpu_at_win_end = p.cpu_s
+                p.threads_at_win_end = read_threads(p.pid)
         res.win_wall = win_end - win_start
     res.procs = list(procs.values())
     if world_json.exists():
@@ -707,6 +738,10 @@ def _kind_rows(res: Result) -> dict[str, dict]:
         r["n"] += 1
         r["cpu_s"] += p.cpu_s or 0.0
         r["cores_while_stepping"] += share(p) or 0.0
+        if res.win_wall > 0 and p.threads_at_win_start and p.threads_at_win_end:
+            by = r.setdefault("cores_while_stepping_by_thread", {"main": 0.0, "zenoh": 0.0, "other": 0.0})
+            for role in by:
+                by[role] += (p.threads_at_win_end.get(role, 0.0) - p.threads_at_win_start.get(role, 0.0)) / res.win_wall
         if p.mem_samples:
             r["rss_mib"] += p.rss_peak / 1024.0
             r["pss_mib"] += p.pss_peak / 1024.0
@@ -910,6 +945,11 @@ def format_measure(m: dict) -> str:
                  f"{z['radio_deliveries_per_step']:.2f} deliveries, {z['radio_bytes_sent_per_step'] / 1024:.1f} KiB "
                  f"sent, {z['radio_bytes_received_per_step'] / 1024:.1f} KiB received by the robots (payload bytes per "
                  f"packet; identical payloads in one view cross the router once)")
+    threads = {kind: row["cores_while_stepping_by_thread"] for kind, row in m["processes"].items()
+               if "cores_while_stepping_by_thread" in row}
+    if threads:
+        lines.append("cores while stepping, by thread (main / Zenoh's runtime / other Python threads): " + "; ".join(
+            f"{kind} {t['main']:.2f} / {t['zenoh']:.2f} / {t['other']:.2f}" for kind, t in threads.items()))
     wt = m.get("world_step_ms")
     if wt:
         lines.append("world step loop per step (wall / CPU ms): " + ", ".join(
