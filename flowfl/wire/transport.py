@@ -170,10 +170,7 @@ class ZenohBus:
         def on_sample(sample) -> None:
             handler(str(sample.key_expr), sample.payload.to_bytes())
 
-        # Run the handler on Zenoh's receiving thread (indirect=False): the default hands each
-        # sample to one more Python thread first, a thread switch and a GIL hand-off per message.
-        self._entities.append(self._session.declare_subscriber(
-            keyexpr, self._z.handlers.Callback(on_sample, indirect=False)))
+        self._entities.append(self._session.declare_subscriber(keyexpr, on_sample))
 
     def declare_alive(self, key: str) -> None:
         self._entities.append(self._session.liveliness().declare_token(key))
