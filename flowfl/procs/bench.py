@@ -97,6 +97,10 @@ def read_stat(pid: int) -> tuple[str, float, int] | None:
 ZENOH_THREADS = ("rx-", "tx-", "app-", "acc-", "net-")
 
 
+#: Seconds between two readings of a process's threads (the last one stands in once it is gone).
+THREADS_EVERY_S = 1.0
+
+
 def read_threads(pid: int) -> dict[str, float]:
     """CPU seconds of `pid`'s threads by role: "main", "zenoh" (its runtime threads) and "other"
     (Python threads: a robot's learner, callback threads); {} if it is gone."""
@@ -161,6 +165,8 @@ class Proc:
     gone_at: float | None = None  # bench clock when first seen gone
     cpu_at_win_start: float | None = None
     cpu_at_win_end: float | None = None
+    threads: dict[str, float] = field(default_factory=dict)  # last sample of `read_threads`
+    threads_at: float = -1e9  # bench clock of that sample
     threads_at_win_start: dict[str, float] = field(default_factory=dict)
     threads_at_win_end: dict[str, float] = field(default_factory=dict)
     rss_peak: int = 0  # KiB, stepping-phase samples only
@@ -178,6 +184,10 @@ class Proc:
         if self.start_ticks is None:
             self.start_ticks = start
         self.cpu_s = cpu  # a zombie still reports its final times
+        if now - self.threads_at >= THREADS_EVERY_S:
+            threads = read_threads(self.pid)
+            if threads:
+                self.threads, self.threads_at = threads, now
         if state in ("Z", "X"):
             self.gone_at = now
 
@@ -500,12 +510,12 @@ def run_one(args: Options | argparse.Namespace, k: int, passthrough: list[str], 
                 win_start = now
                 for p in procs.values():
                     p.cpu_at_win_start = p.cpu_s
-                    p.threads_at_win_start = read_threads(p.pid)
+                    p.threads_at_win_start = read_threads(p.pid) or p.threads
             if win_start is not None and win_end is None and not win:
                 win_end = now
                 for p in procs.values():
                     p.cpu_at_win_end = p.cpu_s
-                    p.threads_at_win_end = read_threads(p.pid)
+                    p.threads_at_win_end = read_threads(p.pid) or p.threads
             # --- the router's TCP counters, each round from the first step to the last
             st = watch.last if watch else {}
             if st.get("step", 0) > 0 and not st.get("final") and res.t_world_done is None:
@@ -560,7 +570,7 @@ def run_one(args: Options | argparse.Namespace, k: int, passthrough: list[str], 
             win_end = time.monotonic()
             for p in procs.values():
                 p.cpu_at_win_end = p.cpu_s
-                p.threads_at_win_end = read_threads(p.pid)
+                p.threads_at_win_end = read_threads(p.pid) or p.threads
         res.win_wall = win_end - win_start
     res.procs = list(procs.values())
     if world_json.exists():
