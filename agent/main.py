@@ -128,13 +128,19 @@ class Robot:
 
             self.view = RobotView(rid, cfg)
 
+    def refusal(self, view: View) -> tuple[str, str] | None:
+        """Why `view` is not one for this robot to take (a drop reason and its detail), or None."""
+        if view.robot != self.rid:
+            return "view for another robot", f"robot {view.robot}"
+        if not 0 <= view.step <= self.cfg.run.steps:
+            return "view step out of the run", f"step {view.step} not in 0..{self.cfg.run.steps}"
+        return None
+
     def handle(self, view: View) -> bytes | None:
         """The encoded command answering `view`, or None if the view is dropped."""
-        if view.robot != self.rid:
-            self.drops.drop("view for another robot", f"robot {view.robot}")
-            return None
-        if not 0 <= view.step <= self.cfg.run.steps:
-            self.drops.drop("view step out of the run", f"step {view.step} not in 0..{self.cfg.run.steps}")
+        why = self.refusal(view)
+        if why is not None:
+            self.drops.drop(*why)
             return None
         if view.step == self.last_step:
             self.stats.resent += 1
@@ -357,19 +363,28 @@ def main(rid: int, connect: str, run: str | None = None, out: Path | None = None
 
 
 def newest_view(robot: Robot, payloads: list[bytes]) -> View | None:
-    """Decode the queued views; return a stop view if any, else the newest one (the others are skipped)."""
-    views = []
+    """Decode the queued views; return a stop view if any, else the newest one (the others are skipped).
+
+    A view that is malformed, for another robot or of a step outside the run is dropped and
+    counted here, whether it came alone or queued with good ones (a stop view too: a stop for
+    another robot does not end this one)."""
+    mine = []
     for payload in payloads:
         try:
-            views.append(codec.decode_view(payload))
+            v = codec.decode_view(payload)
         except MessageError as exc:
             robot.drops.drop("malformed view", str(exc))
-    for v in views:
+            continue
+        why = robot.refusal(v)
+        if why is None:
+            mine.append(v)
+        else:
+            robot.drops.drop(*why)
+    for v in mine:
         if v.stop:
             return v
-    mine = [v for v in views if v.robot == robot.rid and 0 <= v.step <= robot.cfg.run.steps]
     if not mine:
-        return views[-1] if views else None  # `handle` drops it and says why
+        return None
     newest = mine[-1]
     robot.stats.skipped += len({v.step for v in mine} - {newest.step, robot.last_step})
     return newest

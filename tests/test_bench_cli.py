@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import socket
 import subprocess
 import sys
@@ -11,6 +12,15 @@ import pytest
 from conftest import ROOT
 
 from flowfl.procs import bench
+
+
+def test_thread_cpu_is_counted_per_thread_so_an_ended_thread_takes_nothing_away():
+    start = {"10": ("main", 1.0), "11": ("zenoh", 0.5), "12": ("other", 2.0)}
+    end = {"10": ("main", 1.5), "11": ("zenoh", 0.75), "13": ("other", 0.25)}  # 12 ended, 13 began
+    assert bench.thread_cpu(start, end) == {"main": 0.5, "zenoh": 0.25, "other": 0.25}
+    me = bench.read_threads(os.getpid())
+    assert me[str(os.getpid())][0] == "main" and all(cpu >= 0 for _role, cpu in me.values())
+    assert bench.read_threads(2**22 + 12345) == {}
 
 
 def test_tcp_counters_read_the_kernel_counters_of_a_real_connection():
@@ -76,8 +86,10 @@ def test_flowfl_bench_writes_every_figure(tmp_path):
         assert procs[kind]["n"] == 1 and procs[kind]["cpu_s"] > 0, kind
     assert procs["robot"]["n"] == 3 and procs["robot"]["mem_sampled"] == 3
     by = procs["robot"]["cores_while_stepping_by_thread"]  # /proc/PID/task, at the window's ends
-    assert set(by) == {"main", "zenoh", "other"} and by["main"] > 0 and by["zenoh"] > 0 and by["other"] >= 0
-    assert sum(by.values()) == pytest.approx(procs["robot"]["cores_while_stepping"], abs=0.15)
+    assert set(by) == {"main", "zenoh", "other"} and by["main"] > 0 and min(by.values()) >= 0
+    # Threads are read less often than the process, and a thread that ends between two readings
+    # loses its last fraction of a second: the sum is at most the process's share.
+    assert 0 < sum(by.values()) <= procs["robot"]["cores_while_stepping"] + 0.05
     assert "cores while stepping, by thread" in res.stdout
     assert 0 < procs["robot"]["pss_mib_per_robot"] < 2048
     total = procs["total"]

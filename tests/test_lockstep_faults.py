@@ -47,9 +47,15 @@ def test_a_robot_that_fell_behind_answers_only_its_newest_view() -> None:
     r.handle(view(4))
     queued = [codec.encode_view(view(s)) for s in (5, 6, 7)] + [b"junk", codec.encode_view(view(10**9))]
     v = newest_view(r, queued)
-    assert v.step == 7 and r.stats.skipped == 2 and r.drops.as_dict() == {"malformed view": 1}
+    assert v.step == 7 and r.stats.skipped == 2
+    # A bad view queued with good ones is dropped and counted, as it is when it comes alone.
+    assert r.drops.as_dict() == {"malformed view": 1, "view step out of the run": 1}
     assert newest_view(r, [codec.encode_view(view(8)), codec.encode_view(view(9, stop=True))]).stop
     assert newest_view(r, [b"junk"]) is None
+    # A stop view for another robot does not end this one.
+    other_stop = codec.encode_view(view(9, robot=2, stop=True))
+    assert newest_view(r, [codec.encode_view(view(8)), other_stop]).step == 8
+    assert newest_view(r, [other_stop]) is None and r.drops.as_dict()["view for another robot"] == 2
 
 
 # ---------------------------------------------------------------------- the world's barrier

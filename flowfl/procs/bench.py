@@ -97,14 +97,15 @@ def read_stat(pid: int) -> tuple[str, float, int] | None:
 ZENOH_THREADS = ("rx-", "tx-", "app-", "acc-", "net-")
 
 
-#: Seconds between two readings of a process's threads (the last one stands in once it is gone).
-THREADS_EVERY_S = 1.0
+#: Seconds between two readings of a process's threads (the last one stands in once it is gone: a
+#: robot can exit before the window's end is seen, so this is as short as the CPU interval).
+THREADS_EVERY_S = 0.25
 
 
-def read_threads(pid: int) -> dict[str, float]:
-    """CPU seconds of `pid`'s threads by role: "main", "zenoh" (its runtime threads) and "other"
-    (Python threads: a robot's learner, callback threads); {} if it is gone."""
-    out = {"main": 0.0, "zenoh": 0.0, "other": 0.0}
+def read_threads(pid: int) -> dict[str, tuple[str, float]]:
+    """CPU seconds of each of `pid`'s threads, by thread id, with its role: "main", "zenoh" (its
+    runtime threads) or "other" (Python threads: a robot's learner, callback threads); {} if gone."""
+    out: dict[str, tuple[str, float]] = {}
     try:
         tids = os.listdir(f"/proc/{pid}/task")
     except OSError:
@@ -117,9 +118,18 @@ def read_threads(pid: int) -> dict[str, float]:
             continue  # the thread ended meanwhile
         name = data[data.index(b"(") + 1:data.rindex(b")")].decode(errors="replace")
         rest = data.rsplit(b")", 1)[1].split()
-        cpu = (int(rest[11]) + int(rest[12])) / CLK_TCK
         role = "main" if tid == str(pid) else "zenoh" if name.startswith(ZENOH_THREADS) else "other"
-        out[role] += cpu
+        out[tid] = (role, (int(rest[11]) + int(rest[12])) / CLK_TCK)
+    return out
+
+
+def thread_cpu(start: dict[str, tuple[str, float]], end: dict[str, tuple[str, float]]) -> dict[str, float]:
+    """CPU seconds by thread role between two `read_threads` readings (a thread that ended between
+    them is left out; one that started is counted from zero)."""
+    out = {"main": 0.0, "zenoh": 0.0, "other": 0.0}
+    for tid, (role, cpu) in end.items():
+        before = start.get(tid)
+        out[role] += max(0.0, cpu - (before[1] if before is not None else 0.0))
     return out
 
 
@@ -165,10 +175,10 @@ class Proc:
     gone_at: float | None = None  # bench clock when first seen gone
     cpu_at_win_start: float | None = None
     cpu_at_win_end: float | None = None
-    threads: dict[str, float] = field(default_factory=dict)  # last sample of `read_threads`
-    threads_at: float = -1e9  # bench clock of that sample
-    threads_at_win_start: dict[str, float] = field(default_factory=dict)
-    threads_at_win_end: dict[str, float] = field(default_factory=dict)
+    threads: dict[str, tuple[str, float]] = field(default_factory=dict)  # last `read_threads`
+    threads_at: float = -1e9  # bench clock of that reading
+    threads_at_win_start: dict[str, tuple[str, float]] = field(default_factory=dict)
+    threads_at_win_end: dict[str, tuple[str, float]] = field(default_factory=dict)
     rss_peak: int = 0  # KiB, stepping-phase samples only
     pss_peak: int = 0
     mem_samples: int = 0
@@ -190,6 +200,12 @@ class Proc:
                 self.threads, self.threads_at = threads, now
         if state in ("Z", "X"):
             self.gone_at = now
+
+    def threads_now(self) -> dict[str, tuple[str, float]]:
+        """A fresh `read_threads`, over the last one: a thread that ended since (a process shuts
+        its Zenoh threads down as it exits) keeps its last reading, so its CPU is not lost."""
+        now = read_threads(self.pid) if self.gone_at is None else {}
+        return {**self.threads, **now}
 
     def sample_mem(self) -> tuple[int, int] | None:
         if self.gone_at is not None:
@@ -510,12 +526,12 @@ def run_one(args: Options | argparse.Namespace, k: int, passthrough: list[str], 
                 win_start = now
                 for p in procs.values():
                     p.cpu_at_win_start = p.cpu_s
-                    p.threads_at_win_start = read_threads(p.pid) or p.threads
+                    p.threads_at_win_start = p.threads_now()
             if win_start is not None and win_end is None and not win:
                 win_end = now
                 for p in procs.values():
                     p.cpu_at_win_end = p.cpu_s
-                    p.threads_at_win_end = read_threads(p.pid) or p.threads
+                    p.threads_at_win_end = p.threads_now()
             # --- the router's TCP counters, each round from the first step to the last
             st = watch.last if watch else {}
             if st.get("step", 0) > 0 and not st.get("final") and res.t_world_done is None:
@@ -570,7 +586,7 @@ def run_one(args: Options | argparse.Namespace, k: int, passthrough: list[str], 
             win_end = time.monotonic()
             for p in procs.values():
                 p.cpu_at_win_end = p.cpu_s
-                p.threads_at_win_end = read_threads(p.pid) or p.threads
+                p.threads_at_win_end = p.threads_now()
         res.win_wall = win_end - win_start
     res.procs = list(procs.values())
     if world_json.exists():
@@ -750,8 +766,8 @@ def _kind_rows(res: Result) -> dict[str, dict]:
         r["cores_while_stepping"] += share(p) or 0.0
         if res.win_wall > 0 and p.threads_at_win_start and p.threads_at_win_end:
             by = r.setdefault("cores_while_stepping_by_thread", {"main": 0.0, "zenoh": 0.0, "other": 0.0})
-            for role in by:
-                by[role] += (p.threads_at_win_end.get(role, 0.0) - p.threads_at_win_start.get(role, 0.0)) / res.win_wall
+            for role, cpu in thread_cpu(p.threads_at_win_start, p.threads_at_win_end).items():
+                by[role] += cpu / res.win_wall
         if p.mem_samples:
             r["rss_mib"] += p.rss_peak / 1024.0
             r["pss_mib"] += p.pss_peak / 1024.0
