@@ -193,10 +193,12 @@ def test_a_decoded_inbox_is_grouped_by_payload_in_order_of_first_arrival():
     assert list(back) == list(inbox) and back[3] == Packet(1, b"c") and len(back) == 5
     assert back.nbytes() == 5 and back == Inbox.of(inbox) and hash(back) == hash(Inbox.of(inbox))
     assert not codec.decode_view(codec.encode_view(a_view(inbox=()))).inbox
-    # Made in the world from the radio's groups, an inbox encodes to the same bytes as from packets.
+    # An Inbox encodes to the same bytes as its packets do, and as the radio's groups do.
     radio_groups = [[[0, 2, 4], [4, 9, 2], b"a"], [[1], [2], b"b"], [[3], [1], b"c"]]
-    assert codec.inbox_of(radio_groups) == inbox
-    assert codec.encode_view(a_view(inbox=codec.inbox_of(radio_groups))) == codec.encode_view(a_view(inbox=inbox))
+    v = a_view(inbox=inbox)
+    assert codec.encode_view(a_view(inbox=back)) == codec.encode_view(v)
+    assert codec.encode_view_parts(v.step, v.robot, v.pose, [x for n in v.neighbours for x in n], v.sensors, (),
+                                   v.stop, v.downlink, grouped=radio_groups) == codec.encode_view(v)
 
 
 @pytest.mark.parametrize("groups, what", [

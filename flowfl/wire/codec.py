@@ -167,14 +167,6 @@ def _encode_inbox(inbox) -> list:
     return _encode_grouped((p.sender, p.payload) for p in inbox)
 
 
-def inbox_of(grouped: list) -> Inbox:
-    """The Inbox of groups as `Radio.deliver_grouped` makes them (trusted: nothing is checked)."""
-    if not grouped:
-        return EMPTY_INBOX
-    return Inbox(tuple(Heard(payload, tuple(ids)) for _pos, ids, payload in grouped),
-                 tuple(tuple(pos) for pos, _ids, _payload in grouped))
-
-
 def _decode_inbox(v: Any) -> Inbox:
     """A view's inbox, checked as `_decode_grouped` checks it, without taking the groups apart."""
     what = "view.inbox"
