@@ -31,6 +31,8 @@ CHROMIUM = os.environ.get("FLOWFL_CHROMIUM") or shutil.which("chromium") or "/us
 CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
                  "--disable-background-networking", "--disable-component-update", "--disable-sync"]
 SETTLE_S = float(os.environ.get("FLOWFL_VIEWER_SETTLE", "15"))
+#: How much longer the test looks for the first forecasts after SETTLE_S.
+RETRY_S = 60.0
 K = 8
 STEPS = 120
 VIEWPORT = (1600, 1000)
@@ -161,11 +163,18 @@ def test_the_web_viewer_shows_a_live_run(run_factory, browser_profile: Path) -> 
             page.on("console", lambda m: console.append(f"{m.type}: {m.text}"))
             page.goto(url, wait_until="load", timeout=60_000)
             time.sleep(SETTLE_S)
-            title = page.title()
-            n_canvas = page.evaluate("document.querySelectorAll('canvas').length")
-            png = page.screenshot(path=str(shot), timeout=120_000, animations="disabled", caret="hide")
-            stats = pixel_stats(ctx, png, [viz.STATE_COLORS[s] for s in STATES])
-            forecast = pixel_stats(ctx, png, FORECAST_COLOURS, region=ARENA_REGION)
+            # The first forecasts come once the first samples are complete, later on a slow or
+            # loaded machine: look again every few seconds, up to RETRY_S more.
+            give_up = time.monotonic() + RETRY_S
+            while True:
+                title = page.title()
+                n_canvas = page.evaluate("document.querySelectorAll('canvas').length")
+                png = page.screenshot(path=str(shot), timeout=120_000, animations="disabled", caret="hide")
+                stats = pixel_stats(ctx, png, [viz.STATE_COLORS[s] for s in STATES])
+                forecast = pixel_stats(ctx, png, FORECAST_COLOURS, region=ARENA_REGION)
+                if min(forecast["counts"]) > 30 or time.monotonic() > give_up:
+                    break
+                time.sleep(5.0)
         finally:
             ctx.close()
     assert run.proc.poll() is None, "the run was still going while the page was looked at"
