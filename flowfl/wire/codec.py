@@ -162,9 +162,11 @@ def _encode_inbox(inbox) -> list:
     robot's inbox holds the same 12 KB of weights from dozens of senders; each payload goes on
     the wire once, and the decoder gives back every packet, in order.
     """
-    if type(inbox) is Inbox:
-        return [[list(pos), list(h.senders), h.payload] for h, pos in zip(inbox.groups, inbox.positions(), strict=True)]
-    return _encode_grouped((p.sender, p.payload) for p in inbox)
+    return _encode_groups(inbox if type(inbox) is Inbox else Inbox.of(inbox))
+
+
+def _encode_groups(inbox: Inbox) -> list:
+    return [[list(pos), list(h.senders), h.payload] for h, pos in zip(inbox.groups, inbox.positions(), strict=True)]
 
 
 def _decode_inbox(v: Any) -> Inbox:
@@ -200,12 +202,7 @@ def _decode_inbox(v: Any) -> Inbox:
 
 def _encode_grouped(pairs) -> list:
     """(robot id, payload) pairs grouped by identical payload: [[positions], [ids], payload] each."""
-    groups: dict[bytes, tuple[list[int], list[int]]] = {}
-    for i, (rid, payload) in enumerate(pairs):
-        pos, ids = groups.setdefault(payload, ([], []))
-        pos.append(i)
-        ids.append(rid)
-    return [[pos, ids, payload] for payload, (pos, ids) in groups.items()]
+    return _encode_groups(Inbox.of(pairs))
 
 
 def _decode_grouped(v: Any, what: str, role: str) -> list[tuple[int, bytes]]:
