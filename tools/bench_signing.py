@@ -49,7 +49,7 @@ def main(argv: list[str] | None = None) -> int:
                         codec.encode_update(20, 0.01, w)))
     verify_raw = signing._verify.__wrapped__  # the uncached check: a replica's first hearing
 
-    print(f"Ed25519 via cryptography; median of {args.repeat} calls; K = 60 public keys")
+    print(f"Ed25519 via PyNaCl (libsodium); median of {args.repeat} calls; K = 60 public keys")
     print(f"{'entry':34} {'value B':>8} {'sign us':>8} {'verify us':>9} {'payload B':>10} {'signed B':>9}")
     for name, key, value in entries:
         sig_us = _median_us(lambda i, key=key, value=value: writer.sign(key, 7, i + 1, value), args.repeat)

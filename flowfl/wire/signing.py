@@ -23,7 +23,10 @@ count and weights, `update_value`), and the server, whose credentials file holds
 and no private one, checks it before it accepts the update (`Keyring.sign_update`,
 `Keyring.verify_update`).
 
-The primitives are the `cryptography` package's (OpenSSL); nothing here is home-made crypto.
+The primitives are libsodium's, through PyNaCl (`nacl.signing`); nothing here is home-made crypto.
+libsodium verifies an Ed25519 signature in about half the time OpenSSL takes through the
+`cryptography` package on our machines (`python -m tools.bench_signing`), and a replica verifies
+every entry of the swarm once. Ed25519 signatures are deterministic, so both give the same bytes.
 """
 
 from __future__ import annotations
@@ -35,9 +38,8 @@ import struct
 from dataclasses import dataclass, field
 
 import numpy as np
-from cryptography.exceptions import InvalidSignature
-from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey, Ed25519PublicKey
-from cryptography.hazmat.primitives.serialization import Encoding, PublicFormat
+from nacl.exceptions import BadSignatureError
+from nacl.signing import SigningKey, VerifyKey
 
 from flowfl.errors import ConfigError
 
@@ -72,22 +74,22 @@ def update_value(n_samples: int, weights: np.ndarray) -> bytes | None:
 
 
 @functools.lru_cache(maxsize=1024)
-def _public_key(public: bytes) -> Ed25519PublicKey:
-    return Ed25519PublicKey.from_public_bytes(public)
+def _public_key(public: bytes) -> VerifyKey:
+    return VerifyKey(public)
 
 
 @functools.lru_cache(maxsize=8192)
 def _verify(public: bytes, sig: bytes, message: bytes) -> bool:
     """Whether `sig` is `public`'s signature of `message` (cached: a replay's K replicas check each entry once)."""
     try:
-        _public_key(public).verify(sig, message)
-    except InvalidSignature:
+        _public_key(public).verify(message, sig)
+    except (BadSignatureError, ValueError):
         return False
     return True
 
 
 def _public_of(private: bytes) -> bytes:
-    return Ed25519PrivateKey.from_private_bytes(private).public_key().public_bytes(Encoding.Raw, PublicFormat.Raw)
+    return bytes(SigningKey(private).verify_key)
 
 
 @dataclass(frozen=True)
@@ -100,11 +102,11 @@ class Keyring:
     robot: int | None = None
     """Whose private key `private` is (None: verify only)."""
     private: bytes | None = field(default=None, repr=False)
-    _signer: Ed25519PrivateKey | None = field(default=None, init=False, repr=False, compare=False)
+    _signer: SigningKey | None = field(default=None, init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         if self.private is not None:
-            object.__setattr__(self, "_signer", Ed25519PrivateKey.from_private_bytes(self.private))
+            object.__setattr__(self, "_signer", SigningKey(self.private))
 
     def sign(self, key: str, writer: int, timestamp: int, value: bytes) -> bytes:
         """This robot's signature of the entry it writes under `key`."""
@@ -113,7 +115,7 @@ class Keyring:
         message = signed_message(self.run_id, key, writer, timestamp, value)
         if message is None:
             raise ValueError(f"cannot sign an entry with writer {writer}, timestamp {timestamp}")
-        return self._signer.sign(message)
+        return self._signer.sign(message).signature
 
     def verify(self, key: str, writer: int, timestamp: int, value: bytes, sig: bytes) -> bool:
         """Whether `sig` is robot `writer`'s signature of this entry in this run."""
