@@ -12,6 +12,8 @@ from __future__ import annotations
 import numpy as np
 
 from flowfl.config import Config
+from flowfl.learning.attacks import attack_for
+from flowfl.learning.entry_checks import run_limits
 from flowfl.learning.scheduling import RoundScheduler, Submit, Train
 from flowfl.learning.timesplit import test_start
 from flowfl.wire.messages import RobotId
@@ -31,13 +33,10 @@ def make_board(rid: RobotId, cfg: Config, size: int, initial: np.ndarray | None 
                           f"signing keys of this {k}-robot run: copy RUN_DIR/credentials/robot-{rid}.json "
                           "again from the run")
     if lc.mode == "flowfl":
-        from flowfl.learning.barrier import quorum_for
-        from flowfl.learning.entry_checks import limits_for
         from flowfl.learning.plugins import aggregation_rule
         from flowfl.learning.stigmergy_board import StigmergyBoard
 
-        limits = limits_for(k, size, test_start(cfg.run.steps, lc.train_fraction), cfg.robot.sample_length,
-                            lc.quota, quorum_for(lc.q_f, k), lc.max_weight)
+        limits = run_limits(cfg, size)
         return StigmergyBoard(rid, k, lc.q_f, size, limits, aggregation_rule(lc.aggregate, lc), initial,
                               keyring if lc.sign_entries else None)
     if lc.mode == "fl":
@@ -49,9 +48,11 @@ def make_board(rid: RobotId, cfg: Config, size: int, initial: np.ndarray | None 
 
 def make_tier(rid: RobotId, cfg: Config, train: Train, submit: Submit, initial: np.ndarray,
               keyring=None) -> RoundScheduler:
-    """Robot `rid`'s learning tier: the mode's board under the round scheduler."""
+    """Robot `rid`'s learning tier: the mode's board under the round scheduler (and, if `rid` is
+    one of the `[attack]`'s robots, its `flowfl.learning.attacks.Attack`)."""
     initial = np.asarray(initial, dtype=np.float32)
     board = make_board(rid, cfg, int(initial.size), initial, keyring)
+    attack = attack_for(rid, cfg, run_limits(cfg, int(initial.size)).max_samples)
     return RoundScheduler(rid, cfg.learning, board, train, submit, initial,
                           lockstep=cfg.clock.mode == "lockstep",
-                          test_start=test_start(cfg.run.steps, cfg.learning.train_fraction))
+                          test_start=test_start(cfg.run.steps, cfg.learning.train_fraction), attack=attack)

@@ -246,8 +246,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--q-f", type=float, metavar="Q", help="quorum fraction q_F (default: the run's)")
     p.add_argument("--quota", type=int, metavar="N", help="sample quota (default: the run's)")
     p.add_argument("--model", metavar="KIND", help="forecaster: paper or delta (default: the run's)")
-    p.add_argument("--set", action="append", default=[], metavar="learning.FIELD=VALUE",
-                   help="override another [learning] field, e.g. learning.lr=0.003 (repeatable)")
+    p.add_argument("--set", action="append", default=[], metavar="SECTION.FIELD=VALUE",
+                   help="override another [learning] field, e.g. learning.lr=0.003, or replay an insider "
+                        "attack, e.g. attack.kind=noise --set attack.fraction=0.2 (repeatable)")
     p.add_argument("--out", type=Path, metavar="DIR", help="output directory (default RUN_DIR/replays/<settings>)")
     p.add_argument("--no-progress", action="store_true", help="no progress line on stderr")
 

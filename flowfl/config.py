@@ -296,6 +296,48 @@ class FaultsSection:
     """Steps the partition lasts."""
 
 
+#: `[attack] kind`: what the attacking robots do (`flowfl.learning.attacks` says each in full).
+ATTACK_KINDS = ("none", "scale", "sign_flip", "noise", "alie", "ipm", "poison_shift", "poison_reverse",
+                "inflate", "drop_live", "replay_old", "flood")
+#: Attacks on the virtual stigmergy's protocol: serverless Flow-FL only.
+STIGMERGY_ATTACKS = ("drop_live", "flood")
+
+
+@dataclass(frozen=True)
+class AttackSection:
+    """Insiders: robots with valid credentials that follow the protocol but lie (`flowfl.learning.attacks`).
+
+    The same in a live run and its replay (every draw is seeded), so a replay of a clean recording
+    with an [attack] gives the bytes of the live attacked run."""
+
+    kind: str = "none"
+    """none; scale, sign_flip, noise, alie, ipm (the update a learner shares); poison_shift,
+    poison_reverse (the samples it trains on); inflate (its sample count); drop_live, replay_old,
+    flood (the protocol; drop_live and flood: Flow-FL only)."""
+    robots: tuple = ()
+    """Robot ids that attack."""
+    fraction: float = 0.0
+    """Fraction of the K robots that attack, rounded half up: the ids in `robots` plus as many more as
+    it takes, drawn from `seed` and run.seed among the others."""
+    start_step: int = 0
+    """The attackers behave from step 0 and attack from this step on."""
+    seed: int = 0
+    """Seed of the attackers' draws (which robots, the noise)."""
+    scale: float = 10.0
+    """kind scale: the shared weights are base + scale * (trained - base) (model replacement)."""
+    noise_std: float = 0.5
+    """kind noise: the shared weights are the base plus N(0, noise_std^2) per weight."""
+    alie_z: float = 0.0
+    """kind alie: how many standard deviations the update sits from the honest mean; 0: Baruch et
+    al.'s z_max for K robots and the number of attackers."""
+    ipm_epsilon: float = 0.5
+    """kind ipm: the shared change is -ipm_epsilon times the honest mean change."""
+    shift: float = 0.5
+    """kind poison_shift: metres the predicted part of every training sample is moved sideways."""
+    replay_lag: int = 5
+    """kind replay_old: the shared update is the attacker's own update of this many rounds before."""
+
+
 @dataclass(frozen=True)
 class Config:
     run: RunSection = field(default_factory=RunSection)
@@ -308,6 +350,7 @@ class Config:
     viewer: ViewerSection = field(default_factory=ViewerSection)
     zenoh: ZenohSection = field(default_factory=ZenohSection)
     faults: FaultsSection = field(default_factory=FaultsSection)
+    attack: AttackSection = field(default_factory=AttackSection)
 
     def to_dict(self) -> dict[str, dict[str, Any]]:
         """The resolved configuration as plain TOML-able data."""
@@ -407,6 +450,7 @@ def _validate(cfg: Config, origin: _Origins) -> None:
     if cfg.radio.queue_bytes < 1:
         raise bad("radio", "queue_bytes", "expected >= 1")
     _validate_faults(cfg, bad)
+    _validate_attack(cfg, bad)
     if cfg.radio.range <= 0:
         raise bad("radio", "range", "expected > 0")
     if not 0.0 <= cfg.radio.loss <= 1.0:
@@ -536,6 +580,42 @@ def _validate(cfg: Config, origin: _Origins) -> None:
     if given and len(given) < 3:
         missing = sorted({"tls_cert", "tls_key", "tls_ca"} - set(given))
         raise bad("zenoh", given[0], f"needs {' and '.join(missing)} too (or none of them: generated per run)")
+
+
+def _validate_attack(cfg: Config, bad) -> None:
+    a, k = cfg.attack, cfg.run.robots
+    if a.kind not in ATTACK_KINDS:
+        raise bad("attack", "kind", f"expected one of {', '.join(ATTACK_KINDS)}")
+    for x in a.robots:
+        if isinstance(x, bool) or not isinstance(x, int) or not 0 <= x < k:
+            raise bad("attack", "robots", f"expected a list of robot ids in 0..{k - 1}")
+    if not 0.0 <= a.fraction <= 1.0:
+        raise bad("attack", "fraction", "expected a fraction in [0, 1]")
+    if a.start_step < 0:
+        raise bad("attack", "start_step", "expected >= 0")
+    if a.seed < 0:
+        raise bad("attack", "seed", "expected >= 0")
+    if a.noise_std < 0:
+        raise bad("attack", "noise_std", "expected >= 0")
+    if a.alie_z < 0:
+        raise bad("attack", "alie_z", "expected >= 0 (0: Baruch et al.'s z_max)")
+    if a.ipm_epsilon <= 0:
+        raise bad("attack", "ipm_epsilon", "expected > 0")
+    if a.replay_lag < 1:
+        raise bad("attack", "replay_lag", "expected >= 1")
+    if a.kind == "none":
+        return
+    if cfg.learning.mode == "none":
+        raise bad("attack", "kind", "an attack needs a learning mode: set [learning] mode = \"flowfl\" or \"fl\"")
+    if a.kind in STIGMERGY_ATTACKS and cfg.learning.mode != "flowfl":
+        raise bad("attack", "kind", "attacks the virtual stigmergy: needs [learning] mode = \"flowfl\"")
+    if not a.robots and round_half_up(a.fraction * k) == 0:
+        raise bad("attack", "kind", "no robot attacks: give [attack] robots or a fraction of at least one robot")
+
+
+def round_half_up(x: float) -> int:
+    """Round to the nearest integer, halves up (0.5 -> 1), the way fractions of robots are counted."""
+    return int(math.floor(x + 0.5))
 
 
 def _validate_faults(cfg: Config, bad) -> None:

@@ -42,6 +42,8 @@ from flowfl.config import Config, apply_override, from_dict
 from flowfl.errors import ConfigError, ExitCode, RunDirError
 from flowfl.experiments import status
 from flowfl.learning import plugin_checks
+from flowfl.learning.attacks import attackers
+from flowfl.learning.entry_checks import run_limits
 from flowfl.learning.scheduling import InlineJob, RoundScheduler, digest
 from flowfl.learning.stigmergy_board import StigmergyBoard
 from flowfl.wire import codec, signing
@@ -105,13 +107,18 @@ def load_recording(run_dir: str | Path) -> Recording:
 
 def replay_config(cfg: Config, mode: str | None = None, q_f: float | None = None, quota: int | None = None,
                   model: str | None = None, overrides: dict | None = None) -> Config:
-    """The recorded run's configuration with the replay's learning settings."""
+    """The recorded run's configuration with the replay's learning settings.
+
+    `overrides`: [learning] field -> value, and under the key "attack" a dict of [attack] fields
+    (`parse_learning_sets`): an attack replayed on the recorded world."""
     changes = dict(overrides or {})
+    attack = changes.pop("attack", None) or {}
     for name, value in (("mode", mode), ("q_f", q_f), ("quota", quota), ("model", model)):
         if value is not None:
             changes[name] = value
     data = cfg.to_dict()
     data["learning"].update(changes)
+    data["attack"].update(attack)
     data["clock"]["mode"] = "lockstep"
     out = from_dict(data, "replay settings")
     if out.learning.mode == "none":
@@ -121,14 +128,18 @@ def replay_config(cfg: Config, mode: str | None = None, q_f: float | None = None
 
 
 def parse_learning_sets(sets: Sequence[str]) -> dict:
-    """Parse `learning.field=value` strings into a {field: value} dict; ConfigError on another section."""
+    """Parse `learning.field=value` and `attack.field=value` strings into a {field: value} dict of
+    [learning] fields, with the [attack] fields as a dict under "attack"; ConfigError on another section."""
     data: dict = {}
     for item in sets:
         sec, _ = apply_override(data, item, f"--set {item}")
-        if sec != "learning":
-            raise ConfigError(f"--set {item}: a replay replays the recorded world; only [learning] fields "
-                              "can be changed (e.g. --set learning.lr=0.003)")
-    return data.get("learning", {})
+        if sec not in ("learning", "attack"):
+            raise ConfigError(f"--set {item}: a replay replays the recorded world; only [learning] and [attack] "
+                              "fields can be changed (e.g. --set learning.lr=0.003, --set attack.kind=noise)")
+    out = dict(data.get("learning", {}))
+    if "attack" in data:
+        out["attack"] = data["attack"]
+    return out
 
 
 @dataclass(frozen=True)
@@ -371,7 +382,8 @@ class _FLSide:
         derived = signing.RunKeys.derived(cfg.run.name, cfg.run.seed, cfg.run.robots) if lc.sign_entries else None
         keys = None if derived is None else signing.Keyring(derived.run_id, derived.public())  # the robots' (`run`)
         self.server = FLServer(cfg.run.robots, lc.q_f, initial, member_timeout(lc, cfg.run.robots),
-                               max_weight=lc.max_weight, rule=aggregation_rule(lc.aggregate, lc), keyring=keys)
+                               max_weight=lc.max_weight, rule=aggregation_rule(lc.aggregate, lc), keyring=keys,
+                               max_samples=run_limits(cfg, int(np.asarray(initial).size)).max_samples)
         self._answer: list = []
 
     def take_down(self, step: int) -> dict[int, tuple[bytes, ...]]:
@@ -424,7 +436,11 @@ def _write_model(path: Path, weights: np.ndarray, round_: int, hidden: int, kind
 def default_out(run_dir: Path, cfg: Config) -> Path:
     lc = cfg.learning
     rule = "" if lc.aggregate == "fedavg" else f"-{lc.aggregate.replace(':', '.')}"
-    return run_dir / "replays" / f"{lc.mode}-q{lc.q_f:g}-quota{lc.quota}-{lc.model}{rule}"
+    a = cfg.attack
+    attack = ""
+    if a.kind != "none":
+        attack = f"-{a.kind}-{len(attackers(a, cfg.run.robots, cfg.run.seed))}of{cfg.run.robots}"
+    return run_dir / "replays" / f"{lc.mode}-q{lc.q_f:g}-quota{lc.quota}-{lc.model}{rule}{attack}"
 
 
 def main(run_dir: str, out: str | None = None, mode: str | None = None, q_f: float | None = None,

@@ -43,6 +43,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from flowfl.config import Config
 from flowfl.errors import MessageError
 from flowfl.learning.barrier import (
     READY,
@@ -50,9 +51,11 @@ from flowfl.learning.barrier import (
     parse_barrier_key,
     parse_drop_key,
     parse_weights_key,
+    quorum_for,
 )
 from flowfl.learning.fedavg import WEIGHT_DTYPE
 from flowfl.learning.stigmergy import Entry
+from flowfl.learning.timesplit import test_start
 from flowfl.wire import codec
 
 UNKNOWN_KEY = "unknown key"
@@ -101,6 +104,13 @@ def limits_for(k: int, size: int, test_start: int, sample_length: int, quota: in
     max_samples = max(1, (k - 1) * math.ceil(max(test_start, 1) / sample_length))
     max_round = 1 + (k * (max_samples // max(quota, 1))) // max(quorum, 1)
     return Limits(k, size, max_samples, max_round, float(max_weight))
+
+
+def run_limits(cfg: Config, size: int) -> Limits:
+    """The limits of the run `cfg` describes, for a model of `size` weights (every board and the FL server)."""
+    lc = cfg.learning
+    return limits_for(cfg.run.robots, size, test_start(cfg.run.steps, lc.train_fraction), cfg.robot.sample_length,
+                      lc.quota, quorum_for(lc.q_f, cfg.run.robots), lc.max_weight)
 
 
 def unbounded(k: int, size: int, max_weight: float = DEFAULT_MAX_WEIGHT) -> Limits:

@@ -17,7 +17,8 @@ step (robots' `FlReady` / `FlUpdate`); it returns the payloads to send (`FlStart
   r opens with the first `quorum` robots of the FIFO as learners; each gets START(r, learners,
   global weights).
 - Updates: an UPDATE from a learner of the open round for that round is checked
-  (`fedavg.validate_update`: size, dtype, NaN, magnitude above `max_weight`, positive count); anything else (wrong round, late,
+  (`fedavg.validate_update`: size, dtype, NaN, magnitude above `max_weight`, positive count, and
+  a count at most `max_samples`, the bound every Flow-FL replica applies); anything else (wrong round, late,
   not a learner, a second update, a sender id that does not match) is rejected and counted per
   reason, logged once per reason. A learner's update that fails the checks still counts as its
   answer (it will not send another).
@@ -139,7 +140,7 @@ class FLServer:
 
     def __init__(self, k: int, q_f: float, initial_weights: np.ndarray, share_timeout_steps: int,
                  max_weight: float = DEFAULT_MAX_WEIGHT, rule: AggregationRule = fedavg_rule,
-                 keyring: Keyring | None = None) -> None:
+                 keyring: Keyring | None = None, max_samples: int | None = None) -> None:
         if share_timeout_steps < 1:
             raise ValueError(f"share_timeout_steps is >= 1, got {share_timeout_steps!r}")
         self.rule = rule
@@ -149,6 +150,9 @@ class FLServer:
         self.keyring = keyring
         """Signed updates (`[learning] sign_entries`): every robot's public key; None: unsigned."""
         self.max_weight = float(max_weight)
+        self.max_samples = max_samples
+        """The largest sample count an update may claim (`entry_checks.Limits.max_samples`, the bound
+        every Flow-FL replica applies); None: unbounded."""
         self.k = k
         self.quorum = server_quorum(q_f, k)
         if self.quorum > k:
@@ -229,6 +233,8 @@ class FLServer:
             return
         r.answered.append(sender)
         reason = validate_update(msg.weights, msg.n_samples, self.size, self.max_weight)
+        if reason is None and self.max_samples is not None and msg.n_samples > self.max_samples:
+            reason = f"sample count {msg.n_samples} above the run's bound {self.max_samples}"
         if reason is not None:
             self._reject(f"invalid update: {reason}", f"robot {sender}, round {r.round}")
             return

@@ -49,6 +49,7 @@ from typing import Protocol
 import numpy as np
 
 from flowfl.config import LearningSection
+from flowfl.learning.attacks import Attack
 from flowfl.wire.messages import LEARNER, OBSERVER, Heard, RobotId, RoundRecord, Sample, Step, View
 
 log = logging.getLogger("flowfl.learning")
@@ -235,8 +236,11 @@ class RoundScheduler:
     """One robot's learning tier: Fig. 3's state machine over a `Board`."""
 
     def __init__(self, robot: RobotId, cfg: LearningSection, board: Board, train: Train, submit: Submit,
-                 initial_weights: np.ndarray, lockstep: bool = True, test_start: Step | None = None) -> None:
+                 initial_weights: np.ndarray, lockstep: bool = True, test_start: Step | None = None,
+                 attack: Attack | None = None) -> None:
         self.robot = robot
+        self.attack = attack
+        """`[attack]`: what this robot does as an insider (`flowfl.learning.attacks`); None: honest."""
         self.cfg = cfg
         self.board = board
         self.quorum = board.quorum
@@ -290,6 +294,8 @@ class RoundScheduler:
         far_behind = getattr(self.board, "far_behind", None)
         if not self.syncing and far_behind is not None and far_behind(self.completed):
             self.rejoin(step, f"round {self.completed + 1} is too far behind the rounds its neighbours hold")
+        if self.attack is not None:
+            new_samples = self.attack.poison(step, new_samples)
         if self.test_start is None:
             self.samples.extend(new_samples)
         else:
@@ -303,6 +309,8 @@ class RoundScheduler:
         if not self.syncing:
             self._advance_completed(step)
         self._advance_state(step)
+        if self.attack is not None and not self.syncing and self.attack.active(step):
+            self._attack_protocol(step)
         out = self.board.outgoing(step, self.completed)
         self.bytes_sent += sum(len(b) for b in out.radio) + sum(len(b) for b in out.uplink)
         return out
@@ -433,7 +441,10 @@ class RoundScheduler:
                     log.error("round %d: local training failed (%s): sharing an empty update", r, exc)
                     weights, val_loss, info.n_samples = self.global_weights, float("nan"), 0
                 self._job = None
-                update = Update(np.asarray(weights, np.float32), info.n_samples, float(val_loss))
+                n_samples = info.n_samples
+                if self.attack is not None:
+                    weights, n_samples = self._tamper(step, r, weights, n_samples)
+                update = Update(np.asarray(weights, np.float32), n_samples, float(val_loss))
                 why = self.board.refuses(update)
                 if why is not None:  # the others would refuse it: abstain, so that the round completes
                     log.error("round %d: local training gave an update the swarm refuses (%s): abstaining", r, why)
@@ -446,6 +457,35 @@ class RoundScheduler:
             self._emit(self.round)
             self._transition(State.IDLE, step, f"round {self.round} complete")
             self.round = self.completed + 1
+
+    def _tamper(self, step: Step, r: int, weights: np.ndarray, n_samples: int) -> tuple[np.ndarray, int]:
+        """An attacker's (weights, count) for round r instead of its honest ones (`flowfl.learning.attacks`)."""
+        assert self.attack is not None
+        previous: dict[RobotId, tuple[np.ndarray, int]] = {}
+        previous_base = None
+        if self.attack.kind in ("alie", "ipm") and r > 1:
+            previous = {j: (u.weights, u.n_samples) for j, u in self.board.updates(r - 1).items()}
+            previous_base = self.initial if r == 2 else self.board.base_model(r - 1)
+        return self.attack.tamper(step, r, self.global_weights, weights, n_samples, previous, previous_base)
+
+    def _attack_protocol(self, step: Step) -> None:
+        """An attacker's writes to the virtual stigmergy this step (drop_live, flood, replay_old)."""
+        assert self.attack is not None
+        kind, board = self.attack.kind, self.board
+        if kind == "drop_live":
+            r = self.completed + 1
+            if board.started(r):
+                missing = board.missing(r) - {self.robot}
+                if missing:
+                    self.attack.acts["learners_dropped"] = self.attack.acts.get("learners_dropped", 0) + len(missing)
+                    board.give_up(r, missing)
+        elif kind == "flood" and hasattr(board, "restamp"):
+            self.attack.acts["entries_rewritten"] = (self.attack.acts.get("entries_rewritten", 0)
+                                                     + board.restamp(self.round, self.completed))
+        elif kind == "replay_old" and hasattr(board, "rebroadcast_old"):
+            sent = board.rebroadcast_old(step, self.completed)
+            if sent:
+                self.attack.acts["old_entries_rebroadcast"] = self.attack.acts.get("old_entries_rebroadcast", 0) + sent
 
     def _transition(self, to: State, step: Step, why: str) -> None:
         log.info("round %d: %s -> %s at step %d (%s)", self.round, self.state.value, to.value, step, why)
@@ -501,4 +541,5 @@ class RoundScheduler:
                 "member_timeout_steps": self.timeout, "learners_dropped": self.given_up, "rejoins": self.rejoins,
                 "caught_up": [list(c) for c in self.caught_up], "abstained": self.abstained,
                 "waiting": self.waiting(),
+                **({"attack": self.attack.summary()} if self.attack is not None else {}),
                 **self.board.summary(self.completed)}

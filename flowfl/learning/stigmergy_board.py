@@ -317,6 +317,33 @@ class StigmergyBoard:
                 if j not in ready:
                     self.vs.get(barrier_key(r, j))
 
+    # ---------------------------------------------------------------- insiders (`[attack]`)
+
+    def restamp(self, round_: int, completed: int) -> int:
+        """A "flood" attacker's step: write its own barrier mark of `round_` and its own updates of
+        the recent rounds again, same values, new Lamport stamps (all valid); return how many."""
+        n = 0
+        keys = [barrier_key(round_, self.robot)]
+        keys += [weights_key(r, self.robot) for r in range(max(1, completed - RECENT_ROUNDS + 1), round_ + 1)]
+        for key in keys:
+            held = self.vs.peek(key)
+            if held is not None and held.writer == self.robot:
+                self.vs.put(key, held.value)
+                n += 1
+        return n
+
+    def rebroadcast_old(self, step: int, completed: int) -> int:
+        """A "replay_old" attacker's step: every `ANNOUNCE_PERIOD` steps, re-broadcast what it holds of
+        one old round (barrier marks, updates, drops), cycling through its kept rounds before the
+        recent ones; return how many entries."""
+        if step % ANNOUNCE_PERIOD:
+            return 0
+        old = list(range(self._pruned_to + 1, completed - RECENT_ROUNDS + 1))
+        if not old:
+            return 0
+        r = old[(step // ANNOUNCE_PERIOD) % len(old)]
+        return sum(self.vs.announce(prefix) for prefix in (barrier_prefix(r), weights_prefix(r), drop_prefix(r)))
+
     # ---------------------------------------------------------------- the board
 
     def next_round(self) -> int:

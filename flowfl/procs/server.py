@@ -18,6 +18,7 @@ from agent.participant import Ending
 from flowfl import rundir
 from flowfl.config import Config
 from flowfl.errors import ExitCode, MessageError, TransportError
+from flowfl.learning.entry_checks import run_limits
 from flowfl.learning.fl_server import FLServer
 from flowfl.learning.scheduling import member_timeout
 from flowfl.log import Drops
@@ -93,9 +94,10 @@ def main(cfg: Config, out: Path, connect: str, credentials=None) -> int:
         log.error("server: [learning] sign_entries is on, but its credentials hold no public keys of this "
                   "%d-robot run: use RUN_DIR/credentials/server.json", cfg.run.robots)
         return ExitCode.BAD_INPUT
-    core = FLServer(cfg.run.robots, lc.q_f, model.initial_weights(lc.seed, lc.hidden, kind=lc.model),
-                    member_timeout(lc, cfg.run.robots), max_weight=lc.max_weight, rule=aggregation_rule(lc.aggregate, lc),
-                    keyring=keyring if lc.sign_entries else None)
+    initial = model.initial_weights(lc.seed, lc.hidden, kind=lc.model)
+    core = FLServer(cfg.run.robots, lc.q_f, initial, member_timeout(lc, cfg.run.robots), max_weight=lc.max_weight,
+                    rule=aggregation_rule(lc.aggregate, lc), keyring=keyring if lc.sign_entries else None,
+                    max_samples=run_limits(cfg, int(initial.size)).max_samples)
     if core.keyring is not None:
         log.info("signed updates: an update is accepted only with its robot's signature (%d public keys)",
                  len(core.keyring.public))
