@@ -50,6 +50,7 @@ from flowfl.errors import MessageError
 from flowfl.learning.entry_checks import DEFAULT_MAX_WEIGHT
 from flowfl.learning.fedavg import aggregate, fedavg_rule, federated_loss, validate_update
 from flowfl.learning.plugins import AggregationRule
+from flowfl.learning.reputation import Tally, judge, report
 from flowfl.wire import codec
 from flowfl.wire.messages import (
     Addressed,
@@ -170,6 +171,8 @@ class FLServer:
         self._updates: dict[RobotId, FlUpdate] = {}
         self.rejected: dict[str, int] = {}
         self.ignored: dict[str, int] = {}
+        self.tally = Tally()
+        """What the server has seen of each robot's updates (`flowfl.learning.reputation`)."""
 
     @property
     def completed(self) -> int:
@@ -258,6 +261,9 @@ class FLServer:
         r.step_done = step
         r.timed_out = len(r.answered) < len(r.learners)
         ups = self._updates
+        self.tally.add(judge({j: (u.weights, int(u.n_samples)) for j, u in ups.items()
+                              if validate_update(u.weights, u.n_samples, self.size, self.max_weight) is None},
+                             self.global_weights))
         res = aggregate({j: (u.weights, u.n_samples) for j, u in ups.items()}, self.size, self.max_weight,
                         rule=self.rule, base=self.global_weights)  # the round's learners started from it
         for j, why in res.rejected.items():  # validated on arrival: a second line of defence
@@ -309,4 +315,5 @@ class FLServer:
                 "open_round": self.open.round if self.open else 0, "final_round": self.global_round,
                 "ready_order": [e.__dict__ for e in self.ready_log], "still_queued": list(self.queue),
                 "rounds": [r.as_dict() for r in self.rounds], "rejected": dict(sorted(self.rejected.items())),
-                "rejected_total": self.rejected_total(), "ignored": dict(sorted(self.ignored.items()))}
+                "rejected_total": self.rejected_total(), "ignored": dict(sorted(self.ignored.items())),
+                "reputation": report(self.tally)}

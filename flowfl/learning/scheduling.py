@@ -230,6 +230,8 @@ class LearningStats:
     """Received stigmergy entries refused before merging (forged or absurd)."""
     dropped: int = 0
     """Learners this robot gave up waiting for (member timeout)."""
+    suspects: tuple[RobotId, ...] = ()
+    """Robots whose updates or drops this robot's replica finds suspect (`flowfl.learning.reputation`)."""
 
 
 class RoundScheduler:
@@ -521,10 +523,12 @@ class RoundScheduler:
 
     def stats(self) -> LearningStats:
         refused = getattr(self.board, "refused", None)
+        suspects = getattr(self.board, "suspects", None)
         return LearningStats(self.state.value, self.round, self.completed, len(self.samples), self.cfg.quota,
                              self.quorum, len(self.board.ready(self.round)), self.board.rejected(),
                              self.bytes_sent, self.bytes_received,
-                             refused=sum(refused().values()) if refused is not None else 0, dropped=self.given_up)
+                             refused=sum(refused().values()) if refused is not None else 0, dropped=self.given_up,
+                             suspects=suspects(self.completed) if suspects is not None else ())
 
     def waiting(self) -> dict:
         """Why this robot has not completed the next round: what it knows of it."""

@@ -93,6 +93,7 @@ from flowfl.learning.barrier import (
 from flowfl.learning.entry_checks import REASONS, Limits, check_entry, check_weights, unbounded
 from flowfl.learning.fedavg import aggregate, fedavg_rule
 from flowfl.learning.plugins import AggregationRule
+from flowfl.learning.reputation import Tally, judge, report
 from flowfl.learning.scheduling import Outgoing, Update, digest
 from flowfl.learning.stigmergy import Entry, Put, Query, Stigmergy
 from flowfl.wire import codec
@@ -175,6 +176,11 @@ class StigmergyBoard:
         """Pruned round -> (learners with a positive sample count, digest of its model or None)."""
         self._pruned_model: tuple[int, np.ndarray] | None = None
         """(round, model) of the newest pruned round that had a model."""
+        self._judged_pruned = Tally()
+        """Reputation verdicts of the pruned rounds (`flowfl.learning.reputation`), final."""
+        self._judged: dict[int, tuple[int, object, dict]] = {}
+        """Round -> (weights stamp, base, verdicts) of a kept round's last judgement."""
+        self._suspects: tuple[int, tuple[int, ...]] = (-1, ())
 
     def reset(self) -> None:
         """Empty the replica (a robot that rejoins after a restart or a gap); counters are kept."""
@@ -253,6 +259,8 @@ class StigmergyBoard:
             model = self.aggregate_round(r)
             learners = sorted(j for j, u in self.updates(r).items() if u.n_samples != 0)
             self._pruned[r] = (learners, digest(model) if model is not None else None)
+            self._judged_pruned.add(self._verdicts(r))
+            self._judged.pop(r, None)
             if model is not None:
                 self._pruned_model = (r, model)
             self._models.pop(r, None)
@@ -316,6 +324,32 @@ class StigmergyBoard:
             for j in range(self.k):
                 if j not in ready:
                     self.vs.get(barrier_key(r, j))
+
+    # ---------------------------------------------------------------- reputation
+
+    def _verdicts(self, r: int) -> dict:
+        """`reputation.judge` of round r's updates against its base model (cached while they stay)."""
+        stamp = self.vs.changed(weights_prefix(r))
+        base = self.initial if r == 1 else self.aggregate_round(r - 1)
+        cached = self._judged.get(r)
+        if cached is not None and cached[0] == stamp and cached[1] is base:
+            return cached[2]
+        verdicts = judge({j: (u.weights, u.n_samples) for j, u in self.updates(r).items()}, base)
+        self._judged[r] = (stamp, base, verdicts)
+        return verdicts
+
+    def reputation(self, completed: int) -> dict:
+        """This replica's view of every writer's updates and drops (`flowfl.learning.reputation.report`)."""
+        tally = Tally()
+        for r in range(self._pruned_to + 1, completed + 1):
+            tally.add(self._verdicts(r))
+        return report(self._judged_pruned.merged(tally), self.drops_contradicted())
+
+    def suspects(self, completed: int) -> tuple[int, ...]:
+        """The robots this replica suspects, as of `completed` (recomputed when a round completes)."""
+        if self._suspects[0] != completed:
+            self._suspects = (completed, tuple(self.reputation(completed)["suspects"]))
+        return self._suspects[1]
 
     # ---------------------------------------------------------------- insiders (`[attack]`)
 
@@ -530,6 +564,7 @@ class StigmergyBoard:
                               "aggregate": model_digest}
         return {"rounds": rounds, "rejected_updates": self.rejected_updates, "malformed": self.malformed,
                 "signed": self.keyring is not None, "drops_contradicted": self.drops_contradicted(),
+                "reputation": self.reputation(completed),
                 "refused": self.refused(), "syncs_answered": self.syncs_answered,
                 "pruned_rounds": self._pruned_to, "ignored_pruned": self.ignored_pruned,
                 "stigmergy": self.vs.stats().__dict__}

@@ -2,7 +2,9 @@
 
 Faults: a counter series per robot (`viz.log_robot_faults`): the updates and stigmergy entries
 its replica refused (forged or absurd), the learners it dropped after the member timeout, and its
-rejoins; logged at the first step and whenever one of them moves.
+rejoins; logged at the first step and whenever one of them moves. Suspects
+(`flowfl.learning.reputation`): when the robots this robot suspects change, a line in its events
+and `robots/J/suspected_by/THIS` (1 or 0) under every robot J it starts or stops suspecting.
 
 A thin shell over `flowfl.viewer.viz`: it owns the robot's recording stream and decides what to log;
 the learning tier never sees Rerun.
@@ -50,6 +52,7 @@ class RobotView:
         self.forecasting = rid < v.forecasters and cfg.learning.mode != "none"
         self._in_arena: dict[int, int] = {}  # neighbour -> step of its forecast drawn in the arena
         self._faults: tuple[int, int, int] | None = None
+        self._suspects: tuple[int, ...] = ()
 
     def on_step(self, step: int, learning, records: tuple[RoundRecord, ...], samples: list[Sample]) -> None:
         if learning is None:
@@ -59,6 +62,9 @@ class RobotView:
         if faults != self._faults:  # refused entries, dropped learners, rejoins: logged when one moves
             viz.log_robot_faults(self.out, self.rid, step, *faults)
             self._faults = faults
+        if stats.suspects != self._suspects:  # reputation: the robots it suspects, when that changes
+            viz.log_suspects(self.out, self.rid, step, stats.suspects, self._suspects)
+            self._suspects = stats.suspects
         self._prev = viz.log_robot_step(self.out, self.rid, step, stats, self._prev)
         for r in records:
             viz.log_round(self.out, self.rid, r.round, r.val_loss, r.role == LEARNER, step=r.step_done)

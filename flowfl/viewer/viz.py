@@ -103,6 +103,11 @@ class entities:
         return f"robots/{r}/refused"
 
     @staticmethod
+    def suspected_by(r: RobotId, observer: RobotId) -> str:
+        """1 while robot `observer` suspects robot `r` (`flowfl.learning.reputation`), else 0."""
+        return f"robots/{r}/suspected_by/{observer}"
+
+    @staticmethod
     def val_loss(r: RobotId) -> str:
         return f"robots/{r}/val_loss"
 
@@ -530,6 +535,18 @@ def log_robot_faults(rec: Stream, robot: RobotId, step: int, refused: int, dropp
     """Log robot `robot`'s fault counters at `step`: stigmergy entries refused, learners dropped, rejoins."""
     _put(rec, entities.refused(robot), rr.Scalars, {STEP: step},
          scalars=np.array([refused, dropped, rejoins], dtype=np.float64))
+
+
+def log_suspects(rec: Stream, robot: RobotId, step: int, suspects: tuple[RobotId, ...],
+                 previous: tuple[RobotId, ...] = ()) -> None:
+    """Log that robot `robot` now suspects `suspects` (it suspected `previous`): a line in its events
+    and, under each robot it starts or stops suspecting, `suspected_by/{robot}` set to 1 or 0."""
+    times = {STEP: step}
+    for j in sorted(set(suspects) ^ set(previous)):
+        _put(rec, entities.suspected_by(j, robot), rr.Scalars, times,
+             scalars=np.array([1.0 if j in suspects else 0.0], dtype=np.float64))
+    text = f"robot {robot} suspects {', '.join(map(str, suspects))}" if suspects else f"robot {robot} suspects no one"
+    _put(rec, entities.events(robot), rr.TextLog, times, text=[text], level=["WARN" if suspects else "INFO"])
 
 
 # ------------------------------------------------------------------------------------ rounds
