@@ -50,6 +50,7 @@ COMMANDS: dict[str, Command] = {
     "evaluate": Command("flowfl.analysis.evaluate:cmd_evaluate", "flowfl"),
     "centralized": Command("flowfl.experiments.centralized:cmd_centralized", "flowfl"),
     "sweep": Command("flowfl.experiments.sweep:cmd_sweep", "sweep"),
+    "robustness": Command("flowfl.experiments.robustness_report:cmd_robustness", "robustness"),
     "bench": Command("flowfl.bench.cli:cmd_bench", None),
     "dataset": Command("flowfl.analysis.table2:cmd_dataset", "flowfl"),
     "export": Command("flowfl.analysis.export:cmd_export", "flowfl"),
@@ -295,6 +296,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--set", action="append", default=[], metavar="learning.FIELD=VALUE",
                    help="replay every cell with this [learning] override, e.g. learning.lr_decay_rounds=20 "
                         "(repeatable; give the sweep its own --name: cells of another name's settings are reused)")
+    p.add_argument("--report-only", action="store_true",
+                   help="run nothing: write the report of what the cells hold now")
+
+    p = sub.add_parser("robustness", help="every insider attack against every aggregation rule on recorded "
+                                          "datasets (resumable) and reports/robustness/report.md")
+    p.add_argument("--datasets", type=Path, default=Path("runs/datasets"), metavar="DIR",
+                   help="recorded datasets DIR/avoidance-15 and DIR/flocking-15 (default runs/datasets)")
+    p.add_argument("--out", type=Path, default=Path("runs/robustness"), metavar="DIR",
+                   help="cell directories (default runs/robustness)")
+    p.add_argument("--report-dir", type=Path, default=Path("reports/robustness"), metavar="DIR",
+                   help="where report.md and results.json go (default reports/robustness)")
+    p.add_argument("-j", "--jobs", type=int, default=2, metavar="N", help="cells replayed at once (default 2)")
+    p.add_argument("--no-live", action="store_true", help="skip the live run of each attack")
     p.add_argument("--report-only", action="store_true",
                    help="run nothing: write the report of what the cells hold now")
 

@@ -422,6 +422,8 @@ def write_outputs(out: Path, rec: Recording, cfg: Config, res: ReplayResult) -> 
     jsonio.write(out / "replay.json", {
         "source": str(rec.path.resolve()), "steps": res.steps, "wall_s": round(res.wall_s, 3),
         "mode": lc.mode, "q_f": lc.q_f, "quota": lc.quota, "model": lc.model, "aggregate": lc.aggregate,
+        "attack": {"kind": cfg.attack.kind,
+                   "robots": sorted(attackers(cfg.attack, cfg.run.robots, cfg.run.seed))},
         "final_round": res.final_round, "final_digest": digest(res.final_weights),
         "rounds_completed": min((s["completed"] for s in res.summaries), default=0),
         "agreement": final_agreement(res.summaries, res.alive or tuple(range(len(res.summaries)))),

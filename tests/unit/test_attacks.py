@@ -11,7 +11,14 @@ import pytest
 
 from flowfl.config import ATTACK_KINDS, AttackSection, ConfigError, from_dict
 from flowfl.learning import attacks, reputation
-from flowfl.learning.attacks import Attack, alie_z, attackers, honest_moments, poisoned, tampered_weights
+from flowfl.learning.attacks import (
+    Attack,
+    alie_z,
+    attackers,
+    honest_moments,
+    poisoned,
+    tampered_weights,
+)
 from flowfl.wire.messages import Sample
 from tests.unit.test_learning import Swarm, codec_digest, full
 

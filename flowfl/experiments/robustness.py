@@ -1,0 +1,220 @@
+"""`flowfl robustness`: every insider attack against every aggregation rule, on recorded datasets.
+
+The grid: datasets (default avoidance-15 and flocking-15, recorded by `flowfl up` like the paper
+sweep's) x aggregation rules (`[learning] aggregate`: fedavg, median, trimmed_mean, clip, balance)
+x attacks (`[attack] kind`, `flowfl.learning.attacks`) x attackers (1 and 3 of the K robots, drawn
+by `[attack] fraction`), plus the clean run of every rule. Each cell is a `flowfl replay` of the
+dataset with the delta model in serverless Flow-FL at (q_F, quota) = (0.2, 20) and the cell's
+`--set`s, then `flowfl evaluate` on the dataset's test period. Cells are independent and run `-j`
+at a time; a cell is done when its `eval/eval.json` exists, so an interrupted run resumes.
+
+Two more kinds of evidence go in the report:
+
+- forgeries: a replay with `[learning] sign_entries` and, every `FORGE_EVERY` steps, entries forged
+  by robot 0 (another writer's update, a tampered value, another run's entry, a drop and a ready
+  mark signed by the wrong robot) put on the radio; compared with the same signed replay without
+  them: the final model and rounds must be the same bytes;
+- live: each attack in a real run (`flowfl up compose/smoke.toml`, 6 robot processes, robot 2
+  attacking) and its `flowfl replay`: the rounds and final model must be the same bytes.
+
+Layout: OUT/<dataset>/<rule>/<attack>-<m>of<K>/ (clean: OUT/<dataset>/<rule>/clean/), OUT/forge/,
+OUT/live/<attack>/. The report (`reports/robustness/report.md`, `flowfl.experiments.robustness_report`,
+which also holds the command) reads only what the cells left.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from flowfl import jsonio, rundir
+from flowfl.config import ATTACK_KINDS, STIGMERGY_ATTACKS
+from flowfl.errors import FlowflError
+
+log = logging.getLogger("flowfl.robustness")
+
+RULES = ("fedavg", "median", "trimmed_mean", "clip", "balance")
+ATTACKS = tuple(k for k in ATTACK_KINDS if k != "none")
+DATASETS = ("avoidance-15", "flocking-15")
+ATTACKERS = (1, 3)
+SETTING = (0.2, 20)
+MODEL = "delta"
+FORGE_EVERY = 2500
+LIVE_CONFIG = "smoke"
+LIVE_STEPS = 3000
+LIVE_ATTACKER = 2
+#: Targets of the report (the issue's): ADE within this factor of the clean run, clean cost below.
+WITHIN = 1.10
+CLEAN_COST = 0.03
+
+
+@dataclass(frozen=True)
+class Cell:
+    dataset: str
+    rule: str
+    attack: str  # "none": the clean run
+    attackers: int
+
+    @property
+    def name(self) -> str:
+        return "clean" if self.attack == "none" else f"{self.attack}-{self.attackers}of{self.k}"
+
+    @property
+    def k(self) -> int:
+        return int(self.dataset.rsplit("-", 1)[1])
+
+    def dir(self, out: Path) -> Path:
+        return out / self.dataset / self.rule / self.name
+
+    def sets(self) -> list[str]:
+        s = [f"learning.aggregate={self.rule}"]
+        if self.attack != "none":
+            s += [f"attack.kind={self.attack}", f"attack.fraction={self.attackers / self.k!r}"]
+        return s
+
+
+def grid(datasets=DATASETS, rules=RULES, attacks=ATTACKS, counts=ATTACKERS) -> list[Cell]:
+    """Every cell, the most telling first: the clean runs, then 3 attackers, then 1."""
+    cells = [Cell(d, r, "none", 0) for d in datasets for r in rules]
+    for m in sorted(counts, reverse=True):
+        cells += [Cell(d, r, a, m) for d in datasets for a in attacks for r in rules]
+    return cells
+
+
+def _flowfl(*args: str) -> list[str]:
+    return [sys.executable, "-m", "flowfl.cli", *args]
+
+
+def run_cell(cell: Cell, datasets: Path, out: Path) -> dict:
+    """Replay and evaluate one cell (skipped if done); return its result row."""
+    d = cell.dir(out)
+    ev = d / "eval" / "eval.json"
+    if not ev.exists():
+        q_f, quota = SETTING
+        cmd = _flowfl("replay", str(datasets / cell.dataset), "--mode", "flowfl", "--q-f", str(q_f), "--quota",
+                      str(quota), "--model", MODEL, "--out", str(d), "--no-progress", "--log-level", "warning",
+                      *(a for s in cell.sets() for a in ("--set", s)))
+        _check(cmd, d.parent / f"{cell.name}.log")
+        _check(_flowfl("evaluate", str(d), "--json", "--log-level", "warning"), d.parent / f"{cell.name}.eval.log")
+    return row(cell, out)
+
+
+def _check(cmd: list[str], logfile: Path) -> None:
+    logfile.parent.mkdir(parents=True, exist_ok=True)
+    with open(logfile, "w") as f:
+        rc = subprocess.run(cmd, stdout=subprocess.DEVNULL, stderr=f).returncode
+    if rc != 0:
+        raise FlowflError(f"{' '.join(cmd[2:5])}... failed with exit code {rc}: see {logfile}")
+
+
+def row(cell: Cell, out: Path) -> dict:
+    """What a done cell says: ADE/FDE, the baselines, rounds, agreement, who was suspected."""
+    d = cell.dir(out)
+    ev = json.loads((d / "eval" / "eval.json").read_text())
+    rep = json.loads((d / "replay.json").read_text())
+    p = ev["predictors"]
+    attackers = set(rep.get("attack", {}).get("robots", []))
+    robots = rep["robots"]
+    honest = [s for i, s in enumerate(robots) if i not in attackers]
+    named = [set(s.get("reputation", {}).get("suspects", [])) for s in honest]
+    return {"dataset": cell.dataset, "rule": cell.rule, "attack": cell.attack, "attackers": cell.attackers,
+            "attacker_ids": sorted(attackers), "ade": p["final_model"]["ade"], "fde": p["final_model"]["fde"],
+            "cv_ade": p["constant_velocity"]["ade"], "line_ade": p["linear_fit"]["ade"],
+            "rounds": rep["rounds_completed"], "agreed": rep["agreement"]["agreed"],
+            "caught": (sum(len(n & attackers) for n in named) / (len(named) * len(attackers))
+                       if attackers and named else None),
+            "false_suspects": sum(len(n - attackers) for n in named) / max(len(named), 1),
+            "wall_s": rep["wall_s"]}
+
+
+# ------------------------------------------------------------------------------ forgeries
+
+
+def run_forge(dataset: str, datasets: Path, out: Path) -> dict:
+    """A signed replay with forged entries injected, against the same replay without (module docstring)."""
+    dest = out / "forge" / f"{dataset}.json"
+    if dest.exists():
+        return json.loads(dest.read_text())
+    from flowfl.experiments import replay
+    from flowfl.learning.barrier import READY, barrier_key, drop_key, encode_drop, weights_key
+    from flowfl.learning.stigmergy import Put
+    from flowfl.wire import codec, signing
+
+    rec = replay.load_recording(datasets / dataset)
+    q_f, quota = SETTING
+    cfg = replay.replay_config(rec.cfg, "flowfl", q_f, quota, MODEL, {"sign_entries": True})
+    t0 = time.monotonic()
+    clean = replay.run(rec, cfg)
+    k = cfg.run.robots
+    keys = signing.RunKeys.derived(cfg.run.name, cfg.run.seed, k)
+    other = signing.RunKeys.derived(cfg.run.name, cfg.run.seed + 1, k)
+    size = clean.final_weights.size
+    from nacl.signing import SigningKey
+
+    def signed(run_keys, signer: int, key: str, value: bytes, ts: int, writer: int) -> Put:
+        """An entry claiming `writer`, signed with robot `signer`'s key of `run_keys`."""
+        msg = signing.signed_message(run_keys.run_id, key, writer, ts, value)
+        return Put(key, value, ts, writer, SigningKey(run_keys.private[signer]).sign(msg).signature)
+
+    inject, n = {}, 0
+    for step in range(FORGE_EVERY, rec.steps, FORGE_EVERY):
+        done = [r.round for r in clean.records if r.step_done <= step]
+        r = (max(done) if done else 0) + 1
+        bad = codec.encode_update(10, 0.0, np.full(size, 0.9, np.float32))
+        msgs = [signed(keys, 0, weights_key(r, 1), bad, 10**6, 1),  # robot 0 signs as robot 1
+                Put(weights_key(r, 0), bad, 10**6, 0, b"\0" * signing.SIG_BYTES),  # a made-up signature
+                signed(other, 1, weights_key(r, 1), bad, 10**6, 1),  # another run's entry of robot 1
+                signed(keys, 0, drop_key(r, 3), encode_drop(frozenset(range(1, k))), 10**6, 3),
+                signed(keys, 0, barrier_key(r + 1, 4), READY, 10**6, 4)]
+        n += len(msgs)
+        inject[step] = tuple((0, codec.encode_vs(m)) for m in msgs)
+    forged = replay.run(rec, cfg, faults=replay.ReplayFaults(inject=inject))
+    same_rounds = [tuple(x) for x in forged.records] == [tuple(x) for x in clean.records]
+    res = {"dataset": dataset, "forged_sent": n, "refused": [s["refused"].get("bad signature", 0) for s in forged.summaries],
+           "same_model": forged.final_weights.tobytes() == clean.final_weights.tobytes(),
+           "same_rounds": same_rounds, "final_round": forged.final_round,
+           "digest": forged.summaries[0]["final_digest"], "wall_s": round(time.monotonic() - t0, 1)}
+    jsonio.write(dest, res)
+    return res
+
+
+# ------------------------------------------------------------------------------------ live
+
+
+def run_live(attack: str, out: Path) -> dict:
+    """One real run of compose/smoke.toml with robot 2 attacking, and its replay (module docstring)."""
+    d = out / "live" / attack
+    dest = out / "live" / f"{attack}.json"
+    if dest.exists():
+        return json.loads(dest.read_text())
+    sets = ["learning.model=delta", f"attack.kind={attack}", f"attack.robots=[{LIVE_ATTACKER}]"]
+    if d.exists():
+        import shutil
+
+        shutil.rmtree(d)
+    _check(_flowfl("up", LIVE_CONFIG, "--steps", str(LIVE_STEPS), "--out", str(d), "--no-progress",
+                   *(a for s in sets for a in ("--set", s))), out / "live" / f"{attack}.up.log")
+    again = d.parent / f"{attack}-replay"
+    _check(_flowfl("replay", str(d), "--out", str(again), "--no-progress"), out / "live" / f"{attack}.replay.log")
+    with np.load(d / rundir.FINAL_MODEL) as a, np.load(again / rundir.FINAL_MODEL) as b:
+        same_model = a["weights"].tobytes() == b["weights"].tobytes() and int(a["round"]) == int(b["round"])
+        final_round = int(a["round"])
+    agent = json.loads((d / rundir.agent_json(LIVE_ATTACKER)).read_text())["learning"]
+    res = {"attack": attack, "final_round": final_round, "same_model": same_model,
+           "same_rounds": (d / rundir.ROUNDS).read_bytes() == (again / rundir.ROUNDS).read_bytes(),
+           "acts": agent.get("attack", {})}
+    jsonio.write(dest, res)
+    return res
+
+
+# ------------------------------------------------------------------------------------ main
+
+
+__all__ = ["ATTACKS", "Cell", "RULES", "STIGMERGY_ATTACKS", "grid", "row", "run_cell", "run_forge", "run_live"]
