@@ -243,13 +243,18 @@ class Stigmergy:
             return False
         assert isinstance(msg, Put | Query)
         key, remote = msg.key, msg.entry
+        local = self._entries.get(key)
+        if remote is not None and remote == local:
+            # Exactly the entry held (a writer hearing its own entry back, a relay's echo): it was
+            # checked when it came in, and merging it changes nothing, so it is not checked again.
+            self._received += 1
+            return False
         if self._validate is not None:
             why = self._validate(key, remote)
             if why is not None:
                 self._invalid[why] = self._invalid.get(why, 0) + 1
                 return False
         self._received += 1
-        local = self._entries.get(key)
         if remote is None:  # a query from a robot that holds nothing
             if local is not None:
                 self._queue_put(key, local)
