@@ -6,6 +6,7 @@ Rerun is not involved: the stream is a disabled one and viz's log calls are reco
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -114,3 +115,36 @@ def test_fault_counters_are_logged_at_the_first_step_and_when_one_moves(calls, m
             learning.dropped, learning.rejoins = 1, 1
         v.on_step(step, learning, (), [])
     assert logged == [(5, 0, 0, 0, 0), (5, 2, 3, 0, 0), (5, 4, 3, 1, 1)]
+
+
+@dataclass
+class SuspectingLearning(CountingLearning):
+    suspects: tuple = ()
+
+    def stats(self) -> LearningStats:
+        return dataclasses.replace(super().stats(), suspects=self.suspects)
+
+
+def test_suspects_are_logged_when_they_change(calls, monkeypatch):
+    logged: list[tuple] = []
+    monkeypatch.setattr(viewing.viz, "log_suspects",
+                        lambda _rec, robot, step, now, before: logged.append((robot, step, now, before)))
+    v = view(rid=1)
+    learning = SuspectingLearning(model.initial_weights(0))
+    for step in range(6):
+        if step == 2:
+            learning.suspects = (4,)
+        if step == 4:
+            learning.suspects = (3, 4)
+        v.on_step(step, learning, (), [])
+    assert logged == [(1, 2, (4,), ()), (1, 4, (3, 4), (4,))]
+
+
+def test_log_suspects_marks_each_robot_it_starts_or_stops_suspecting(monkeypatch):
+    put: list[tuple] = []
+    monkeypatch.setattr(viewing.viz, "_put", lambda _rec, entity, kind, times, **kw: put.append((entity, kw)))
+    viewing.viz.log_suspects(None, 1, 7, (3, 4), (4, 5))
+    marks = {e: float(kw["scalars"][0]) for e, kw in put if "suspected_by" in e}
+    assert marks == {"robots/3/suspected_by/1": 1.0, "robots/5/suspected_by/1": 0.0}
+    text = [kw["text"][0] for e, kw in put if e == "robots/1/events"]
+    assert text == ["robot 1 suspects 3, 4"]
