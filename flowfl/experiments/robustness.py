@@ -24,6 +24,7 @@ which also holds the command) reads only what the cells left.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import subprocess
@@ -176,7 +177,10 @@ def run_forge(dataset: str, datasets: Path, out: Path) -> dict:
         n += len(msgs)
         inject[step] = tuple((0, codec.encode_vs(m)) for m in msgs)
     forged = replay.run(rec, cfg, faults=replay.ReplayFaults(inject=inject))
-    same_rounds = [tuple(x) for x in forged.records] == [tuple(x) for x in clean.records]
+    def rows(records) -> list[tuple]:  # NaN-safe (an observer's record has no validation loss)
+        return [tuple(map(repr, dataclasses.astuple(x))) for x in records]
+
+    same_rounds = rows(forged.records) == rows(clean.records)
     res = {"dataset": dataset, "forged_sent": n, "refused": [s["refused"].get("bad signature", 0) for s in forged.summaries],
            "same_model": forged.final_weights.tobytes() == clean.final_weights.tobytes(),
            "same_rounds": same_rounds, "final_round": forged.final_round,
