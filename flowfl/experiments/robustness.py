@@ -38,6 +38,7 @@ import numpy as np
 from flowfl import jsonio, rundir
 from flowfl.config import ATTACK_KINDS, STIGMERGY_ATTACKS
 from flowfl.errors import FlowflError
+from flowfl.learning import reputation
 
 log = logging.getLogger("flowfl.robustness")
 
@@ -124,7 +125,10 @@ def row(cell: Cell, out: Path) -> dict:
     attackers = set(rep.get("attack", {}).get("robots", []))
     robots = rep["robots"]
     honest = [s for i, s in enumerate(robots) if i not in attackers]
-    named = [set(s.get("reputation", {}).get("suspects", [])) for s in honest]
+    # Suspects by today's rule (`reputation.suspect`) from the counts each replica kept.
+    named = [{int(w) for w, v in s.get("reputation", {}).get("robots", {}).items()
+              if reputation.suspect(v["judged"], v["flagged"], v["drops_contradicted"], s.get("completed", 0))}
+             for s in honest]
     return {"dataset": cell.dataset, "rule": cell.rule, "attack": cell.attack, "attackers": cell.attackers,
             "attacker_ids": sorted(attackers), "ade": p["final_model"]["ade"], "fde": p["final_model"]["fde"],
             "cv_ade": p["constant_velocity"]["ade"], "line_ade": p["linear_fit"]["ade"],

@@ -13,8 +13,11 @@ An update `w_j` with change `d_j = w_j - b` is flagged
 
 A round needs `MIN_UPDATES` updates and a base model to be judged (a median of two says nothing).
 A robot is *suspect* when at least `SUSPECT_ROUNDS` of its updates and at least half of its
-judged ones were flagged, or when `SUSPECT_DROPS` of the learners its drop entries named shared
-their update anyway (`flowfl.learning.stigmergy_board.StigmergyBoard.drops_contradicted`).
+judged ones were flagged, or when the learners its drop entries named that shared their update
+anyway (`flowfl.learning.stigmergy_board.StigmergyBoard.drops_contradicted`) number at least
+`SUSPECT_DROPS` and `DROP_RATE` per complete round: an honest robot drops a learner only after the
+member timeout, and a late update then contradicts it now and then (3 or 4 times in 280 rounds
+of avoidance-15), a robot that drops live learners does it every round.
 
 "A little is enough" (ALIE) is built to stay within the honest spread, so it is seldom flagged:
 reputation names the robots whose updates stand out, it is not a proof of honesty. Verdicts are
@@ -36,6 +39,7 @@ INFLATED = 3.0
 MIN_UPDATES = 3
 SUSPECT_ROUNDS = 2
 SUSPECT_DROPS = 3
+DROP_RATE = 0.1
 FLAGS = ("far", "against", "inflated")
 
 
@@ -94,20 +98,22 @@ class Tally:
         return out
 
 
-def suspect(judged: int, flagged: int, drops_contradicted: int = 0) -> bool:
-    """Whether a robot with these counts is suspect (module docstring)."""
-    return (flagged >= SUSPECT_ROUNDS and 2 * flagged >= judged) or drops_contradicted >= SUSPECT_DROPS
+def suspect(judged: int, flagged: int, drops_contradicted: int = 0, rounds: int = 0) -> bool:
+    """Whether a robot with these counts is suspect, `rounds` rounds complete (module docstring)."""
+    return ((flagged >= SUSPECT_ROUNDS and 2 * flagged >= judged)
+            or drops_contradicted >= max(SUSPECT_DROPS, DROP_RATE * rounds))
 
 
-def report(tally: Tally, drops_contradicted: Mapping[str, int] | None = None) -> dict:
-    """The robot json's `reputation`: per writer (str id) its counts and verdict, plus `suspects`."""
+def report(tally: Tally, drops_contradicted: Mapping[str, int] | None = None, rounds: int = 0) -> dict:
+    """The robot json's `reputation` after `rounds` complete rounds: per writer (str id) its counts
+    and verdict, plus `suspects`."""
     drops = {int(w): int(n) for w, n in (drops_contradicted or {}).items()}
     writers = sorted(set(tally.judged) | set(drops))
     robots = {}
     suspects = []
     for j in writers:
         judged, flagged, dropped = tally.judged.get(j, 0), tally.flagged.get(j, 0), drops.get(j, 0)
-        is_suspect = suspect(judged, flagged, dropped)
+        is_suspect = suspect(judged, flagged, dropped, rounds)
         robots[str(j)] = {"judged": judged, "flagged": flagged,
                           **{f: tally.flags.get(j, {}).get(f, 0) for f in FLAGS},
                           "drops_contradicted": dropped, "suspect": is_suspect}

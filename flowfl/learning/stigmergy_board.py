@@ -343,7 +343,7 @@ class StigmergyBoard:
         tally = Tally()
         for r in range(self._pruned_to + 1, completed + 1):
             tally.add(self._verdicts(r))
-        return report(self._judged_pruned.merged(tally), self.drops_contradicted())
+        return report(self._judged_pruned.merged(tally), self.drops_contradicted(), completed)
 
     def suspects(self, completed: int) -> tuple[int, ...]:
         """The robots this replica suspects, as of `completed` (recomputed when a round completes)."""

@@ -150,6 +150,9 @@ def test_suspect_needs_repeated_flags_or_contradicted_drops():
     assert reputation.suspect(judged=4, flagged=2)
     assert not reputation.suspect(judged=10, flagged=3)
     assert reputation.suspect(judged=0, flagged=0, drops_contradicted=3)
+    # an honest robot's drops are contradicted now and then; a liar's every round
+    assert not reputation.suspect(judged=50, flagged=0, drops_contradicted=4, rounds=280)
+    assert reputation.suspect(judged=50, flagged=0, drops_contradicted=29, rounds=280)
 
 
 # ------------------------------------------------------------------------- in the swarm

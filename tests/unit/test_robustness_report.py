@@ -14,7 +14,9 @@ def _cell(out, cell, ade, attackers=(), suspects=None, cv=0.05):
     (d / "eval").mkdir(parents=True)
     (d / "eval" / "eval.json").write_text(json.dumps({"predictors": {
         "final_model": {"ade": ade, "fde": 2 * ade}, "constant_velocity": {"ade": cv}, "linear_fit": {"ade": 0.04}}}))
-    robots = [{"reputation": {"suspects": list(suspects or [])}} for _ in range(15)]
+    counts = {str(j): {"judged": 4, "flagged": 4 if j in (suspects or ()) else 0, "drops_contradicted": 0}
+              for j in range(15)}
+    robots = [{"completed": 100, "reputation": {"robots": counts}} for _ in range(15)]
     (d / "replay.json").write_text(json.dumps({"attack": {"kind": cell.attack, "robots": list(attackers)},
                                                "robots": robots, "rounds_completed": 100,
                                                "agreement": {"agreed": True}, "wall_s": 1.0}))
