@@ -189,6 +189,7 @@ def run_forge(dataset: str, datasets: Path, out: Path) -> dict:
            "same_model": forged.final_weights.tobytes() == clean.final_weights.tobytes(),
            "same_rounds": same_rounds, "final_round": forged.final_round,
            "digest": forged.summaries[0]["final_digest"], "wall_s": round(time.monotonic() - t0, 1)}
+    dest.parent.mkdir(parents=True, exist_ok=True)
     jsonio.write(dest, res)
     return res
 
