@@ -181,8 +181,9 @@ def run_forge(dataset: str, datasets: Path, out: Path) -> dict:
         n += len(msgs)
         inject[step] = tuple((0, codec.encode_vs(m)) for m in msgs)
     forged = replay.run(rec, cfg, faults=replay.ReplayFaults(inject=inject))
-    def rows(records) -> list[tuple]:  # NaN-safe (an observer's record has no validation loss)
-        return [tuple(map(repr, dataclasses.astuple(x))) for x in records]
+    def rows(records) -> list[tuple]:
+        """Every field but bytes_received (the forgeries are received, and counted), NaN-safe."""
+        return [tuple(map(repr, dataclasses.astuple(dataclasses.replace(x, bytes_received=0)))) for x in records]
 
     same_rounds = rows(forged.records) == rows(clean.records)
     res = {"dataset": dataset, "forged_sent": n, "refused": [s["refused"].get("bad signature", 0) for s in forged.summaries],

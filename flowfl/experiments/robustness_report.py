@@ -175,6 +175,8 @@ def write(out: Path, report_dir: Path, cells: list) -> Path:
             "robot 1's update signed with another run's key, a drop of every other robot signed as robot 3, a "
             "ready mark signed as robot 4), against the same signed replay without them.")
         add("")
+        add("Same rounds: every field of rounds.csv but the bytes received (the forgeries were received).")
+        add("")
         add("| dataset | forged sent | refused per replica (min-max) | same final model | same rounds |")
         add("|---|---|---|---|---|")
         for f in forge:
