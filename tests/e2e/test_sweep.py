@@ -110,7 +110,7 @@ def test_sweep_refuses_bad_arguments(tmp_path):
                           (["--settings", "0.2-20"], "q_F:quota"),
                           (["--models", "huge"], "unknown model"),
                           (["--robots", "x"], "integers"),
-                          (["--set", "run.steps=5"], "only [learning] fields")):
+                          (["--set", "run.steps=5"], "only [learning] and [attack] fields")):
         p = subprocess.run(flowfl("sweep", "--out", str(tmp_path), "--report-dir", str(tmp_path), "--no-record",
                                   *extra), capture_output=True, text=True, timeout=60)
         assert p.returncode == 2 and expect in p.stderr and "Traceback" not in p.stderr, p.stderr

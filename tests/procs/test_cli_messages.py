@@ -36,7 +36,7 @@ def one_line(p: subprocess.CompletedProcess, stream: str = "stderr") -> str:
 # ------------------------------------------------------------------------------- flowfl --help
 
 
-USER_COMMANDS = ("up", "kill", "agent", "rounds", "vote", "replay", "evaluate", "centralized", "sweep", "dataset",
+USER_COMMANDS = ("up", "kill", "agent", "rounds", "vote", "replay", "evaluate", "centralized", "sweep", "dataset", "robustness",
                  "view", "bench", "export")
 INTERNAL_COMMANDS = ("world", "server", "router", "viewer-feed", "template")
 

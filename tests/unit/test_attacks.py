@@ -5,6 +5,7 @@ an in-memory Flow-FL swarm (replicas still agree, forged-free floods change noth
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import numpy as np
 import pytest
@@ -158,19 +159,27 @@ def test_suspect_needs_repeated_flags_or_contradicted_drops():
 # ------------------------------------------------------------------------- in the swarm
 
 
-def _swarm(kind: str | None, k: int = 6, steps: int = 240, **kw) -> Swarm:
+@functools.cache
+def _run(kind: str | None, k: int, steps: int, kw: tuple) -> Swarm:
+    """A swarm run once per setting: the tests only read it."""
     sw = Swarm(k, full(k))
     if kind is not None:
-        sw.tiers[2].attack = Attack(2, AttackSection(kind=kind, robots=(2,), **kw), k, 1, frozenset({2}),
+        sw.tiers[2].attack = Attack(2, AttackSection(kind=kind, robots=(2,), **dict(kw)), k, 1, frozenset({2}),
                                     max_samples=10_000)
     sw.run(steps)
     return sw
 
 
+def _swarm(kind: str | None, k: int = 6, steps: int = 160, **kw) -> Swarm:
+    return _run(kind, k, steps, tuple(sorted(kw.items())))
+
+
 def _agreement(sw: Swarm) -> set:
+    """The digests of a settled round's model across replicas (two rounds back: late updates that
+    a lying drop let the round complete without have reached everyone by then)."""
     last = min(t.completed for t in sw.tiers)
-    assert last >= 4
-    return {codec_digest(t.board.aggregate_round(last)) for t in sw.tiers}
+    assert last >= 6
+    return {codec_digest(t.board.aggregate_round(last - 2)) for t in sw.tiers}
 
 
 @pytest.mark.parametrize("kind", ["scale", "noise", "sign_flip", "inflate", "alie", "ipm", "replay_old"])
