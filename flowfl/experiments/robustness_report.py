@@ -102,13 +102,21 @@ def write(out: Path, report_dir: Path, cells: list) -> Path:
     for rule in rb.RULES:
         s = stats[rule]
         w = s["worst"]
-        mark = " **(recommended)**" if rule == best else ""
+        mark = " **(least bad)**" if rule == best else ""
         add(f"| {rule}{mark} | {_pct(s['cost'])} | {_fmt(w[0], 2) + 'x' if w else '-'} | {w[1] if w else '-'} "
             f"| {s['within']} of {s['n']} | {s['below_cv']} of {s['n']} |")
     add("")
     if best is not None:
-        add(f"Recommended: **{best}** (the rule with a clean cost under {100 * rb.CLEAN_COST:.0f}% whose worst "
-            "attacked cell is the least bad).")
+        s = stats[best]
+        meets = s["worst"][0] <= rb.WITHIN and s["below_cv"] == s["n"]
+        if meets:
+            add(f"Recommended: **{best}**: a clean cost under {100 * rb.CLEAN_COST:.0f}%, and every attack cell within "
+                f"{100 * (rb.WITHIN - 1):.0f}% of its clean ADE and below constant velocity.")
+        else:
+            add(f"**No rule meets the targets** (every attack within {100 * (rb.WITHIN - 1):.0f}% of the clean ADE and "
+                f"below constant velocity, clean cost under {100 * rb.CLEAN_COST:.0f}%). Least bad so far: **{best}** "
+                f"(clean cost under {100 * rb.CLEAN_COST:.0f}%, smallest worst cell: {s['worst'][0]:.2f}x, "
+                f"{s['worst'][1]}).")
     add("")
     for d in datasets:
         drows = {c: r for c, r in rows.items() if c.dataset == d}

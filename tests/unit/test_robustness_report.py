@@ -51,4 +51,18 @@ def test_the_recommended_rule_is_cheap_when_clean_and_least_bad_when_attacked(tm
     assert r["caught"] == 1.0 and r["false_suspects"] == 1.0  # robot 7 named by each of 12 honest replicas
     path = report.write(tmp_path, tmp_path / "rep", rb.grid())
     text = path.read_text()
-    assert "| median **(recommended)** |" in text and "10 of 230 cells done" in text
+    assert "| median **(least bad)** |" in text and "10 of 230 cells done" in text
+    assert "Recommended: **median**" in text  # 1.08x of its clean ADE and below CV: it meets the targets
+
+
+def test_the_report_says_so_when_no_rule_meets_the_targets(tmp_path):
+    d = "flocking-15"
+    cells = []
+    for rule in rb.RULES:
+        c0, c1 = rb.Cell(d, rule, "none", 0), rb.Cell(d, rule, "poison_shift", 3)
+        _cell(tmp_path, c0, 0.030)
+        _cell(tmp_path, c1, 0.040 if rule == "balance" else 0.3)  # 1.33x at best
+        cells += [c0, c1]
+    text = report.write(tmp_path, tmp_path / "rep", cells).read_text()
+    assert "**No rule meets the targets**" in text and "Least bad so far: **balance**" in text
+    assert "Recommended:" not in text
