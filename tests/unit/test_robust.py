@@ -4,6 +4,7 @@ for bit, the base=None fallbacks, the contract probe, their `[learning]` paramet
 from __future__ import annotations
 
 import itertools
+import math
 
 import numpy as np
 import pytest
@@ -211,7 +212,8 @@ def test_balance_accepting_every_update_is_fedavg_bit_for_bit(case):
     ups, base = case
     ref = np.median([u.weights for u in ups], axis=0) if base is None else base
     assume(np.any(ref != 0))  # around a zero reference the bound is 0 whatever gamma
-    out = robust.balance_rule(ups, base, balance_gamma=1e30)
+    # gamma = inf accepts every update (1e30 did not: times a tiny reference norm it is still tiny)
+    out = robust.balance_rule(ups, base, balance_gamma=math.inf)
     assert out.tobytes() == fedavg.fedavg_rule(ups, base).tobytes()
 
 
