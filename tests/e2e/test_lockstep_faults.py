@@ -95,8 +95,11 @@ def test_a_silent_robot_is_suspended_and_taken_back_and_a_bad_step_poisons_nobod
     assert f["suspensions"] == 1 and f["resumptions"] == 1, f
     (s_step, s_robot, s_what), (r_step, r_robot, r_what) = f["events"]
     assert (s_robot, s_what, r_robot, r_what) == (3, "suspended", 3, "resumed")
-    assert s_step == 0 and 400 <= r_step <= 410, f  # waited for at the first step only, back at once
-    assert 380 <= f["suspended_steps"] <= 410
+    # Waited for at the first step only; back as soon as its answer to a view of step >= 400
+    # reaches the world. The world does not wait for a suspended robot, so how many steps that
+    # answer takes depends on the machine's load (10 on a quiet one, 47 seen beside a sweep).
+    assert s_step == 0 and 400 <= r_step <= 600, f
+    assert 380 <= f["suspended_steps"] <= r_step + 10, f
     assert world["missed_answers"] == 1
     robot1 = json.loads((run.out / "agents" / "robot-1.json").read_text())
     assert robot1["dropped"].get("view step out of the run") == 1
