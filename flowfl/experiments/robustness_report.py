@@ -12,6 +12,7 @@ import time
 from pathlib import Path
 
 from flowfl import jsonio, rundir
+from flowfl import log as flog
 from flowfl.errors import ExitCode, FlowflError
 from flowfl.experiments import robustness as rb
 
@@ -243,10 +244,13 @@ def run(args: argparse.Namespace) -> int:
                     log.error("cell %s/%s/%s: %s", c.dataset, c.rule, c.name, exc)
                 el = time.monotonic() - t0
                 eta = el / done * (len(todo) - done)
-                print(f"\rrobustness: {done}/{len(todo)} cells ({failed} failed), last {c.dataset} {c.rule} "
-                      f"{c.name}, {el / 60:.0f} min, ETA {eta / 60:.0f} min", end="", file=sys.stderr, flush=True)
+                flog.show_status(sys.stderr, flog.fit_fields([
+                    (f"robustness: cell {done}/{len(todo)}", 0), (f"{failed} failed", 1),
+                    (f"{el / 60:.0f} min", 3), (f"ETA {eta / 60:.0f} min", 0),
+                    (f"last {c.dataset} {c.rule} {c.name}", 2)],
+                    flog.status_width(sys.stderr)))
         if todo:
-            print(file=sys.stderr)
+            flog.end_status(sys.stderr)
         for d in rb.DATASETS:
             log.info("forgeries on %s: %s", d, rb.run_forge(d, datasets, out))
         if not args.no_live:
