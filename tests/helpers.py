@@ -137,3 +137,14 @@ def start_run(config: Path, out: Path, *args: str) -> Run:
     return Run(proc, out, endpoint)
 
 
+def finished_run(config: Path, out: Path, *args: str, timeout: float = 300) -> Run:
+    """`start_run` and wait for it to finish (`Run.check`); killed if it is still running after."""
+    run = start_run(config, out, *args)
+    try:
+        run.check(timeout)
+    finally:
+        if run.proc.poll() is None:
+            run.kill()
+    return run
+
+

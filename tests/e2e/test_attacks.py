@@ -12,17 +12,12 @@ import numpy as np
 
 from flowfl import rundir
 from tests.e2e.test_plugins import _model, _replay
-from tests.helpers import ROOT, start_run
+from tests.helpers import ROOT, finished_run
 
 
 def test_a_live_attacker_is_replayed_bit_for_bit_and_named_suspect(tmp_path):
-    live = start_run(ROOT / "compose" / "smoke.toml", tmp_path / "live", "--steps", "3000",
-                     "--set", "learning.model=delta", "--set", "attack.kind=noise", "--set", "attack.robots=[2]")
-    try:
-        live.check(300)
-    finally:
-        if live.proc.poll() is None:
-            live.kill()
+    live = finished_run(ROOT / "compose" / "smoke.toml", tmp_path / "live", "--steps", "3000", "--set",
+                        "learning.model=delta", "--set", "attack.kind=noise", "--set", "attack.robots=[2]")
     rows = (live.out / rundir.ROUNDS).read_bytes()
     final = _model(live.out)
     assert final.round >= 3, f"too few rounds to compare: {final.round}"

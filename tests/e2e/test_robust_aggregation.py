@@ -9,18 +9,13 @@ from __future__ import annotations
 
 from flowfl import rundir
 from tests.e2e.test_plugins import _model, _replay
-from tests.helpers import ROOT, start_run
+from tests.helpers import ROOT, finished_run
 
 
 def _live_equals_replay_and_differs_from_fedavg(tmp_path, sets: tuple[str, ...], steps: int, rounds: int):
     """Run compose/smoke.toml live with `sets`, check its replay and a FedAvg replay; (run dir, final model)."""
     args = [a for s in sets for a in ("--set", s)]
-    live = start_run(ROOT / "compose" / "smoke.toml", tmp_path / "live", "--steps", str(steps), *args)
-    try:
-        live.check(300)
-    finally:
-        if live.proc.poll() is None:
-            live.kill()
+    live = finished_run(ROOT / "compose" / "smoke.toml", tmp_path / "live", "--steps", str(steps), *args)
     rows = (live.out / rundir.ROUNDS).read_bytes()
     final = _model(live.out)
     assert final.model == "delta" and final.round >= rounds, f"too few rounds to compare: {final.round}"
