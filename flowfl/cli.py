@@ -309,6 +309,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="where report.md and results.json go (default reports/robustness)")
     p.add_argument("-j", "--jobs", type=int, default=2, metavar="N", help="cells replayed at once (default 2)")
     p.add_argument("--no-live", action="store_true", help="skip the live run of each attack")
+    p.add_argument("--fresh", action="store_true",
+                   help="rerun every cell, even those the report dir's results.json holds for the same dataset")
     p.add_argument("--report-only", action="store_true",
                    help="run nothing: write the report of what the cells hold now")
 

@@ -3,9 +3,10 @@
 The grid: datasets (default avoidance-15 and flocking-15, recorded by `flowfl up` like the paper
 sweep's) x aggregation rules (`[learning] aggregate`: fedavg, median, trimmed_mean, clip, balance)
 x attacks (`[attack] kind`, `flowfl.learning.attacks`) x attackers (1 and 3 of the K robots, drawn
-by `[attack] fraction`), plus the clean run of every rule. Each cell is a `flowfl replay` of the
-dataset with the delta model in serverless Flow-FL at (q_F, quota) = (0.2, 20) and the cell's
-`--set`s, then `flowfl evaluate` on the dataset's test period. Cells are independent and run `-j`
+by `[attack] fraction`), plus the clean run of every rule, at (q_F, quota) = (0.2, 20), the paper's
+setting with 3 learners a round, and for `WIDE_RULES` at (0.6, 60), 9 learners a round (`SETTINGS`).
+Each cell is a `flowfl replay` of the dataset with the delta model in serverless Flow-FL at its
+setting with the cell's `--set`s, then `flowfl evaluate` on the dataset's test period. Cells are independent and run `-j`
 at a time; a cell is done when its `eval/eval.json` exists, so an interrupted run resumes.
 
 Two more kinds of evidence go in the report:
@@ -17,8 +18,8 @@ Two more kinds of evidence go in the report:
 - live: each attack in a real run (`flowfl up compose/smoke.toml`, 6 robot processes, robot 2
   attacking) and its `flowfl replay`: the rounds and final model must be the same bytes.
 
-Layout: OUT/<dataset>/<rule>/<attack>-<m>of<K>/ (clean: OUT/<dataset>/<rule>/clean/), OUT/forge/,
-OUT/live/<attack>/. The report (`reports/robustness/report.md`, `flowfl.experiments.robustness_report`,
+Layout: OUT/q<q_F>-<quota>/<dataset>/<rule>/<attack>-<m>of<K>/ (clean: .../<rule>/clean/),
+OUT/forge/, OUT/live/<attack>/. The report (`reports/robustness/report.md`, `flowfl.experiments.robustness_report`,
 which also holds the command) reads only what the cells left.
 """
 
@@ -46,7 +47,14 @@ RULES = ("fedavg", "median", "trimmed_mean", "clip", "balance")
 ATTACKS = tuple(k for k in ATTACK_KINDS if k != "none")
 DATASETS = ("avoidance-15", "flocking-15")
 ATTACKERS = (1, 3)
-SETTING = (0.2, 20)
+#: (q_F, quota) of the cells: the paper's (0.2, 20), three learners a round at K = 15, and (0.6, 60),
+#: nine a round, the first of the paper's settings whose round always has an honest majority
+#: when 3 of 15 robots attack (`honest_majority`).
+SETTINGS = ((0.2, 20), (0.6, 60))
+PAPER_SETTING = SETTINGS[0]
+#: The rules run at the wider settings: the median, the simplest rule that an honest majority of
+#: a round's learners makes safe, and FedAvg, the undefended reference.
+WIDE_RULES = ("fedavg", "median")
 MODEL = "delta"
 FORGE_EVERY = 2500
 LIVE_CONFIG = "smoke"
@@ -63,6 +71,7 @@ class Cell:
     rule: str
     attack: str  # "none": the clean run
     attackers: int
+    setting: tuple[float, int] = PAPER_SETTING
 
     @property
     def name(self) -> str:
@@ -72,8 +81,17 @@ class Cell:
     def k(self) -> int:
         return int(self.dataset.rsplit("-", 1)[1])
 
+    @property
+    def setting_name(self) -> str:
+        return f"q{self.setting[0]}-{self.setting[1]}"
+
+    @property
+    def key(self) -> tuple:
+        """What identifies the cell in results.json (`row`)."""
+        return (self.setting_name, self.dataset, self.rule, self.attack, self.attackers)
+
     def dir(self, out: Path) -> Path:
-        return out / self.dataset / self.rule / self.name
+        return out / self.setting_name / self.dataset / self.rule / self.name
 
     def sets(self) -> list[str]:
         s = [f"learning.aggregate={self.rule}"]
@@ -82,12 +100,37 @@ class Cell:
         return s
 
 
-def grid(datasets=DATASETS, rules=RULES, attacks=ATTACKS, counts=ATTACKERS) -> list[Cell]:
-    """Every cell, the most telling first: the clean runs, then 3 attackers, then 1."""
-    cells = [Cell(d, r, "none", 0) for d in datasets for r in rules]
-    for m in sorted(counts, reverse=True):
-        cells += [Cell(d, r, a, m) for d in datasets for a in attacks for r in rules]
+def grid(datasets=DATASETS, rules=RULES, attacks=ATTACKS, counts=ATTACKERS, settings=SETTINGS) -> list[Cell]:
+    """Every cell, the most telling first: the clean runs, the wider settings (`WIDE_RULES` only),
+    then the paper's setting; 3 attackers before 1."""
+    def rules_at(s) -> list[str]:
+        return list(rules) if s == PAPER_SETTING else [r for r in rules if r in WIDE_RULES]
+    order = sorted(settings, key=lambda s: s == PAPER_SETTING)
+    cells = [Cell(d, r, "none", 0, s) for s in settings for d in datasets for r in rules_at(s)]
+    for s in order:
+        cells += [Cell(d, r, a, m, s) for m in sorted(counts, reverse=True) for d in datasets for a in attacks
+                  for r in rules_at(s)]
     return cells
+
+
+def honest_majority(k: int, q_f: float, m: int) -> bool:
+    """Whether every round has more honest learners than attackers when m of k robots attack:
+    a round has round(q_F * k) learners, of whom at most m attack."""
+    from flowfl.learning.barrier import quorum_for
+
+    return quorum_for(q_f, k) > 2 * m
+
+
+def dataset_digest(path: Path) -> str:
+    """sha256 (16 hex digits) of what a replay reads of a recorded dataset: trajectories and comm graph."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for name in (rundir.TRAJECTORIES, rundir.COMM_GRAPH):
+        with open(path / name, "rb") as f:
+            while chunk := f.read(1 << 22):
+                h.update(chunk)
+    return h.hexdigest()[:16]
 
 
 def _flowfl(*args: str) -> list[str]:
@@ -99,13 +142,36 @@ def run_cell(cell: Cell, datasets: Path, out: Path) -> dict:
     d = cell.dir(out)
     ev = d / "eval" / "eval.json"
     if not ev.exists():
-        q_f, quota = SETTING
+        q_f, quota = cell.setting
         cmd = _flowfl("replay", str(datasets / cell.dataset), "--mode", "flowfl", "--q-f", str(q_f), "--quota",
                       str(quota), "--model", MODEL, "--out", str(d), "--no-progress", "--log-level", "warning",
                       *(a for s in cell.sets() for a in ("--set", s)))
         _check(cmd, d.parent / f"{cell.name}.log")
         _check(_flowfl("evaluate", str(d), "--json", "--log-level", "warning"), d.parent / f"{cell.name}.eval.log")
-    return row(cell, out)
+    return row(cell, out, cached_digest(datasets / cell.dataset))
+
+
+_DIGESTS: dict[Path, str] = {}
+
+
+def cached_digest(path: Path) -> str:
+    """`dataset_digest`, once per dataset and process."""
+    key = path.resolve()
+    if key not in _DIGESTS:
+        _DIGESTS[key] = dataset_digest(path)
+    return _DIGESTS[key]
+
+
+def no_majority_rounds(run: Path, attackers: set[int]) -> int:
+    """Rounds of a cell's rounds.csv whose learners were at least half attackers."""
+    import csv
+
+    learners: dict[int, set[int]] = {}
+    with open(run / rundir.ROUNDS) as f:
+        for rec in csv.DictReader(f):
+            if rec["role"] == "learner":
+                learners.setdefault(int(rec["round"]), set()).add(int(rec["robot_id"]))
+    return sum(1 for ls in learners.values() if 2 * len(ls & attackers) >= len(ls))
 
 
 def _check(cmd: list[str], logfile: Path) -> None:
@@ -116,8 +182,9 @@ def _check(cmd: list[str], logfile: Path) -> None:
         raise FlowflError(f"{' '.join(cmd[2:5])}... failed with exit code {rc}: see {logfile}")
 
 
-def row(cell: Cell, out: Path) -> dict:
-    """What a done cell says: ADE/FDE, the baselines, rounds, agreement, who was suspected."""
+def row(cell: Cell, out: Path, digest: str | None = None) -> dict:
+    """What a done cell says: ADE/FDE, the baselines, rounds, agreement, who was suspected; `digest`:
+    the dataset's (`dataset_digest`), which tells whether a kept row still stands for the dataset."""
     d = cell.dir(out)
     ev = json.loads((d / "eval" / "eval.json").read_text())
     rep = json.loads((d / "replay.json").read_text())
@@ -129,13 +196,14 @@ def row(cell: Cell, out: Path) -> dict:
     named = [{int(w) for w, v in s.get("reputation", {}).get("robots", {}).items()
               if reputation.suspect(v["judged"], v["flagged"], v["drops_contradicted"], s.get("completed", 0))}
              for s in honest]
-    return {"dataset": cell.dataset, "rule": cell.rule, "attack": cell.attack, "attackers": cell.attackers,
+    return {"setting": cell.setting_name, "dataset": cell.dataset, "dataset_digest": digest, "rule": cell.rule, "attack": cell.attack, "attackers": cell.attackers,
             "attacker_ids": sorted(attackers), "ade": p["final_model"]["ade"], "fde": p["final_model"]["fde"],
             "cv_ade": p["constant_velocity"]["ade"], "line_ade": p["linear_fit"]["ade"],
             "rounds": rep["rounds_completed"], "agreed": rep["agreement"]["agreed"],
             "caught": (sum(len(n & attackers) for n in named) / (len(named) * len(attackers))
                        if attackers and named else None),
             "false_suspects": sum(len(n - attackers) for n in named) / max(len(named), 1),
+            "no_majority_rounds": no_majority_rounds(d, attackers) if attackers else 0,
             "wall_s": rep["wall_s"]}
 
 
@@ -153,7 +221,7 @@ def run_forge(dataset: str, datasets: Path, out: Path) -> dict:
     from flowfl.wire import codec, signing
 
     rec = replay.load_recording(datasets / dataset)
-    q_f, quota = SETTING
+    q_f, quota = PAPER_SETTING
     cfg = replay.replay_config(rec.cfg, "flowfl", q_f, quota, MODEL, {"sign_entries": True})
     t0 = time.monotonic()
     clean = replay.run(rec, cfg)

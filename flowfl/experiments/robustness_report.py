@@ -19,6 +19,8 @@ from flowfl.experiments import robustness as rb
 log = logging.getLogger("flowfl.robustness")
 
 COMMAND = "flowfl robustness --datasets runs/datasets --out runs/robustness -j 2"
+#: The report and results.json are rewritten every this many cells while the grid runs.
+REPORT_EVERY = 10
 
 
 def _fmt(x: float | None, digits: int = 4) -> str:
@@ -29,45 +31,94 @@ def _pct(x: float | None) -> str:
     return "-" if x is None else f"{100 * x:+.1f}%"
 
 
-def collect(out: Path, cells: list) -> dict:
-    """cell -> its row, for the cells done."""
+def kept_rows(report_dir: Path, digests: dict[str, str] | None) -> dict[tuple, dict]:
+    """The rows of an earlier results.json, by cell key, that still stand: made from the dataset of
+    the same digest (`digests`: dataset -> digest of the dataset present; None: keep every row, as
+    when only the report is written). They let the grid span machines whose runs/ is gone."""
+    path = report_dir / "results.json"
+    if not path.exists():
+        return {}
+    try:
+        rows = json.loads(path.read_text())["rows"]
+    except (ValueError, KeyError, TypeError) as exc:
+        raise FlowflError(f"{path}: not a robustness results file ({exc}); move it away to start afresh") from exc
+    out = {}
+    for r in rows:
+        if "setting" not in r or not r.get("dataset_digest"):
+            continue
+        if digests is not None and digests.get(r["dataset"]) != r["dataset_digest"]:
+            continue
+        out[(r["setting"], r["dataset"], r["rule"], r["attack"], r["attackers"])] = r
+    return out
+
+
+def collect(out: Path, cells: list, kept: dict[tuple, dict] | None = None) -> dict:
+    """cell -> its row, for the cells done here (run directories under `out`) or kept (`kept_rows`)."""
     rows = {}
     for c in cells:
         if (c.dir(out) / "eval" / "eval.json").exists() and (c.dir(out) / "replay.json").exists():
-            rows[c] = rb.row(c, out)
+            r = rb.row(c, out)
+            if r["dataset_digest"] is None and kept and c.key in kept:
+                r["dataset_digest"] = kept[c.key]["dataset_digest"]
+            rows[c] = r
+        elif kept and c.key in kept:
+            rows[c] = kept[c.key]
     return rows
 
 
-def recommend(rows: dict, datasets) -> tuple[str | None, dict]:
-    """The rule with a clean cost under `CLEAN_COST` whose worst attacked ADE / own clean ADE is lowest."""
+def _pick(rows: dict, setting: tuple, rule: str, attack: str, attackers: int, dataset: str | None = None) -> dict | None:
+    """The row of that cell among `rows` (cell -> row; any dataset if None), or None."""
+    return next((r for c, r in rows.items() if c.setting == setting and c.rule == rule and c.attack == attack
+                 and c.attackers == attackers and dataset in (None, c.dataset)), None)
+
+
+def defence_name(setting: tuple[float, int], rule: str) -> str:
+    return f"{rule} at ({setting[0]}, {setting[1]})"
+
+
+def recommend(rows: dict, datasets) -> tuple[tuple | None, dict]:
+    """The defence (setting, rule) with a clean cost under `CLEAN_COST` whose worst attacked ADE /
+    own clean ADE is lowest. The clean cost is against FedAvg at the paper's setting, the default a
+    defence replaces, on the worse of the datasets."""
     stats = {}
-    for rule in rb.RULES:
-        cost, worst, within, below, n = [], None, 0, 0, 0
-        for d in datasets:
-            clean = next((r for c, r in rows.items() if c.dataset == d and c.rule == rule and c.attack == "none"), None)
-            base = next((r for c, r in rows.items() if c.dataset == d and c.rule == "fedavg" and c.attack == "none"), None)
-            if clean is None or base is None:
-                continue
-            cost.append(clean["ade"] / base["ade"] - 1)
-            for c, r in rows.items():
-                if c.dataset != d or c.rule != rule or c.attack == "none":
+    for setting in rb.SETTINGS:
+        for rule in rb.RULES:
+            cost, worst, within, below, n = [], None, 0, 0, 0
+            for d in datasets:
+                clean = _pick(rows, setting, rule, "none", 0, d)
+                base = _pick(rows, rb.PAPER_SETTING, "fedavg", "none", 0, d)
+                if clean is None or base is None:
                     continue
-                n += 1
-                ratio = r["ade"] / clean["ade"]
-                within += ratio <= rb.WITHIN
-                below += r["ade"] < r["cv_ade"]
-                if worst is None or ratio > worst[0]:
-                    worst = (ratio, f"{c.attack} {c.attackers}/{c.k} on {d}")
-        stats[rule] = {"cost": max(cost) if cost else None, "worst": worst, "within": within, "below_cv": below, "n": n}
-    ok = [r for r in rb.RULES if stats[r]["cost"] is not None and stats[r]["cost"] < rb.CLEAN_COST and stats[r]["worst"]]
-    best = min(ok, key=lambda r: stats[r]["worst"][0]) if ok else None
+                cost.append(clean["ade"] / base["ade"] - 1)
+                for c, r in rows.items():
+                    if c.dataset != d or c.setting != setting or c.rule != rule or c.attack == "none":
+                        continue
+                    n += 1
+                    ratio = r["ade"] / clean["ade"]
+                    within += ratio <= rb.WITHIN
+                    below += r["ade"] < r["cv_ade"]
+                    if worst is None or ratio > worst[0]:
+                        worst = (ratio, f"{c.attack} {c.attackers}/{c.k} on {d}")
+            stats[(setting, rule)] = {"cost": max(cost) if cost else None, "worst": worst, "within": within,
+                                      "below_cv": below, "n": n}
+    ok = [k for k, s in stats.items() if s["cost"] is not None and s["cost"] < rb.CLEAN_COST and s["worst"]]
+    best = min(ok, key=lambda k: stats[k]["worst"][0]) if ok else None
     return best, stats
 
 
-def write(out: Path, report_dir: Path, cells: list) -> Path:
-    rows = collect(out, cells)
+def meets(s: dict, total: int) -> bool:
+    """Whether a defence's stats meet the targets over all `total` of its attack cells."""
+    return s["n"] == total and s["worst"] is not None and s["worst"][0] <= rb.WITHIN and s["below_cv"] == s["n"]
+
+
+def write(out: Path, report_dir: Path, cells: list, kept: dict[tuple, dict] | None = None) -> Path:
+    rows = collect(out, cells, kept)
     datasets = [d for d in rb.DATASETS if any(c.dataset == d for c in rows)]
     best, stats = recommend(rows, datasets)
+    per_defence = {k: sum(1 for c in cells if (c.setting, c.rule) == k and c.attack != "none") for k in stats}
+
+    def rules_at(setting) -> list[str]:
+        return [r for r in rb.RULES if any(c.setting == setting and c.rule == r for c in cells)]
     L: list[str] = []
     add = L.append
     add("# Insiders: attacks against aggregation rules")
@@ -80,13 +131,16 @@ def write(out: Path, report_dir: Path, cells: list) -> Path:
     add(COMMAND)
     add("```")
     add("")
-    q_f, quota = rb.SETTING
-    add(f"Every cell is a `flowfl replay` of the recorded dataset in serverless Flow-FL, (q_F, quota) = "
-        f"({q_f}, {quota}), the `{rb.MODEL}` model, with `[learning] aggregate` = the rule and `[attack]` "
+    settings = ", ".join(f"({q}, {n})" for q, n in rb.SETTINGS)
+    add(f"Every cell is a `flowfl replay` of the recorded dataset in serverless Flow-FL at (q_F, quota) = one "
+        f"of {settings}, the `{rb.MODEL}` model, with `[learning] aggregate` = the rule and `[attack]` "
         "= the attack, its attackers drawn by `[attack] fraction` (m of the K = 15 robots), then "
         "`flowfl evaluate` on the dataset's test period (the last 20% of the run, never trained on). "
         "ADE/FDE in metres, of the swarm's final model. What each attack does is in "
-        "`flowfl/learning/attacks.py`; the rules are in `flowfl/learning/robust.py`.")
+        "`flowfl/learning/attacks.py`; the rules are in `flowfl/learning/robust.py`. A defence is a rule "
+        "at a setting: at (0.2, 20) a round has 3 learners, so a round in which 2 of the 3 attack has "
+        "no honest majority and no rule of the round's updates alone can outvote them; at (0.6, 60) a "
+        "round has 9 learners and 3 attackers are always a minority.")
     add("")
     done, total = len(rows), len(cells)
     if done < total:
@@ -94,30 +148,31 @@ def write(out: Path, report_dir: Path, cells: list) -> Path:
         add("")
     add("## Headline")
     add("")
-    add(f"Per rule, over every attack cell: the clean-run cost (ADE of its clean run over FedAvg's, the worse "
-        f"of the datasets), the worst attacked ADE over its own clean ADE, and how many cells stay within "
-        f"{rb.WITHIN:.2f}x of its clean ADE and below constant velocity.")
+    add(f"Per defence, over its attack cells: the clean-run cost (its clean ADE over FedAvg's at the paper's "
+        f"setting {rb.PAPER_SETTING}, the worse of the datasets), the worst attacked ADE over its own clean "
+        f"ADE, and how many cells stay within {rb.WITHIN:.2f}x of its clean ADE and below constant velocity.")
     add("")
-    add("| rule | clean cost | worst attacked / clean | worst cell | within 10% | below CV |")
+    add("| defence | clean cost | worst attacked / clean | worst cell | within 10% | below CV |")
     add("|---|---|---|---|---|---|")
-    for rule in rb.RULES:
-        s = stats[rule]
+    for k, s in stats.items():
+        if k[1] not in rules_at(k[0]):
+            continue
         w = s["worst"]
-        mark = " **(least bad)**" if rule == best else ""
-        add(f"| {rule}{mark} | {_pct(s['cost'])} | {_fmt(w[0], 2) + 'x' if w else '-'} | {w[1] if w else '-'} "
-            f"| {s['within']} of {s['n']} | {s['below_cv']} of {s['n']} |")
+        mark = " **(recommended)**" if k == best and meets(s, per_defence[k]) else (
+            " **(least bad)**" if k == best else "")
+        add(f"| {defence_name(*k)}{mark} | {_pct(s['cost'])} | {_fmt(w[0], 2) + 'x' if w else '-'} | "
+            f"{w[1] if w else '-'} | {s['within']} of {s['n']} | {s['below_cv']} of {s['n']} |")
     add("")
     if best is not None:
         s = stats[best]
-        meets = s["worst"][0] <= rb.WITHIN and s["below_cv"] == s["n"]
-        if meets:
-            add(f"Recommended: **{best}**: a clean cost under {100 * rb.CLEAN_COST:.0f}%, and every attack cell within "
-                f"{100 * (rb.WITHIN - 1):.0f}% of its clean ADE and below constant velocity.")
+        if meets(s, per_defence[best]):
+            add(f"Recommended: **{defence_name(*best)}**: a clean cost under {100 * rb.CLEAN_COST:.0f}%, and every "
+                f"attack cell within {100 * (rb.WITHIN - 1):.0f}% of its clean ADE and below constant velocity.")
         else:
-            add(f"**No rule meets the targets** (every attack within {100 * (rb.WITHIN - 1):.0f}% of the clean ADE and "
-                f"below constant velocity, clean cost under {100 * rb.CLEAN_COST:.0f}%). Least bad so far: **{best}** "
-                f"(clean cost under {100 * rb.CLEAN_COST:.0f}%, smallest worst cell: {s['worst'][0]:.2f}x, "
-                f"{s['worst'][1]}).")
+            add(f"**No defence meets the targets** (every attack within {100 * (rb.WITHIN - 1):.0f}% of the clean "
+                f"ADE and below constant velocity, clean cost under {100 * rb.CLEAN_COST:.0f}%, all "
+                f"{per_defence[best]} attack cells run). Least bad so far: **{defence_name(*best)}** (clean cost "
+                f"under {100 * rb.CLEAN_COST:.0f}%, smallest worst cell: {s['worst'][0]:.2f}x, {s['worst'][1]}).")
     add("")
     for d in datasets:
         drows = {c: r for c, r in rows.items() if c.dataset == d}
@@ -128,53 +183,62 @@ def write(out: Path, report_dir: Path, cells: list) -> Path:
         add("")
         add("### Clean runs")
         add("")
-        add("| rule | ADE | FDE | cost vs FedAvg | rounds | replicas agree |")
-        add("|---|---|---|---|---|---|")
-        base = next((r for c, r in drows.items() if c.rule == "fedavg" and c.attack == "none"), None)
-        for rule in rb.RULES:
-            r = next((r for c, r in drows.items() if c.rule == rule and c.attack == "none"), None)
-            if r is None:
-                add(f"| {rule} | - | - | - | - | - |")
-                continue
-            cost = r["ade"] / base["ade"] - 1 if base else None
-            add(f"| {rule} | {_fmt(r['ade'])} | {_fmt(r['fde'])} | {_pct(cost)} | {r['rounds']} | {r['agreed']} |")
+        add("| setting | rule | ADE | FDE | cost vs FedAvg at the paper's setting | rounds | replicas agree |")
+        add("|---|---|---|---|---|---|---|")
+        base = _pick(drows, rb.PAPER_SETTING, "fedavg", "none", 0)
+        for setting in rb.SETTINGS:
+            for rule in rules_at(setting):
+                r = _pick(drows, setting, rule, "none", 0)
+                if r is None:
+                    add(f"| {setting} | {rule} | - | - | - | - | - |")
+                    continue
+                cost = r["ade"] / base["ade"] - 1 if base else None
+                add(f"| {setting} | {rule} | {_fmt(r['ade'])} | {_fmt(r['fde'])} | {_pct(cost)} | {r['rounds']} "
+                    f"| {r['agreed']} |")
         add("")
-        for m in sorted(rb.ATTACKERS):
-            add(f"### {m} of 15 attackers: final ADE (m)")
+        for setting in rb.SETTINGS:
+            for m in sorted(rb.ATTACKERS):
+                add(f"### {m} of 15 attackers at (q_F, quota) = {setting}: final ADE (m)")
+                add("")
+                add("`*`: more than 10% above the rule's clean ADE at this setting; `!`: not below constant velocity.")
+                add("")
+                add("| attack | " + " | ".join(rules_at(setting)) + " |")
+                add("|---|" + "---|" * len(rules_at(setting)))
+                for a in rb.ATTACKS:
+                    cells_txt = []
+                    for rule in rules_at(setting):
+                        r, clean = _pick(drows, setting, rule, a, m), _pick(drows, setting, rule, "none", 0)
+                        if r is None:
+                            cells_txt.append("-")
+                            continue
+                        mark = (("*" if clean and r["ade"] > rb.WITHIN * clean["ade"] else "")
+                                + ("!" if r["ade"] >= r["cv_ade"] else ""))
+                        cells_txt.append(f"{_fmt(r['ade'])}{mark}")
+                    add(f"| {a} | " + " | ".join(cells_txt) + " |")
+                add("")
+        for setting in rb.SETTINGS:
+            add(f"### Rounds, honest majorities, and who the honest replicas suspect (FedAvg at {setting}, "
+                "3 attackers)")
             add("")
-            add("`*`: more than 10% above the rule's clean ADE; `!`: not below constant velocity.")
+            add("Rounds: the rounds complete in every replica; no majority: rounds whose learners were at least "
+                "half attackers. Caught: the share of (honest replica, attacker) pairs in which the replica names "
+                "the attacker suspect (`flowfl/learning/reputation.py`); false: honest robots named suspect, per "
+                "honest replica.")
             add("")
-            add("| attack | " + " | ".join(rb.RULES) + " |")
-            add("|---|" + "---|" * len(rb.RULES))
+            base_s = _pick(drows, setting, "fedavg", "none", 0)
+            add("| attack | rounds (clean: {}) | no majority | agree | caught | false |".format(
+                base_s["rounds"] if base_s else "-"))
+            add("|---|---|---|---|---|---|")
             for a in rb.ATTACKS:
-                cells_txt = []
-                for rule in rb.RULES:
-                    r = next((r for c, r in drows.items() if c.rule == rule and c.attack == a and c.attackers == m), None)
-                    clean = next((r for c, r in drows.items() if c.rule == rule and c.attack == "none"), None)
-                    if r is None:
-                        cells_txt.append("-")
-                        continue
-                    mark = ("*" if clean and r["ade"] > rb.WITHIN * clean["ade"] else "") + ("!" if r["ade"] >= r["cv_ade"] else "")
-                    cells_txt.append(f"{_fmt(r['ade'])}{mark}")
-                add(f"| {a} | " + " | ".join(cells_txt) + " |")
+                r = _pick(drows, setting, "fedavg", a, 3)
+                if r is None:
+                    add(f"| {a} | - | - | - | - | - |")
+                    continue
+                caught = "-" if r["caught"] is None else f"{100 * r['caught']:.0f}%"
+                nm = r.get("no_majority_rounds")
+                add(f"| {a} | {r['rounds']} | {'-' if nm is None else nm} | {r['agreed']} | {caught} "
+                    f"| {r['false_suspects']:.2f} |")
             add("")
-        add("### Rounds completed, and who the honest replicas suspect (FedAvg, 3 attackers)")
-        add("")
-        add("Rounds: the rounds complete in every replica. Caught: the share of (honest replica, attacker) "
-            "pairs in which the replica names the attacker suspect (`flowfl/learning/reputation.py`); "
-            "false: honest robots named suspect, per honest replica.")
-        add("")
-        add("| attack | rounds (clean: {}) | agree | caught | false |".format(
-            base["rounds"] if base else "-"))
-        add("|---|---|---|---|---|")
-        for a in rb.ATTACKS:
-            r = next((r for c, r in drows.items() if c.rule == "fedavg" and c.attack == a and c.attackers == 3), None)
-            if r is None:
-                add(f"| {a} | - | - | - | - |")
-                continue
-            caught = "-" if r["caught"] is None else f"{100 * r['caught']:.0f}%"
-            add(f"| {a} | {r['rounds']} | {r['agreed']} | {caught} | {r['false_suspects']:.2f} |")
-        add("")
     forge = sorted((out / "forge").glob("*.json")) if (out / "forge").exists() else []
     add("## Forged entries (signed run)")
     add("")
@@ -215,22 +279,29 @@ def write(out: Path, report_dir: Path, cells: list) -> Path:
     report_dir.mkdir(parents=True, exist_ok=True)
     path = report_dir / "report.md"
     path.write_text("\n".join(L) + "\n")
-    jsonio.write(report_dir / "results.json", {"rows": [rows[c] for c in cells if c in rows],
-                                                "recommended": best, "rules": stats})
+    jsonio.write(report_dir / "results.json", {
+        "rows": [rows[c] for c in cells if c in rows],
+        "recommended": defence_name(*best) if best and meets(stats[best], per_defence[best]) else None,
+        "least_bad": defence_name(*best) if best else None,
+        "defences": {defence_name(*k): v for k, v in stats.items()}})
     return path
 
 
 def run(args: argparse.Namespace) -> int:
     out, datasets = args.out, args.datasets
     cells = rb.grid()
+    kept = kept_rows(args.report_dir, None)
     if not args.report_only:
         missing = [d for d in rb.DATASETS if not (datasets / d / rundir.TRAJECTORIES).exists()]
         if missing:
             log.error("no recorded dataset %s in %s: record it with flowfl up compose/%s.toml --out %s/%s",
                       missing[0], datasets, missing[0], datasets, missing[0])
             return ExitCode.BAD_INPUT
-        todo = [c for c in cells if not (c.dir(out) / "eval" / "eval.json").exists()]
-        log.info("robustness: %d cells, %d to run, %d at a time -> %s", len(cells), len(todo), args.jobs, out)
+        digests = {d: rb.cached_digest(datasets / d) for d in rb.DATASETS}
+        kept = {} if args.fresh else kept_rows(args.report_dir, digests)
+        todo = [c for c in cells if not (c.dir(out) / "eval" / "eval.json").exists() and c.key not in kept]
+        log.info("robustness: %d cells, %d kept from %s, %d to run, %d at a time -> %s", len(cells),
+                 sum(1 for c in cells if c.key in kept), args.report_dir / "results.json", len(todo), args.jobs, out)
         t0, done, failed = time.monotonic(), 0, 0
         with concurrent.futures.ThreadPoolExecutor(max(1, args.jobs)) as pool:
             futures = {pool.submit(rb.run_cell, c, datasets, out): c for c in todo}
@@ -241,13 +312,15 @@ def run(args: argparse.Namespace) -> int:
                     fut.result()
                 except FlowflError as exc:
                     failed += 1
-                    log.error("cell %s/%s/%s: %s", c.dataset, c.rule, c.name, exc)
+                    log.error("cell %s/%s/%s/%s: %s", c.setting_name, c.dataset, c.rule, c.name, exc)
+                if done % REPORT_EVERY == 0:  # results.json keeps the cells if runs/ is lost
+                    write(out, args.report_dir, cells, kept)
                 el = time.monotonic() - t0
                 eta = el / done * (len(todo) - done)
                 flog.show_status(sys.stderr, flog.fit_fields([
                     (f"robustness: cell {done}/{len(todo)}", 0), (f"{failed} failed", 1),
                     (f"{el / 60:.0f} min", 3), (f"ETA {eta / 60:.0f} min", 0),
-                    (f"last {c.dataset} {c.rule} {c.name}", 2)],
+                    (f"last {c.setting_name} {c.dataset} {c.rule} {c.name}", 2)],
                     flog.status_width(sys.stderr)))
         if todo:
             flog.end_status(sys.stderr)
@@ -256,7 +329,7 @@ def run(args: argparse.Namespace) -> int:
         if not args.no_live:
             for a in rb.ATTACKS:
                 log.info("live %s: %s", a, rb.run_live(a, out))
-    path = write(out, args.report_dir, cells)
+    path = write(out, args.report_dir, cells, kept)
     log.info("report: %s", path)
     return ExitCode.OK
 

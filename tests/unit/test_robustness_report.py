@@ -5,8 +5,14 @@ from __future__ import annotations
 
 import json
 
+import pytest
+
+from flowfl.errors import FlowflError
 from flowfl.experiments import robustness as rb
 from flowfl.experiments import robustness_report as report
+
+ROUNDS_HEADER = ("round,robot_id,role,step_ready,step_quorum_seen,step_shared,step_done,n_samples,val_loss,"
+                 "bytes_sent,bytes_received")
 
 
 def _cell(out, cell, ade, attackers=(), suspects=None, cv=0.05):
@@ -17,6 +23,7 @@ def _cell(out, cell, ade, attackers=(), suspects=None, cv=0.05):
     counts = {str(j): {"judged": 4, "flagged": 4 if j in (suspects or ()) else 0, "drops_contradicted": 0}
               for j in range(15)}
     robots = [{"completed": 100, "reputation": {"robots": counts}} for _ in range(15)]
+    (d / "rounds.csv").write_text(ROUNDS_HEADER + "\n" + "1,1,learner,0,0,0,0,20,0.1,0,0\n")
     (d / "replay.json").write_text(json.dumps({"attack": {"kind": cell.attack, "robots": list(attackers)},
                                                "robots": robots, "rounds_completed": 100,
                                                "agreement": {"agreed": True}, "wall_s": 1.0}))
@@ -24,12 +31,52 @@ def _cell(out, cell, ade, attackers=(), suspects=None, cv=0.05):
 
 def test_the_grid_holds_every_pair_clean_runs_first():
     cells = rb.grid()
-    assert len(cells) == 2 * 5 * (1 + 11 * 2)
-    assert all(c.attack == "none" for c in cells[:10])
-    assert cells[10].attackers == 3
+    assert len(cells) == len(set(cells)) == 2 * (5 + 2) * (1 + 11 * 2)
+    assert all(c.attack == "none" for c in cells[:14]) and {c.setting for c in cells[:14]} == set(rb.SETTINGS)
+    assert cells[14].attackers == 3 and cells[14].setting != rb.PAPER_SETTING  # the wide quorum first
+    assert {c.rule for c in cells if c.setting != rb.PAPER_SETTING} == set(rb.WIDE_RULES)
     c = rb.Cell("avoidance-15", "median", "noise", 3)
     assert c.name == "noise-3of15" and c.sets() == ["learning.aggregate=median", "attack.kind=noise",
                                                     "attack.fraction=0.2"]
+    assert c.dir(rb.Path("o")) == rb.Path("o/q0.2-20/avoidance-15/median/noise-3of15")
+
+
+def test_a_round_has_an_honest_majority_only_with_enough_learners():
+    assert not rb.honest_majority(15, 0.2, 3) and rb.honest_majority(15, 0.2, 1)  # 3 learners
+    assert rb.honest_majority(15, 0.6, 3) and not rb.honest_majority(15, 0.6, 5)  # 9 learners
+
+
+def test_no_majority_rounds_counts_rounds_at_least_half_attackers(tmp_path):
+    lines = [ROUNDS_HEADER]
+    for r, learners in ((1, (0, 1, 2)), (2, (1, 2, 3)), (3, (2, 4, 5))):  # attackers 1 and 2
+        lines += [f"{r},{j},learner,0,0,0,0,20,0.1,0,0" for j in learners]
+        lines += [f"{r},9,observer,0,0,0,0,0,,0,0"]
+    (tmp_path / "rounds.csv").write_text("\n".join(lines) + "\n")
+    assert rb.no_majority_rounds(tmp_path, {1, 2}) == 2
+
+
+def test_kept_rows_stand_only_for_the_same_dataset(tmp_path):
+    c = rb.Cell("avoidance-15", "median", "noise", 3)
+    _cell(tmp_path / "runs", c, 0.03, attackers=(1, 2, 3))
+    row = rb.row(c, tmp_path / "runs", "abc")
+    rep = tmp_path / "rep"
+    rep.mkdir()
+    (rep / "results.json").write_text(json.dumps({"rows": [row, {**row, "rule": "fedavg", "dataset_digest": None}]}))
+    assert list(report.kept_rows(rep, {"avoidance-15": "abc"})) == [c.key]
+    assert report.kept_rows(rep, {"avoidance-15": "other"}) == {}
+    rows = report.collect(tmp_path / "elsewhere", [c], report.kept_rows(rep, None))
+    assert rows[c]["ade"] == 0.03  # no run directory: the kept row
+    (rep / "results.json").write_text("{")
+    with pytest.raises(FlowflError, match="results.json"):
+        report.kept_rows(rep, None)
+
+
+def test_a_dataset_digest_covers_what_a_replay_reads(tmp_path):
+    (tmp_path / "trajectories.dat").write_bytes(b"a" * 10)
+    (tmp_path / "comm_graph.dat").write_bytes(b"b")
+    d0 = rb.dataset_digest(tmp_path)
+    (tmp_path / "comm_graph.dat").write_bytes(b"c")
+    assert rb.dataset_digest(tmp_path) != d0 and len(d0) == 16
 
 
 def test_the_recommended_rule_is_cheap_when_clean_and_least_bad_when_attacked(tmp_path):
@@ -44,15 +91,19 @@ def test_the_recommended_rule_is_cheap_when_clean_and_least_bad_when_attacked(tm
         cells += [c0, c1]
     rows = report.collect(tmp_path, cells)
     best, stats = report.recommend(rows, [d])
-    assert best == "median"
-    assert abs(stats["clip"]["cost"] - 1 / 3) < 1e-9 and stats["fedavg"]["within"] == 0
-    assert stats["median"]["within"] == 1 and stats["median"]["below_cv"] == 1
+    paper = rb.PAPER_SETTING
+    assert best == (paper, "median")
+    assert abs(stats[(paper, "clip")]["cost"] - 1 / 3) < 1e-9 and stats[(paper, "fedavg")]["within"] == 0
+    assert stats[(paper, "median")]["within"] == 1 and stats[(paper, "median")]["below_cv"] == 1
     r = rows[rb.Cell(d, "fedavg", "noise", 3)]
     assert r["caught"] == 1.0 and r["false_suspects"] == 1.0  # robot 7 named by each of 12 honest replicas
-    path = report.write(tmp_path, tmp_path / "rep", rb.grid())
-    text = path.read_text()
-    assert "| median **(least bad)** |" in text and "10 of 230 cells done" in text
-    assert "Recommended: **median**" in text  # 1.08x of its clean ADE and below CV: it meets the targets
+    text = report.write(tmp_path, tmp_path / "rep", rb.grid()).read_text()
+    assert "| median at (0.2, 20) **(least bad)** |" in text and "10 of 322 cells done" in text
+    assert "No defence meets the targets" in text  # not every attack cell run
+    text = report.write(tmp_path, tmp_path / "rep", cells).read_text()
+    # 1.08x of its clean ADE and below CV in every cell of the grid given: it meets the targets
+    assert "Recommended: **median at (0.2, 20)**" in text
+    assert json.loads((tmp_path / "rep" / "results.json").read_text())["recommended"] == "median at (0.2, 20)"
 
 
 def test_the_report_says_so_when_no_rule_meets_the_targets(tmp_path):
@@ -64,5 +115,5 @@ def test_the_report_says_so_when_no_rule_meets_the_targets(tmp_path):
         _cell(tmp_path, c1, 0.040 if rule == "balance" else 0.3)  # 1.33x at best
         cells += [c0, c1]
     text = report.write(tmp_path, tmp_path / "rep", cells).read_text()
-    assert "**No rule meets the targets**" in text and "Least bad so far: **balance**" in text
+    assert "**No defence meets the targets**" in text and "Least bad so far: **balance at (0.2, 20)**" in text
     assert "Recommended:" not in text
