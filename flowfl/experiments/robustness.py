@@ -257,7 +257,8 @@ def run_forge(dataset: str, datasets: Path, out: Path) -> dict:
     res = {"dataset": dataset, "forged_sent": n, "refused": [s["refused"].get("bad signature", 0) for s in forged.summaries],
            "same_model": forged.final_weights.tobytes() == clean.final_weights.tobytes(),
            "same_rounds": same_rounds, "final_round": forged.final_round,
-           "digest": forged.summaries[0]["final_digest"], "wall_s": round(time.monotonic() - t0, 1)}
+           "digest": forged.summaries[0]["final_digest"], "wall_s": round(time.monotonic() - t0, 1),
+           "dataset_digest": cached_digest(datasets / dataset)}
     dest.parent.mkdir(parents=True, exist_ok=True)
     jsonio.write(dest, res)
     return res

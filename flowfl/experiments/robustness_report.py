@@ -52,12 +52,41 @@ def kept_rows(report_dir: Path, digests: dict[str, str] | None) -> dict[tuple, d
     return out
 
 
-def collect(out: Path, cells: list, kept: dict[tuple, dict] | None = None) -> dict:
-    """cell -> its row, for the cells done here (run directories under `out`) or kept (`kept_rows`)."""
+def restore_checks(report_dir: Path, out: Path, digests: dict[str, str]) -> int:
+    """Put the forgery and live results an earlier results.json holds back under `out` (a forgery
+    result only for the dataset of the same digest), so that they are not run again; how many."""
+    path = report_dir / "results.json"
+    if not path.exists():
+        return 0
+    try:
+        held = json.loads(path.read_text())
+        forge, live = held.get("forge", []), held.get("live", [])
+    except (ValueError, AttributeError) as exc:
+        raise FlowflError(f"{path}: not a robustness results file ({exc}); move it away to start afresh") from exc
+    n = 0
+    for x in forge:
+        dest = out / "forge" / f"{x['dataset']}.json"
+        if not dest.exists() and x.get("dataset_digest") and digests.get(x["dataset"]) == x["dataset_digest"]:
+            dest.parent.mkdir(parents=True, exist_ok=True)
+            jsonio.write(dest, x)
+            n += 1
+    for x in live:
+        dest = out / "live" / f"{x['attack']}.json"
+        if not dest.exists():
+            dest.parent.mkdir(parents=True, exist_ok=True)
+            jsonio.write(dest, x)
+            n += 1
+    return n
+
+
+def collect(out: Path, cells: list, kept: dict[tuple, dict] | None = None,
+            digests: dict[str, str] | None = None) -> dict:
+    """cell -> its row, for the cells done here (run directories under `out`) or kept (`kept_rows`);
+    `digests` (dataset -> `rb.dataset_digest`) go into the rows of run directories."""
     rows = {}
     for c in cells:
         if (c.dir(out) / "eval" / "eval.json").exists() and (c.dir(out) / "replay.json").exists():
-            r = rb.row(c, out)
+            r = rb.row(c, out, (digests or {}).get(c.dataset))
             if r["dataset_digest"] is None and kept and c.key in kept:
                 r["dataset_digest"] = kept[c.key]["dataset_digest"]
             rows[c] = r
@@ -111,8 +140,9 @@ def meets(s: dict, total: int) -> bool:
     return s["n"] == total and s["worst"] is not None and s["worst"][0] <= rb.WITHIN and s["below_cv"] == s["n"]
 
 
-def write(out: Path, report_dir: Path, cells: list, kept: dict[tuple, dict] | None = None) -> Path:
-    rows = collect(out, cells, kept)
+def write(out: Path, report_dir: Path, cells: list, kept: dict[tuple, dict] | None = None,
+          digests: dict[str, str] | None = None) -> Path:
+    rows = collect(out, cells, kept, digests)
     datasets = [d for d in rb.DATASETS if any(c.dataset == d for c in rows)]
     best, stats = recommend(rows, datasets)
     per_defence = {k: sum(1 for c in cells if (c.setting, c.rule) == k and c.attack != "none") for k in stats}
@@ -281,6 +311,8 @@ def write(out: Path, report_dir: Path, cells: list, kept: dict[tuple, dict] | No
     path.write_text("\n".join(L) + "\n")
     jsonio.write(report_dir / "results.json", {
         "rows": [rows[c] for c in cells if c in rows],
+        "forge": [json.loads(f.read_text()) for f in forge],
+        "live": [json.loads(f.read_text()) for f in live],
         "recommended": defence_name(*best) if best and meets(stats[best], per_defence[best]) else None,
         "least_bad": defence_name(*best) if best else None,
         "defences": {defence_name(*k): v for k, v in stats.items()}})
@@ -291,13 +323,15 @@ def run(args: argparse.Namespace) -> int:
     out, datasets = args.out, args.datasets
     cells = rb.grid()
     kept = kept_rows(args.report_dir, None)
+    digests = {d: rb.cached_digest(datasets / d) for d in rb.DATASETS if (datasets / d / rundir.TRAJECTORIES).exists()}
+    if not args.fresh:
+        restore_checks(args.report_dir, out, digests)
     if not args.report_only:
         missing = [d for d in rb.DATASETS if not (datasets / d / rundir.TRAJECTORIES).exists()]
         if missing:
             log.error("no recorded dataset %s in %s: record it with flowfl up compose/%s.toml --out %s/%s",
                       missing[0], datasets, missing[0], datasets, missing[0])
             return ExitCode.BAD_INPUT
-        digests = {d: rb.cached_digest(datasets / d) for d in rb.DATASETS}
         kept = {} if args.fresh else kept_rows(args.report_dir, digests)
         todo = [c for c in cells if not (c.dir(out) / "eval" / "eval.json").exists() and c.key not in kept]
         log.info("robustness: %d cells, %d kept from %s, %d to run, %d at a time -> %s", len(cells),
@@ -314,7 +348,7 @@ def run(args: argparse.Namespace) -> int:
                     failed += 1
                     log.error("cell %s/%s/%s/%s: %s", c.setting_name, c.dataset, c.rule, c.name, exc)
                 if done % REPORT_EVERY == 0:  # results.json keeps the cells if runs/ is lost
-                    write(out, args.report_dir, cells, kept)
+                    write(out, args.report_dir, cells, kept, digests)
                 el = time.monotonic() - t0
                 eta = el / done * (len(todo) - done)
                 flog.show_status(sys.stderr, flog.fit_fields([
@@ -329,7 +363,7 @@ def run(args: argparse.Namespace) -> int:
         if not args.no_live:
             for a in rb.ATTACKS:
                 log.info("live %s: %s", a, rb.run_live(a, out))
-    path = write(out, args.report_dir, cells, kept)
+    path = write(out, args.report_dir, cells, kept, digests)
     log.info("report: %s", path)
     return ExitCode.OK
 

@@ -117,3 +117,20 @@ def test_the_report_says_so_when_no_rule_meets_the_targets(tmp_path):
     text = report.write(tmp_path, tmp_path / "rep", cells).read_text()
     assert "**No defence meets the targets**" in text and "Least bad so far: **balance at (0.2, 20)**" in text
     assert "Recommended:" not in text
+
+
+def test_forgery_and_live_results_come_back_from_results_json(tmp_path):
+    rep, out = tmp_path / "rep", tmp_path / "runs"
+    rep.mkdir()
+    forge = {"dataset": "avoidance-15", "forged_sent": 5, "refused": [1, 2], "same_model": True, "same_rounds": True,
+             "dataset_digest": "abc"}
+    live = {"attack": "noise", "final_round": 3, "same_model": True, "same_rounds": True, "acts": {}}
+    (rep / "results.json").write_text(json.dumps({"rows": [], "forge": [forge, {**forge, "dataset": "flocking-15"}],
+                                                  "live": [live]}))
+    assert report.restore_checks(rep, out, {"avoidance-15": "abc", "flocking-15": "other"}) == 2
+    assert json.loads((out / "forge" / "avoidance-15.json").read_text()) == forge
+    assert not (out / "forge" / "flocking-15.json").exists()  # another dataset: run again
+    text = report.write(out, rep, []).read_text()
+    assert "| avoidance-15 | 5 | 1-2 | True | True |" in text and "| noise | 3 | True | True | - |" in text
+    held = json.loads((rep / "results.json").read_text())
+    assert held["forge"] == [forge] and held["live"] == [live]
