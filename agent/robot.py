@@ -17,6 +17,7 @@ answers only the newest view it has and counts the ones it skipped (`newest_view
 from __future__ import annotations
 
 import logging
+import time
 from collections import Counter
 from dataclasses import dataclass, field
 from typing import Protocol
@@ -79,6 +80,40 @@ class AgentStats:
     heard_from: dict[int, int] = field(default_factory=dict)
     main_cpu_s: dict[str, float] = field(default_factory=lambda: dict.fromkeys(MAIN_PARTS, 0.0))
     """CPU seconds of the robot's main thread by part of its loop (`MAIN_PARTS`), for `flowfl bench`."""
+    signing: dict[str, float] = field(default_factory=lambda: {"signed": 0, "verified": 0, "cpu_s": 0.0})
+    """Signatures made and checked by this robot and their thread CPU seconds (`TimedKeyring`), for `flowfl bench`."""
+
+
+class TimedKeyring:
+    """A `flowfl.wire.signing.Keyring` that counts its signatures and checks and the thread CPU
+    time they take into `AgentStats.signing` (what signed entries cost a live robot)."""
+
+    def __init__(self, keyring, stats: dict) -> None:
+        self._k, self._stats, self.public, self.run_id, self.robot = keyring, stats, keyring.public, \
+            keyring.run_id, keyring.robot
+
+    def _timed(self, what: str, fn, *args):
+        t = time.thread_time()
+        try:
+            return fn(*args)
+        finally:
+            self._stats[what] += 1
+            self._stats["cpu_s"] += time.thread_time() - t
+
+    def sign(self, *args) -> bytes:
+        return self._timed("signed", self._k.sign, *args)
+
+    def verify(self, *args) -> bool:
+        return self._timed("verified", self._k.verify, *args)
+
+    def sign_update(self, *args) -> bytes:
+        return self._timed("signed", self._k.sign_update, *args)
+
+    def verify_update(self, *args) -> bool:
+        return self._timed("verified", self._k.verify_update, *args)
+
+    def verifier(self):
+        return self._k.verifier()
 
 
 class Robot:
@@ -100,8 +135,10 @@ class Robot:
 
             # Training runs beside the control loop: torch releases the GIL in its kernels.
             self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"learner-{rid}")
-            self.learning = make_learning_tier(rid, cfg, self._pool.submit, keyring)
         self.stats = AgentStats()
+        if self._pool is not None:
+            timed = TimedKeyring(keyring, self.stats.signing) if keyring is not None else None
+            self.learning = make_learning_tier(rid, cfg, self._pool.submit, timed)
         self.drops = Drops(log)
         self.last_step = -1
         self.last_command: bytes | None = None

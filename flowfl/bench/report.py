@@ -151,6 +151,11 @@ def format_measure(m: dict) -> str:
         lines.append("robot main thread CPU per step: " + ", ".join(
             f"{part} {us:.0f} us" for part, us in main.items() if part != "total")
             + f"; {main['total']:.0f} us in all (thread CPU time, the learner's thread and Zenoh's not included)")
+    sig = z.get("robot_signing_per_step")
+    if sig:
+        share = f" ({100 * sig['cpu_us'] / main['total']:.1f}% of the main thread's)" if main else ""
+        lines.append(f"signed entries per robot per step: {sig['signed']:.3f} signed, {sig['verified']:.3f} "
+                     f"checked, {sig['cpu_us']:.1f} us CPU{share}")
     ln = m["learning"]
     if ln is None:
         lines.append("learning: off")
@@ -263,6 +268,7 @@ def _messages(res: Result, steps: int) -> dict:
         "radio_bytes_received_per_step": total("bytes_in") / n,
         "router_tcp": res.traffic.per_step() if res.traffic else None,
         "robot_main_us_per_step": _main_cpu(agents),
+        "robot_signing_per_step": _signing(agents),
     }
     if out["router_tcp"] is None:
         out["router_tcp_note"] = ("no `ss` (iproute2) to read the router's TCP counters" if res.traffic and
@@ -271,6 +277,18 @@ def _messages(res: Result, steps: int) -> dict:
         t = out["router_tcp"]
         out["bytes_per_step"] = t["bytes_in"] + t["bytes_out"]
     return out
+
+
+def _signing(agents: list[dict]) -> dict[str, float] | None:
+    """Signatures made and checked per robot per view answered, and their thread CPU in us
+    (agents' `signing`; None in a run without signed entries)."""
+    views = sum(int(a.get("views", 0) or 0) for a in agents if isinstance(a.get("signing"), dict))
+    rows = [a["signing"] for a in agents if isinstance(a.get("signing"), dict)]
+    if not views or not any(r.get("signed") or r.get("verified") for r in rows):
+        return None
+    return {"signed": sum(float(r.get("signed", 0)) for r in rows) / views,
+            "verified": sum(float(r.get("verified", 0)) for r in rows) / views,
+            "cpu_us": sum(float(r.get("cpu_s", 0.0)) for r in rows) / views * 1e6}
 
 
 def _main_cpu(agents: list[dict]) -> dict[str, float] | None:

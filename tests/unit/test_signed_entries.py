@@ -237,3 +237,23 @@ def test_a_signed_run_refuses_to_build_a_board_without_the_robots_keys():
     assert make_board(2, cfg, SIZE, keyring=RINGS[2]).keyring is RINGS[2]
     unsigned = from_dict({"run": {"robots": K}, "learning": {"mode": "flowfl"}})
     assert make_board(2, unsigned, SIZE, keyring=RINGS[2]).keyring is None
+
+
+def test_a_live_robot_counts_and_times_what_signing_costs_it():
+    from agent.robot import AgentStats, TimedKeyring
+    from flowfl.bench.report import _signing
+
+    stats = AgentStats()
+    ring = TimedKeyring(RINGS[1], stats.signing)
+    assert ring.public == RINGS[1].public and ring.robot == 1 and ring.run_id == KEYS.run_id
+    key = barrier_key(2, 1)
+    sig = ring.sign(key, 1, 5, READY)
+    assert sig == RINGS[1].sign(key, 1, 5, READY)  # the same signature as the plain keyring's
+    assert ring.verify(key, 1, 5, READY, sig) and not ring.verify(key, 1, 6, READY, sig)
+    with pytest.raises(ValueError):
+        ring.sign(key, 2, 5, READY)  # not its key: still refused, still counted
+    assert stats.signing["signed"] == 2 and stats.signing["verified"] == 2 and stats.signing["cpu_s"] > 0
+    agents = [{"views": 10, "signing": stats.signing}, {"views": 10, "signing": {"signed": 0, "verified": 0}}]
+    per_step = _signing(agents)
+    assert per_step["signed"] == 0.1 and per_step["verified"] == 0.1 and per_step["cpu_us"] > 0
+    assert _signing([{"views": 10, "signing": {"signed": 0, "verified": 0, "cpu_s": 0.0}}]) is None
