@@ -121,6 +121,17 @@ def honest_majority(k: int, q_f: float, m: int) -> bool:
     return quorum_for(q_f, k) > 2 * m
 
 
+def no_majority_share(k: int, q_f: float, m: int) -> float:
+    """The share of rounds whose learners are at least half attackers if a round's round(q_F * k)
+    learners were drawn at random from k robots of which m attack (hypergeometric)."""
+    from math import comb
+
+    from flowfl.learning.barrier import quorum_for
+
+    n = quorum_for(q_f, k)
+    return sum(comb(m, x) * comb(k - m, n - x) for x in range(0, min(m, n) + 1) if 2 * x >= n) / comb(k, n)
+
+
 def dataset_digest(path: Path) -> str:
     """sha256 (16 hex digits) of what a replay reads of a recorded dataset: trajectories and comm graph."""
     import hashlib

@@ -15,6 +15,7 @@ from flowfl import jsonio, rundir
 from flowfl import log as flog
 from flowfl.errors import ExitCode, FlowflError
 from flowfl.experiments import robustness as rb
+from flowfl.learning.barrier import quorum_for
 
 log = logging.getLogger("flowfl.robustness")
 
@@ -171,6 +172,18 @@ def write(out: Path, report_dir: Path, cells: list, kept: dict[tuple, dict] | No
         "at a setting: at (0.2, 20) a round has 3 learners, so a round in which 2 of the 3 attack has "
         "no honest majority and no rule of the round's updates alone can outvote them; at (0.6, 60) a "
         "round has 9 learners and 3 attackers are always a minority.")
+    add("")
+    add("| (q_F, quota) | learners a round | attackers | rounds without an honest majority, learners drawn "
+        "at random | measured (FedAvg, every attack at that count, both datasets) |")
+    add("|---|---|---|---|---|")
+    for setting in rb.SETTINGS:
+        for m in sorted(rb.ATTACKERS):
+            got = [(r["no_majority_rounds"], r["rounds"]) for c, r in rows.items() if c.setting == setting
+                   and c.rule == "fedavg" and c.attackers == m and r.get("no_majority_rounds") is not None]
+            measured = (f"{sum(a for a, _ in got)} of {sum(b for _, b in got)} rounds "
+                        f"({100 * sum(a for a, _ in got) / max(1, sum(b for _, b in got)):.1f}%)") if got else "-"
+            add(f"| {setting} | {quorum_for(setting[0], 15)} | {m} of 15 | "
+                f"{100 * rb.no_majority_share(15, setting[0], m):.1f}% | {measured} |")
     add("")
     done, total = len(rows), len(cells)
     if done < total:

@@ -46,6 +46,12 @@ def test_a_round_has_an_honest_majority_only_with_enough_learners():
     assert rb.honest_majority(15, 0.6, 3) and not rb.honest_majority(15, 0.6, 5)  # 9 learners
 
 
+def test_the_share_of_rounds_without_an_honest_majority():
+    assert abs(rb.no_majority_share(15, 0.2, 3) - 37 / 455) < 1e-12  # 2 or 3 of the 3 learners
+    assert rb.no_majority_share(15, 0.6, 3) == 0.0 and rb.no_majority_share(15, 0.2, 0) == 0.0
+    assert abs(rb.no_majority_share(15, 0.2, 1) - 0.0) < 1e-12  # 1 of 3 is never half
+
+
 def test_no_majority_rounds_counts_rounds_at_least_half_attackers(tmp_path):
     lines = [ROUNDS_HEADER]
     for r, learners in ((1, (0, 1, 2)), (2, (1, 2, 3)), (3, (2, 4, 5))):  # attackers 1 and 2
