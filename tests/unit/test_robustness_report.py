@@ -140,3 +140,16 @@ def test_forgery_and_live_results_come_back_from_results_json(tmp_path):
     assert "| avoidance-15 | 5 | 1-2 | True | True |" in text and "| noise | 3 | True | True | - |" in text
     held = json.loads((rep / "results.json").read_text())
     assert held["forge"] == [forge] and held["live"] == [live]
+
+
+def test_a_defence_is_a_rule_at_a_setting_costed_against_fedavg_at_the_papers(tmp_path):
+    d, wide = "avoidance-15", rb.SETTINGS[1]
+    cells = [rb.Cell(d, "fedavg", "none", 0), rb.Cell(d, "median", "none", 0), rb.Cell(d, "median", "alie", 3),
+             rb.Cell(d, "median", "none", 0, wide), rb.Cell(d, "median", "alie", 3, wide)]
+    for c, ade in zip(cells, (0.030, 0.030, 0.060, 0.0305, 0.031), strict=True):
+        _cell(tmp_path, c, ade, attackers=(1, 2, 3) if c.attackers else ())
+    best, stats = report.recommend(report.collect(tmp_path, cells), [d])
+    assert best == (wide, "median")  # 1.02x of its clean ADE, where the paper's setting gives 2x
+    assert abs(stats[(wide, "median")]["cost"] - 0.0305 / 0.030 + 1) < 1e-12  # against FedAvg at (0.2, 20)
+    text = report.write(tmp_path, tmp_path / "rep", cells).read_text()
+    assert "| median at (0.6, 60) **(recommended)** |" in text and "Recommended: **median at (0.6, 60)**" in text
