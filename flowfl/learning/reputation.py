@@ -9,7 +9,10 @@ An update `w_j` with change `d_j = w_j - b` is flagged
 - "against" when `d_j` points away from the round's consensus, the coordinate-wise median of
   the changes: `d_j . median(d) < 0` (a sign flip, inner-product manipulation, poisoned data);
 - "inflated" when its sample count is more than `INFLATED` times the median count of the round
-  (learners train on about their quota; the bound every replica applies is far higher).
+  (learners train on about their quota; the bound every replica applies is far higher);
+- "rejected" when the run's aggregation rule left it out (`balance`), and "clipped" when the rule
+  scaled its change down (`clip`; `flowfl.learning.robust.treatment`). Clipping is counted but
+  does not flag: with the median change norm as radius, half of the honest updates are clipped.
 
 A round needs `MIN_UPDATES` updates and a base model to be judged (a median of two says nothing).
 A robot is *suspect* when at least `SUSPECT_ROUNDS` of its updates and at least half of its
@@ -40,11 +43,15 @@ MIN_UPDATES = 3
 SUSPECT_ROUNDS = 2
 SUSPECT_DROPS = 3
 DROP_RATE = 0.1
-FLAGS = ("far", "against", "inflated")
+FLAGS = ("far", "against", "inflated", "rejected", "clipped")
+#: The flags that count against a robot (`Tally.flagged`, `suspect`).
+FLAGGING = ("far", "against", "inflated", "rejected")
 
 
-def judge(updates: Mapping[RobotId, tuple[np.ndarray, int]], base: np.ndarray | None) -> dict[RobotId, tuple[str, ...]]:
-    """Flags of each update of one round (module docstring); {} when the round cannot be judged."""
+def judge(updates: Mapping[RobotId, tuple[np.ndarray, int]], base: np.ndarray | None,
+          treated: Mapping[RobotId, str] | None = None) -> dict[RobotId, tuple[str, ...]]:
+    """Flags of each update of one round (module docstring); {} when the round cannot be judged.
+    `treated`: what the aggregation rule did to each update ("rejected", "clipped")."""
     ids = sorted(j for j, (_, n) in updates.items() if n > 0)
     if base is None or len(ids) < MIN_UPDATES:
         return {}
@@ -63,6 +70,8 @@ def judge(updates: Mapping[RobotId, tuple[np.ndarray, int]], base: np.ndarray | 
             flags.append("against")
         if med_count > 0 and counts[i] > INFLATED * med_count:
             flags.append("inflated")
+        if treated and j in treated:
+            flags.append(treated[j])
         out[j] = tuple(flags)
     return out
 
@@ -78,8 +87,9 @@ class Tally:
     def add(self, verdicts: Mapping[RobotId, tuple[str, ...]]) -> None:
         for j, fl in verdicts.items():
             self.judged[j] = self.judged.get(j, 0) + 1
-            if fl:
+            if any(f in FLAGGING for f in fl):
                 self.flagged[j] = self.flagged.get(j, 0) + 1
+            if fl:
                 per = self.flags.setdefault(j, {})
                 for f in fl:
                     per[f] = per.get(f, 0) + 1

@@ -143,3 +143,24 @@ def balance_rule(updates: Sequence[RoundUpdate], base: np.ndarray | None, *,
     if not accepted:
         return _reference(_stack(updates)[0], base).astype(WEIGHT_DTYPE)
     return fedavg([(u.weights, u.n_samples) for u in accepted])
+
+
+def treatment(rule, updates: Sequence[RoundUpdate], base: np.ndarray | None) -> dict[int, str]:
+    """What `rule` (as `flowfl.learning.plugins.aggregation_rule` gives it, parameters bound) does
+    to each update of a round beyond averaging it, by robot: "clipped" (clip: its change was scaled
+    down to the radius) or "rejected" (balance: left out). {} for the other rules and plug-ins,
+    and for a round without updates. For the robots' reputation; the model never depends on it."""
+    if not updates:
+        return {}
+    fn, kw = getattr(rule, "func", rule), dict(getattr(rule, "keywords", None) or {})
+    if fn is clip_rule:
+        w, _ = _stack(updates)
+        norms = _norms(w - _reference(w, base))
+        clip_norm = float(kw.get("clip_norm", 0.0))
+        tau = clip_norm if clip_norm > 0 else float(np.median(norms))
+        ordered = _canonical(updates)
+        return {int(u.robot): "clipped" for u, n in zip(ordered, norms, strict=True) if n > tau}
+    if fn is balance_rule:
+        kept = {int(u.robot) for u in balance_accepted(updates, base, kw.get("balance_gamma", DEFAULT_BALANCE_GAMMA))}
+        return {int(u.robot): "rejected" for u in updates if int(u.robot) not in kept}
+    return {}

@@ -146,6 +146,34 @@ def test_judge_flags_far_against_and_inflated():
     assert reputation.judge(ups, None) == {}
 
 
+def test_the_rule_says_whom_it_clipped_or_left_out_and_only_leaving_out_flags():
+    from flowfl.config import LearningSection
+    from flowfl.learning import robust
+    from flowfl.learning.plugins import RoundUpdate, aggregation_rule
+
+    base = np.ones(3)
+    ups = {0: (base + 0.1, 20), 1: (base + 0.2, 20), 2: (base + 0.3, 20), 3: (base + 5.0, 20)}
+    rows = tuple(RoundUpdate(j, w, n) for j, (w, n) in ups.items())
+    clip = aggregation_rule("clip", LearningSection(aggregate="clip"))
+    # radius: the median change norm (of 0.17, 0.35, 0.52, 8.7): the two largest are clipped
+    assert robust.treatment(clip, rows, base) == {2: "clipped", 3: "clipped"}
+    fixed = aggregation_rule("clip", LearningSection(aggregate="clip", clip_norm=1.0))
+    assert robust.treatment(fixed, rows, base) == {3: "clipped"}
+    balance = aggregation_rule("balance", LearningSection(aggregate="balance"))  # 0.5 * ||base|| = 0.87
+    assert robust.treatment(balance, rows, base) == {3: "rejected"}
+    for name in ("fedavg", "median", "trimmed_mean"):
+        assert robust.treatment(aggregation_rule(name, LearningSection(aggregate=name)), rows, base) == {}
+    assert robust.treatment(clip, (), base) == {}
+    v = reputation.judge(ups, base, robust.treatment(clip, rows, base))
+    assert v[2] == ("clipped",) and v[3] == ("far", "clipped")
+    tally = reputation.Tally()
+    tally.add(v)
+    tally.add(reputation.judge(ups, base, robust.treatment(balance, rows, base)))
+    rep = reputation.report(tally)["robots"]
+    assert rep["2"]["clipped"] == 1 and rep["2"]["flagged"] == 0  # clipping alone does not flag
+    assert rep["3"]["rejected"] == 1 and rep["3"]["flagged"] == 2 and rep["3"]["suspect"]
+
+
 def test_suspect_needs_repeated_flags_or_contradicted_drops():
     assert not reputation.suspect(judged=5, flagged=1)
     assert reputation.suspect(judged=4, flagged=2)
