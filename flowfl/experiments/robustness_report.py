@@ -7,6 +7,7 @@ import argparse
 import concurrent.futures
 import json
 import logging
+import os
 import sys
 import time
 from pathlib import Path
@@ -321,7 +322,9 @@ def write(out: Path, report_dir: Path, cells: list, kept: dict[tuple, dict] | No
     add("")
     report_dir.mkdir(parents=True, exist_ok=True)
     path = report_dir / "report.md"
-    path.write_text("\n".join(L) + "\n")
+    tmp = path.with_suffix(".md.tmp")  # written aside, then renamed: the grid rewrites it as it goes
+    tmp.write_text("\n".join(L) + "\n")
+    os.replace(tmp, path)
     jsonio.write(report_dir / "results.json", {
         "rows": [rows[c] for c in cells if c in rows],
         "forge": [json.loads(f.read_text()) for f in forge],
