@@ -4,7 +4,8 @@ The grid: datasets (default avoidance-15 and flocking-15, recorded by `flowfl up
 sweep's) x aggregation rules (`[learning] aggregate`: fedavg, median, trimmed_mean, clip, balance)
 x attacks (`[attack] kind`, `flowfl.learning.attacks`) x attackers (1 and 3 of the K robots, drawn
 by `[attack] fraction`), plus the clean run of every rule, at (q_F, quota) = (0.2, 20), the paper's
-setting with 3 learners a round, and for `WIDE_RULES` at (0.6, 60), 9 learners a round (`SETTINGS`).
+setting with 3 learners a round, and for `WIDE_RULES` at (0.6, 60), 9 learners a round (`SETTINGS`;
+FedAvg there at 3 attackers only).
 Each cell is a `flowfl replay` of the dataset with the delta model in serverless Flow-FL at its
 setting with the cell's `--set`s, then `flowfl evaluate` on the dataset's test period. Cells are independent and run `-j`
 at a time; a cell is done when its `eval/eval.json` exists, so an interrupted run resumes.
@@ -53,8 +54,10 @@ ATTACKERS = (1, 3)
 SETTINGS = ((0.2, 20), (0.6, 60))
 PAPER_SETTING = SETTINGS[0]
 #: The rules run at the wider settings: the median, the simplest rule that an honest majority of
-#: a round's learners makes safe, and FedAvg, the undefended reference.
+#: a round's learners makes safe, at every attacker count; and FedAvg, the undefended reference,
+#: at the largest count only (what the wider quorum alone does against the most attackers).
 WIDE_RULES = ("fedavg", "median")
+WIDE_REFERENCE = "fedavg"
 MODEL = "delta"
 FORGE_EVERY = 2500
 LIVE_CONFIG = "smoke"
@@ -101,15 +104,17 @@ class Cell:
 
 
 def grid(datasets=DATASETS, rules=RULES, attacks=ATTACKS, counts=ATTACKERS, settings=SETTINGS) -> list[Cell]:
-    """Every cell, the most telling first: the clean runs, the wider settings (`WIDE_RULES` only),
-    then the paper's setting; 3 attackers before 1."""
-    def rules_at(s) -> list[str]:
-        return list(rules) if s == PAPER_SETTING else [r for r in rules if r in WIDE_RULES]
+    """Every cell, the most telling first: the clean runs, the wider settings (`WIDE_RULES`, the
+    reference at the largest count only), then the paper's setting; 3 attackers before 1."""
+    def rules_at(s, m) -> list[str]:
+        if s == PAPER_SETTING:
+            return list(rules)
+        return [r for r in rules if r in WIDE_RULES and (r != WIDE_REFERENCE or m == max(counts))]
     order = sorted(settings, key=lambda s: s == PAPER_SETTING)
-    cells = [Cell(d, r, "none", 0, s) for s in settings for d in datasets for r in rules_at(s)]
+    cells = [Cell(d, r, "none", 0, s) for s in settings for d in datasets for r in rules_at(s, max(counts))]
     for s in order:
         cells += [Cell(d, r, a, m, s) for m in sorted(counts, reverse=True) for d in datasets for a in attacks
-                  for r in rules_at(s)]
+                  for r in rules_at(s, m)]
     return cells
 
 

@@ -31,10 +31,11 @@ def _cell(out, cell, ade, attackers=(), suspects=None, cv=0.05):
 
 def test_the_grid_holds_every_pair_clean_runs_first():
     cells = rb.grid()
-    assert len(cells) == len(set(cells)) == 2 * (5 + 2) * (1 + 11 * 2)
+    assert len(cells) == len(set(cells)) == 2 * (5 * (1 + 11 * 2) + (2 + 11 * 3))
     assert all(c.attack == "none" for c in cells[:14]) and {c.setting for c in cells[:14]} == set(rb.SETTINGS)
     assert cells[14].attackers == 3 and cells[14].setting != rb.PAPER_SETTING  # the wide quorum first
     assert {c.rule for c in cells if c.setting != rb.PAPER_SETTING} == set(rb.WIDE_RULES)
+    assert {c.attackers for c in cells if c.setting != rb.PAPER_SETTING and c.rule == "fedavg"} == {0, 3}
     c = rb.Cell("avoidance-15", "median", "noise", 3)
     assert c.name == "noise-3of15" and c.sets() == ["learning.aggregate=median", "attack.kind=noise",
                                                     "attack.fraction=0.2"]
@@ -104,7 +105,7 @@ def test_the_recommended_rule_is_cheap_when_clean_and_least_bad_when_attacked(tm
     r = rows[rb.Cell(d, "fedavg", "noise", 3)]
     assert r["caught"] == 1.0 and r["false_suspects"] == 1.0  # robot 7 named by each of 12 honest replicas
     text = report.write(tmp_path, tmp_path / "rep", rb.grid()).read_text()
-    assert "| median at (0.2, 20) **(least bad)** |" in text and "10 of 322 cells done" in text
+    assert "| median at (0.2, 20) **(least bad)** |" in text and "10 of 300 cells done" in text
     assert "No defence meets the targets" in text  # not every attack cell run
     text = report.write(tmp_path, tmp_path / "rep", cells).read_text()
     # 1.08x of its clean ADE and below CV in every cell of the grid given: it meets the targets
