@@ -49,9 +49,9 @@ import numpy as np
 from flowfl.errors import MessageError
 from flowfl.learning.entry_checks import DEFAULT_MAX_WEIGHT
 from flowfl.learning.fedavg import aggregate, fedavg_rule, federated_loss, validate_update
-from flowfl.learning.plugins import AggregationRule, RoundUpdate
+from flowfl.learning.plugins import AggregationRule
 from flowfl.learning.reputation import Tally, judge, report
-from flowfl.learning.robust import treatment
+from flowfl.learning.robust import round_updates, treatment
 from flowfl.wire import codec
 from flowfl.wire.messages import (
     Addressed,
@@ -264,9 +264,8 @@ class FLServer:
         ups = self._updates
         valid = {j: (u.weights, int(u.n_samples)) for j, u in ups.items()
                  if validate_update(u.weights, u.n_samples, self.size, self.max_weight) is None}
-        treated = treatment(self.rule, tuple(RoundUpdate(j, w, n) for j, (w, n) in sorted(valid.items()) if n > 0),
-                            self.global_weights)
-        self.tally.add(judge(valid, self.global_weights, treated))
+        self.tally.add(judge(valid, self.global_weights,
+                             treatment(self.rule, round_updates(valid), self.global_weights)))
         res = aggregate({j: (u.weights, u.n_samples) for j, u in ups.items()}, self.size, self.max_weight,
                         rule=self.rule, base=self.global_weights)  # the round's learners started from it
         for j, why in res.rejected.items():  # validated on arrival: a second line of defence

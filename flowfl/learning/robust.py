@@ -111,14 +111,19 @@ def _norms(rows: np.ndarray) -> np.ndarray:
     return np.array([_norm(r) for r in rows], dtype=np.float64)
 
 
+def _clip_radius(w: np.ndarray, base: np.ndarray | None, clip_norm: float):
+    """"clip"'s reference, the changes to it, their norms and the radius tau (`clip_rule`)."""
+    ref = _reference(w, base)
+    changes = w - ref
+    norms = _norms(changes)
+    return ref, changes, norms, float(clip_norm) if clip_norm > 0 else float(np.median(norms))
+
+
 def clip_rule(updates: Sequence[RoundUpdate], base: np.ndarray | None, *, clip_norm: float = 0.0) -> np.ndarray:
     """The built-in rule "clip": FedAvg of the changes to the base, each clipped to an L2 norm of
     tau (`clip_norm` if > 0, else the median change norm), added to the base (module docstring)."""
     w, counts = _stack(updates)
-    ref = _reference(w, base)
-    changes = w - ref
-    norms = _norms(changes)
-    tau = float(clip_norm) if clip_norm > 0 else float(np.median(norms))
+    ref, changes, norms, tau = _clip_radius(w, base, clip_norm)
     scale = np.ones(len(norms))
     over = norms > tau
     scale[over] = tau / norms[over]
@@ -154,13 +159,15 @@ def treatment(rule, updates: Sequence[RoundUpdate], base: np.ndarray | None) -> 
         return {}
     fn, kw = getattr(rule, "func", rule), dict(getattr(rule, "keywords", None) or {})
     if fn is clip_rule:
-        w, _ = _stack(updates)
-        norms = _norms(w - _reference(w, base))
-        clip_norm = float(kw.get("clip_norm", 0.0))
-        tau = clip_norm if clip_norm > 0 else float(np.median(norms))
+        _, _, norms, tau = _clip_radius(_stack(updates)[0], base, float(kw.get("clip_norm", 0.0)))
         ordered = _canonical(updates)
         return {int(u.robot): "clipped" for u, n in zip(ordered, norms, strict=True) if n > tau}
     if fn is balance_rule:
         kept = {int(u.robot) for u in balance_accepted(updates, base, kw.get("balance_gamma", DEFAULT_BALANCE_GAMMA))}
         return {int(u.robot): "rejected" for u in updates if int(u.robot) not in kept}
     return {}
+
+
+def round_updates(ups: dict) -> tuple[RoundUpdate, ...]:
+    """robot -> (weights, sample count) as the rules see a round: positive counts, by robot id."""
+    return tuple(RoundUpdate(j, w, n) for j, (w, n) in sorted(ups.items()) if n > 0)

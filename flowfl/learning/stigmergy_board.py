@@ -92,9 +92,9 @@ from flowfl.learning.barrier import (
 )
 from flowfl.learning.entry_checks import REASONS, Limits, check_entry, check_weights, unbounded
 from flowfl.learning.fedavg import aggregate, fedavg_rule
-from flowfl.learning.plugins import AggregationRule, RoundUpdate
+from flowfl.learning.plugins import AggregationRule
 from flowfl.learning.reputation import Tally, judge, report
-from flowfl.learning.robust import treatment
+from flowfl.learning.robust import round_updates, treatment
 from flowfl.learning.scheduling import Outgoing, Update, digest
 from flowfl.learning.stigmergy import Entry, Put, Query, Stigmergy
 from flowfl.wire import codec
@@ -116,11 +116,6 @@ SYNC_KEY = "sync"
 KEEP_ROUNDS = 20
 #: Bytes of received `Put` payloads a board remembers, to skip decoding the ones it holds.
 KNOWN_BYTES = 2 * 1024 * 1024
-
-
-def _round_updates(ups: dict) -> tuple[RoundUpdate, ...]:
-    """A round's updates with a positive sample count as the aggregation rule sees them."""
-    return tuple(RoundUpdate(j, w, n) for j, (w, n) in sorted(ups.items()) if n > 0)
 
 
 class StigmergyBoard:
@@ -341,7 +336,7 @@ class StigmergyBoard:
         if cached is not None and cached[0] == stamp and cached[1] is base:
             return cached[2]
         ups = {j: (u.weights, u.n_samples) for j, u in self.updates(r).items()}
-        verdicts = judge(ups, base, treatment(self.rule, _round_updates(ups), base))
+        verdicts = judge(ups, base, treatment(self.rule, round_updates(ups), base))
         self._judged[r] = (stamp, base, verdicts)
         return verdicts
 
