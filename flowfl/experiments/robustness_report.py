@@ -149,8 +149,10 @@ def write(out: Path, report_dir: Path, cells: list, kept: dict[tuple, dict] | No
     best, stats = recommend(rows, datasets)
     per_defence = {k: sum(1 for c in cells if (c.setting, c.rule) == k and c.attack != "none") for k in stats}
 
-    def rules_at(setting) -> list[str]:
-        return [r for r in rb.RULES if any(c.setting == setting and c.rule == r for c in cells)]
+    def rules_at(setting, m: int | None = None) -> list[str]:
+        """The rules the grid runs at that setting (and with m attackers, if given)."""
+        return [r for r in rb.RULES if any(c.setting == setting and c.rule == r and m in (None, c.attackers)
+                                           for c in cells)]
     L: list[str] = []
     add = L.append
     add("# Insiders: attacks against aggregation rules")
@@ -246,11 +248,12 @@ def write(out: Path, report_dir: Path, cells: list, kept: dict[tuple, dict] | No
                 add("")
                 add("`*`: more than 10% above the rule's clean ADE at this setting; `!`: not below constant velocity.")
                 add("")
-                add("| attack | " + " | ".join(rules_at(setting)) + " |")
-                add("|---|" + "---|" * len(rules_at(setting)))
+                here = rules_at(setting, m)
+                add("| attack | " + " | ".join(here) + " |")
+                add("|---|" + "---|" * len(here))
                 for a in rb.ATTACKS:
                     cells_txt = []
-                    for rule in rules_at(setting):
+                    for rule in here:
                         r, clean = _pick(drows, setting, rule, a, m), _pick(drows, setting, rule, "none", 0)
                         if r is None:
                             cells_txt.append("-")

@@ -154,3 +154,14 @@ def test_a_defence_is_a_rule_at_a_setting_costed_against_fedavg_at_the_papers(tm
     assert abs(stats[(wide, "median")]["cost"] - 0.0305 / 0.030 + 1) < 1e-12  # against FedAvg at (0.2, 20)
     text = report.write(tmp_path, tmp_path / "rep", cells).read_text()
     assert "| median at (0.6, 60) **(recommended)** |" in text and "Recommended: **median at (0.6, 60)**" in text
+
+
+def test_a_table_shows_only_the_rules_the_grid_runs_at_that_setting_and_count(tmp_path):
+    # FedAvg at (0.6, 60) is the reference at 3 attackers only: its 1-attacker column would stay empty
+    _cell(tmp_path, rb.Cell("avoidance-15", "fedavg", "none", 0), 0.03)
+    text = report.write(tmp_path, tmp_path / "rep", rb.grid()).read_text()
+    wide = rb.SETTINGS[1]
+    one = text.split(f"### 1 of 15 attackers at (q_F, quota) = {wide}")[1].split("###")[0]
+    three = text.split(f"### 3 of 15 attackers at (q_F, quota) = {wide}")[1].split("###")[0]
+    assert "| attack | median |" in one and "fedavg" not in one
+    assert "| attack | fedavg | median |" in three
