@@ -283,11 +283,14 @@ class FaultsSection:
     restart: tuple = ()
     """Killed robots to restart; empty = every killed robot (when restart_after_s >= 0)."""
     freeze: tuple = ()
-    """Robot ids to SIGSTOP (frozen), then SIGCONT after `freeze_for_s`."""
+    """Robot ids to SIGSTOP (frozen), then SIGCONT after `freeze_for_s` (or `freeze_for_steps`)."""
     freeze_at: tuple = ()
     """Steps of the freezes (cycled); empty = drawn from the seed in `window`."""
     freeze_for_s: float = 20.0
     """Wall seconds a frozen robot stays frozen."""
+    freeze_for_steps: int = 0
+    """If > 0: a frozen robot wakes when the world has gone this many steps past its freeze
+    (instead of after `freeze_for_s`), whatever the machine's speed."""
     window: tuple = (0.2, 0.8)
     """Drawn steps fall in [window[0] * steps, window[1] * steps)."""
     partition_at: int = -1
@@ -637,6 +640,8 @@ def _validate_faults(cfg: Config, bad) -> None:
         raise bad("faults", "kill_fraction", "expected a fraction in [0, 1]")
     if f.freeze_for_s <= 0:
         raise bad("faults", "freeze_for_s", "expected > 0")
+    if isinstance(f.freeze_for_steps, bool) or not isinstance(f.freeze_for_steps, int) or f.freeze_for_steps < 0:
+        raise bad("faults", "freeze_for_steps", "expected an integer >= 0 (0: wake after freeze_for_s)")
     w = f.window
     if (len(w) != 2 or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in w)
             or not 0.0 <= w[0] < w[1] <= 1.0):

@@ -33,6 +33,8 @@ class FaultEvent:
     robot: RobotId
     seconds: float
     """FREEZE: wall seconds until SIGCONT; KILL: restart this long after the exit (< 0: never)."""
+    wake_step: Step = -1
+    """FREEZE: the world step at which SIGCONT is sent instead (< 0: after `seconds`)."""
 
 
 def _steps(given: tuple, n: int, rng: np.random.Generator, lo: int, hi: int) -> list[int]:
@@ -53,7 +55,7 @@ def schedule(f: FaultsSection, robots: int, steps: int, seed: int) -> list[Fault
     frozen = [int(r) for r in dict.fromkeys(f.freeze)]
     events = [FaultEvent(s, KILL, r, f.restart_after_s if not f.restart or r in f.restart else -1.0)
               for r, s in zip(victims, _steps(f.kill_at, len(victims), rng, lo, hi), strict=True)]
-    events += [FaultEvent(s, FREEZE, r, f.freeze_for_s)
+    events += [FaultEvent(s, FREEZE, r, f.freeze_for_s, s + f.freeze_for_steps if f.freeze_for_steps > 0 else -1)
                for r, s in zip(frozen, _steps(f.freeze_at, len(frozen), rng, lo, hi), strict=True)]
     return sorted(events, key=lambda e: (e.step, e.robot, e.action))
 

@@ -165,6 +165,7 @@ class Launch:
         self.plan = faults.schedule(cfg.faults, cfg.run.robots, cfg.run.steps, cfg.run.seed)
         self.plan = [e for e in self.plan if e.robot in self.agents]  # only robots started here
         self._timers: list[tuple[float, str, int]] = []  # (wall time due, "restart" | "cont", robot)
+        self._wake_at: list[tuple[int, int]] = []  # (world step due, robot): freezes of freeze_for_steps
         self._restart_on_exit: dict[int, float] = {}  # robot -> seconds after its exit
         self._exited_at: dict[int, float] = {}
         self.done: list[dict] = []  # every fault action taken and every robot exit, in order
@@ -351,7 +352,13 @@ class Launch:
                 if self._signal_robot(e.robot, signal.SIGKILL, "kill") and e.seconds >= 0:
                     self._restart_on_exit[e.robot] = e.seconds
             elif self._signal_robot(e.robot, signal.SIGSTOP, "freeze"):
-                self._timers.append((now + e.seconds, "cont", e.robot))
+                if e.wake_step >= 0:
+                    self._wake_at.append((e.wake_step, e.robot))
+                else:
+                    self._timers.append((now + e.seconds, "cont", e.robot))
+        for step, rid in [w for w in self._wake_at if w[0] <= self.step]:
+            self._wake_at.remove((step, rid))
+            self._signal_robot(rid, signal.SIGCONT, "wake")
         self._read_requests()
         for rid, after in list(self._restart_on_exit.items()):
             if rid in self._exited_at and rid in self.robot_exits:

@@ -23,6 +23,11 @@ def test_given_robots_and_steps_are_taken_as_they_are() -> None:
                     faults.FaultEvent(300, faults.KILL, 1, 2.0)]
 
 
+def test_a_freeze_of_steps_wakes_at_its_step() -> None:
+    plan = faults.schedule(section(freeze=(2, 5), freeze_at=(200, 700), freeze_for_steps=300), 8, 1000, seed=3)
+    assert [(e.robot, e.step, e.wake_step) for e in plan] == [(2, 200, 500), (5, 700, 1000)]
+
+
 def test_only_the_listed_robots_restart() -> None:
     plan = faults.schedule(section(kill=(1, 4), kill_at=(300, 100), restart_after_s=2.0, restart=(4,)), 8, 1000, 0)
     assert [(e.robot, e.seconds) for e in plan] == [(4, 2.0), (1, -1.0)]
@@ -58,7 +63,7 @@ def test_partition_interval_and_the_midline() -> None:
 
 @pytest.mark.parametrize("text, field", [
     ("kill = [9]", "kill"), ("freeze = [1]\nkill = [1]", "freeze"), ("kill_fraction = 1.5", "kill_fraction"),
-    ("window = [0.8, 0.2]", "window"), ("freeze_for_s = 0", "freeze_for_s"), ("kill_at = [100000]", "kill_at"),
+    ("window = [0.8, 0.2]", "window"), ("freeze_for_s = 0", "freeze_for_s"), ("freeze_for_steps = -1", "freeze_for_steps"), ("kill_at = [100000]", "kill_at"),
     ("partition_steps = -1", "partition_steps"),
 ])
 def test_bad_faults_name_the_field(tmp_path, text, field) -> None:
