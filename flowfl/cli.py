@@ -298,6 +298,14 @@ def build_parser() -> argparse.ArgumentParser:
                         "(repeatable; give the sweep its own --name: cells of another name's settings are reused)")
     p.add_argument("--report-only", action="store_true",
                    help="run nothing: write the report of what the cells hold now")
+    p.add_argument("-j", "--jobs", type=int, metavar="N",
+                   help="steps at once on this machine (default one per core); with --cluster: at most N at once "
+                        "(default the cluster's worker threads)")
+    p.add_argument("--cluster", metavar="ADDRESS",
+                   help="run the steps on a Dask distributed cluster (tcp://HOST:8786); the datasets and cells "
+                        "must be one shared path on every worker (see README, a sweep on several machines)")
+    p.add_argument("--cluster-timeout", type=float, default=30.0, metavar="S",
+                   help="with --cluster: how long to wait for the scheduler and a first worker (default 30)")
 
     p = sub.add_parser("robustness", help="every insider attack against every aggregation rule on recorded "
                                           "datasets (resumable) and reports/robustness/report.md")

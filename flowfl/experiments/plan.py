@@ -58,6 +58,8 @@ class Step(NamedTuple):
     label: str
     done: list[Path]
     cmd: list[str]
+    after: tuple[str, ...] = ()
+    """Labels of the steps that must be done before this one starts (those of the same plan)."""
 
 
 @dataclass
@@ -105,36 +107,42 @@ class Plan:
                 missing.append(f"dataset {cells[0].dataset}: {why}: record it (drop --no-record) or point "
                                "--datasets at the directory that holds it")
                 continue
+            record: tuple[str, ...] = ()
             if self.record:
                 cmd = ["up", str(_compose(cells[0])), "--out", str(ds), "--no-progress",
                        "--set", 'learning.mode="none"']
                 if self.steps:
                     cmd += ["--steps", str(self.steps)]
                 out.append(Step(f"record {cells[0].dataset}", [ds / rundir.WORLD_JSON], _flowfl(*cmd)))
+                record = (out[-1].label,)
             for m in dict.fromkeys(c.model for c in cells):
                 group = [c for c in cells if c.model == m]
-                out += [self._replay(c, "flowfl", ds) for c in group]
+                replays = [self._replay(c, "flowfl", ds, record) for c in group]
+                out += replays
                 dirs = [self.cell_dir(c, "flowfl") for c in group]
                 out.append(Step(f"{group[0].dataset}/centralized-{m} ({len(group)} cells)",
                                 [d / "centralized.json" for d in dirs],
                                 _flowfl("centralized", *map(str, dirs), "--model", m,
-                                        "--max-steps", str(CENTRALIZED_MAX_STEPS))))
-                out += [self._evaluate(c, "flowfl") for c in group]
+                                        "--max-steps", str(CENTRALIZED_MAX_STEPS)),
+                                tuple(r.label for r in replays)))
+                central = out[-1].label
+                out += [self._evaluate(c, "flowfl", (r.label, central)) for c, r in zip(group, replays, strict=True)]
                 for c in group:
-                    out += [self._replay(c, "fl", ds), self._evaluate(c, "fl")]
+                    fl = self._replay(c, "fl", ds, record)
+                    out += [fl, self._evaluate(c, "fl", (fl.label,))]
         return out, missing
 
-    def _replay(self, c: Cell, mode: str, ds: Path) -> Step:
+    def _replay(self, c: Cell, mode: str, ds: Path, after: tuple[str, ...] = ()) -> Step:
         d = self.cell_dir(c, mode)
         return Step(f"{c.dataset}/{c.name(mode)} replay", [d / "replay.json"],
                     _flowfl("replay", str(ds), "--mode", mode, "--q-f", f"{c.q_f:g}", "--quota",
                             str(c.quota), "--model", c.model, "--out", str(d),
-                            *(a for item in self.sets for a in ("--set", item))))
+                            *(a for item in self.sets for a in ("--set", item))), after)
 
-    def _evaluate(self, c: Cell, mode: str) -> Step:
+    def _evaluate(self, c: Cell, mode: str, after: tuple[str, ...] = ()) -> Step:
         d = self.cell_dir(c, mode)
         return Step(f"{c.dataset}/{c.name(mode)} evaluate", [d / "eval" / "eval.json"],
-                    _flowfl("evaluate", str(d), "--out", str(d / "eval")))
+                    _flowfl("evaluate", str(d), "--out", str(d / "eval")), after)
 
 
 def parse_settings(text: str) -> list[tuple[float, int]]:

@@ -1,9 +1,12 @@
-"""The sweep's runner: a plan's steps in order, each as its own `flowfl` command, resumably.
+"""The sweep's runner: a plan's steps, each as its own `flowfl` command, resumably, several at once.
 
 Each step runs as its own process (a crash or a full disk costs one cell, memory is given back
 between cells), writes its output to SWEEP_DIR/logs/<step>.log and leaves its files in the
 cell's directory; a step whose files are there (`_fresh`) is skipped, so an interrupted sweep
-resumes where it stopped.
+resumes where it stopped. Steps start in the plan's order as soon as the steps they need
+(`Step.after`) are done and the executor has a free slot (`flowfl sweep -j N` on this machine,
+`--cluster` on a Dask cluster: `flowfl.experiments.executors`); with one slot that is the plan's
+order exactly. With several steps running, a terminal shows them all on one line.
 
 Progress on stderr: the running step's own (a replay's step, rounds, speed and ETA, a
 centralized training's epoch and losses, which the step's command publishes to its status file,
@@ -14,28 +17,31 @@ a line when the step starts, one each tenth of its progress and one when it is d
 
 from __future__ import annotations
 
-import os
-import subprocess
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TextIO
 
 from flowfl import log as flog
-from flowfl.errors import ExitCode
+from flowfl.errors import ExitCode, FlowflError
 from flowfl.experiments import status
+from flowfl.experiments.executors import Executor, Handle, LocalExecutor
 from flowfl.experiments.plan import Plan, Step
 
 
 class Runner:
-    """Run the plan's steps in order, skipping those already done; count what ran and failed."""
+    """Run the plan's steps not done yet, `executor.slots` at once, each once the steps it needs
+    are done (a step after a failed one is skipped and counted as failed); count what ran."""
 
-    def __init__(self, plan: Plan, stream: TextIO | None = None, poll_s: float | None = None) -> None:
+    def __init__(self, plan: Plan, stream: TextIO | None = None, poll_s: float | None = None,
+                 executor: Executor | None = None) -> None:
         self.plan = plan
         self.stream = stream or sys.stderr
         self.tty = getattr(self.stream, "isatty", lambda: False)()
         self.poll_s = poll_s if poll_s is not None else 0.5 if self.tty else 2.0
-        """Seconds between two looks at the running step's status file."""
+        """Seconds between two looks at the running steps' status files."""
+        self.executor = executor or LocalExecutor(1)
         self.log_dir = plan.out / "logs"
         self.failed: list[str] = []
         self.missing: list[str] = []
@@ -44,60 +50,104 @@ class Runner:
         self.skipped = 0
         self.t0 = time.monotonic()
 
-    def _step(self, what: str, done: list[Path], cmd: list[str], index: int, total: int) -> bool:
-        if _fresh(done):
-            self.skipped += 1
-            return True
+    def _start(self, step: Step, index: int, total: int) -> _Running:
         self.log_dir.mkdir(parents=True, exist_ok=True)
-        stem = what.replace("/", "_").replace(" ", "_")
+        stem = step.label.replace("/", "_").replace(" ", "_")
         logfile = self.log_dir / (stem + ".log")
         status_file = self.log_dir / (stem + ".status.json")
         status_file.unlink(missing_ok=True)
         elapsed = time.monotonic() - self.t0
-        per = elapsed / self.ran if self.ran else float("nan")
-        eta = per * (total - index) if self.ran else float("nan")
+        finished = self.ran + len(self.failed)
+        eta = elapsed / finished * (total - index + 1) / self.executor.slots if self.ran else float("nan")
         sweep_eta = f"sweep ETA {eta / 60:.0f} min" if eta == eta else ""
         if not self.tty:
-            self.stream.write(f"sweep [{index}/{total}] {what}  (elapsed {elapsed / 60:.1f} min" + (f", ETA {eta / 60:.0f} min)"
-                                                                             if eta == eta else ")") + "\n")
+            self.stream.write(f"sweep [{index}/{total}] {step.label}  (elapsed {elapsed / 60:.1f} min"
+                              + (f", ETA {eta / 60:.0f} min)" if eta == eta else ")") + "\n")
             self.stream.flush()
-        t = time.monotonic()
         prefix = ("" if self.tty else "sweep ") + f"[{index}/{total}] "  # a terminal's line has no room to spare
-        live = _Live(self.stream, self.tty, prefix, what, sweep_eta)
-        with open(logfile, "w") as f:
-            p = subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT,
-                                 env={**os.environ, status.STATUS_ENV: str(status_file)})
-            try:
-                while True:
-                    try:
-                        p.wait(timeout=self.poll_s)
-                        break
-                    except subprocess.TimeoutExpired:
-                        live.show(status.read(status_file), time.monotonic() - t)
-            except BaseException:  # Ctrl-C (the step got it too) or anything else: the step ends with us
-                p.kill()
-                p.wait()
-                live.end()
-                raise
+        handle = self.executor.start(stem, step.cmd, logfile, status_file)
+        return _Running(step, handle, logfile, status_file, time.monotonic(),
+                        _Live(self.stream, self.tty, prefix, step.label, sweep_eta))
+
+    def _finish(self, r: _Running, code: int) -> bool:
         self.ran += 1
-        last = status.read(status_file)
-        status_file.unlink(missing_ok=True)
-        if p.returncode != 0 or not _fresh(done):
-            tail = logfile.read_text(errors="replace").strip().splitlines()[-1:] or ["(no output)"]
-            self.failed.append(f"{what}: exit {p.returncode}: {tail[0]} (log: {logfile})")
-            live.end()
-            self.stream.write(f"sweep: FAILED {what}: {tail[0]}\n")
-            self.stream.flush()
+        last = status.read(r.status_file)
+        r.status_file.unlink(missing_ok=True)
+        if code != 0 or not _fresh(r.step.done):
+            tail = (r.logfile.read_text(errors="replace").strip().splitlines()[-1:] if r.logfile.exists() else []) \
+                or [getattr(r.handle, "error", "(no output)")]
+            self.failed.append(f"{r.step.label}: exit {code}: {tail[0]} (log: {r.logfile})")
+            line = f"sweep: FAILED {r.step.label}: {tail[0]}"
+            if self.tty:  # over the live line, which the next look draws again below
+                flog.show_status(self.stream, line)
+                flog.end_status(self.stream)
+            else:
+                self.stream.write(line + "\n")
+                self.stream.flush()
             return False
-        live.finish(last, time.monotonic() - t)
+        r.live.finish(last, time.monotonic() - r.t)
         return True
+
+    def _show(self, running: list[_Running]) -> None:
+        """The running steps' progress: one of them as `_Live` draws it, or, with several on a
+        terminal, one line with each one's name and own progress (the oldest first)."""
+        now = time.monotonic()
+        if len(running) == 1 or not self.tty:
+            for r in running:
+                r.live.show(status.read(r.status_file), now - r.t)
+            return
+        width = flog.status_width(self.stream)
+        share = max(width // len(running) - 3, 24)
+        parts = [(r.live.text(status.read(r.status_file), now - r.t, share), i) for i, r in enumerate(running)]
+        flog.show_status(self.stream, flog.fit_fields(parts, width, sep=" | "))
 
     def run(self) -> int:
         """Run every step not done yet; 1 if one failed or a dataset was missing, else 0."""
         plan = self.plan
         steps = self.steps()
-        for i, (what, done, cmd) in enumerate(steps, 1):
-            self._step(what, done, cmd, i, len(steps))
+        labels = {s.label for s in steps}
+        ok: set[str] = set()
+        bad: set[str] = set()
+        pending: list[tuple[int, Step]] = []
+        for i, s in enumerate(steps, 1):
+            if _fresh(s.done):
+                self.skipped += 1
+                ok.add(s.label)
+            else:
+                pending.append((i, s))
+        running: list[_Running] = []
+        try:
+            while pending or running:
+                for i, s in list(pending):
+                    needs = [a for a in s.after if a in labels]
+                    if any(a in bad for a in needs):
+                        pending.remove((i, s))
+                        bad.add(s.label)
+                        blocker = next(a for a in needs if a in bad)
+                        self.failed.append(f"{s.label}: not run: {blocker} failed")
+                    elif len(running) < self.executor.slots and all(a in ok for a in needs):
+                        pending.remove((i, s))
+                        running.append(self._start(s, i, len(steps)))
+                if not running:
+                    if pending:  # cannot happen with a plan in order (every step after what it needs)
+                        raise FlowflError(f"sweep: {pending[0][1].label} needs steps that are not in the plan before it")
+                    continue
+                time.sleep(self.poll_s)
+                for r in list(running):
+                    code = r.handle.poll()
+                    if code is not None:
+                        running.remove(r)
+                        (ok if self._finish(r, code) else bad).add(r.step.label)
+                if running:
+                    self._show(running)
+        except BaseException:  # Ctrl-C (local steps got it too) or anything else: the steps end with us
+            for r in running:
+                r.handle.kill()
+            if self.tty:
+                flog.end_status(self.stream)
+            raise
+        finally:
+            self.executor.close()
         self.stream.write(f"sweep: {self.ran} steps run, {self.skipped} already done, {len(self.failed)} failed "
                           f"in {(time.monotonic() - self.t0) / 60:.1f} min; cells under {plan.out}\n")
         for line in self.failed:
@@ -111,6 +161,16 @@ class Runner:
         steps, missing = self.plan.all_steps()
         self.missing[:] = missing
         return steps
+
+
+@dataclass
+class _Running:
+    step: Step
+    handle: Handle
+    logfile: Path
+    status_file: Path
+    t: float
+    live: _Live
 
 
 def _fresh(done: list[Path]) -> bool:

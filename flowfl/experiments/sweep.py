@@ -20,6 +20,7 @@ from pathlib import Path
 from flowfl.config import BEHAVIORS, LEARNING_MODELS, is_plugin_path
 from flowfl.errors import ConfigError, FlowflError
 from flowfl.experiments import report
+from flowfl.experiments.executors import DaskExecutor, LocalExecutor, default_jobs
 from flowfl.experiments.plan import Plan, parse_settings
 from flowfl.experiments.runner import Runner
 
@@ -28,7 +29,8 @@ log = logging.getLogger("flowfl.sweep")
 
 def main(name: str, out: Path | None, datasets: Path | None, behaviors: Sequence[str], robots: Sequence[int],
          settings: Sequence[tuple[float, int]], models: Sequence[str], steps: int | None, record: bool,
-         report_dir: Path | None, report_only: bool = False, sets: Sequence[str] = ()) -> int:
+         report_dir: Path | None, report_only: bool = False, sets: Sequence[str] = (), jobs: int | None = None,
+         cluster: str | None = None, cluster_timeout_s: float = 30.0) -> int:
     """`flowfl sweep`: run (or resume) the grid, then write reports/<name>/report.md."""
     from flowfl.experiments.replay import parse_learning_sets
 
@@ -46,11 +48,23 @@ def main(name: str, out: Path | None, datasets: Path | None, behaviors: Sequence
     if datasets is not None and datasets.exists() and not datasets.is_dir():
         raise FlowflError(f"--datasets {datasets}: not a directory (it holds the datasets, DIR/<behavior>-<K>)")
     root = Path.cwd()
-    plan = Plan(out=out or root / "runs" / "sweeps" / name, datasets=datasets or root / "runs" / "datasets",
+    # Absolute paths: a step may run on another machine (--cluster), from another directory.
+    plan = Plan(out=(out or root / "runs" / "sweeps" / name).absolute(),
+                datasets=(datasets or root / "runs" / "datasets").absolute(),
                 behaviors=behaviors, robots=robots, settings=settings, models=models, steps=steps, record=record,
                 sets=tuple(sets))
+    if jobs is not None and jobs < 1:
+        raise FlowflError(f"-j {jobs}: expected at least 1 step at once")
     plan.out.mkdir(parents=True, exist_ok=True)
-    code = 0 if report_only else Runner(plan).run()
+    code = 0
+    if not report_only:
+        if cluster:
+            plan.datasets.mkdir(parents=True, exist_ok=True)
+            executor = DaskExecutor(cluster, [plan.datasets, plan.out], jobs, cluster_timeout_s)
+        else:
+            executor = LocalExecutor(jobs or default_jobs())
+        log.info("sweep: %d steps at once (%s)", executor.slots, cluster or "this machine")
+        code = Runner(plan, executor=executor).run()
     dest = (report_dir or root / "reports") / name
     command = " ".join(["flowfl", "sweep", *sys.argv[2:]]) if len(sys.argv) > 1 else "flowfl sweep"
     path = report.write(plan, dest, command)
@@ -66,4 +80,5 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         raise FlowflError(f"--robots: expected comma-separated integers, got {args.robots!r}") from None
     return main(args.name, args.out, args.datasets, args.behaviors.split(","), robots,
                 parse_settings(args.settings), args.models.split(","), args.steps,
-                not args.no_record, args.report_dir, report_only=args.report_only, sets=args.set)
+                not args.no_record, args.report_dir, report_only=args.report_only, sets=args.set, jobs=args.jobs,
+                cluster=args.cluster, cluster_timeout_s=args.cluster_timeout)
