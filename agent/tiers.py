@@ -38,11 +38,11 @@ def make_board(rid: RobotId, cfg: Config, size: int, initial: np.ndarray | None 
 
         limits = run_limits(cfg, size)
         return StigmergyBoard(rid, k, lc.q_f, size, limits, aggregation_rule(lc.aggregate, lc), initial,
-                              keyring if lc.sign_entries else None)
+                              keyring if lc.sign_entries else None, lc.compress)
     if lc.mode == "fl":
         from flowfl.learning.server_board import ServerBoard
 
-        return ServerBoard(rid, k, lc.q_f, size, lc.max_weight, keyring if lc.sign_entries else None)
+        return ServerBoard(rid, k, lc.q_f, size, lc.max_weight, keyring if lc.sign_entries else None, lc.compress)
     raise ValueError(f"no learning tier for mode {lc.mode!r}")
 
 

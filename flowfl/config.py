@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from flowfl.errors import ConfigError
+from flowfl.wire.compress import SCHEMES as COMPRESSION
 from flowfl.wire.keys import check_run_name
 
 BEHAVIORS = ("avoidance", "flocking", "foraging", "mixed")
@@ -203,6 +204,10 @@ class LearningSection:
     before it merges the entry (`flowfl.wire.signing`; the keys come with the run's credentials, so
     this needs [zenoh] auth); fl: every update a robot sends the server carries its signature, checked
     by the server before it accepts the update; false: unsigned (the writer field is a claim)."""
+    compress: str = "none"
+    """How a learner's shared weights travel (`flowfl.wire.compress`): none (float32, 4 bytes a
+    weight), float16 (2 bytes) or int8 (1 byte plus a float32 scale per 256 weights); every
+    replica and the FL server decode them alike, the writer's own aggregate included."""
     seed: int = 7
     """Seed of the common initial weights."""
     server_latency_steps: int = 1
@@ -506,6 +511,8 @@ def _validate(cfg: Config, origin: _Origins) -> None:
         raise bad("learning", "q_f", "expected a fraction in (0, 1]")
     if lc.model not in LEARNING_MODELS and not is_plugin_path(lc.model):
         raise bad("learning", "model", f"expected one of {', '.join(LEARNING_MODELS)} or a plug-in's package.module:name")
+    if lc.compress not in COMPRESSION:
+        raise bad("learning", "compress", f"expected one of {', '.join(COMPRESSION)}, got {lc.compress!r}")
     if lc.aggregate not in AGGREGATE_RULES and not is_plugin_path(lc.aggregate):
         raise bad("learning", "aggregate",
                   f"expected one of {', '.join(AGGREGATE_RULES)} or a plug-in's package.module:name")

@@ -46,12 +46,14 @@ class ServerBoard:
     """A rejoining robot may mark ready at once: the server holds the rounds."""
 
     def __init__(self, robot: RobotId, k: int, q_f: float, size: int,
-                 max_weight: float = DEFAULT_MAX_WEIGHT, keyring: Keyring | None = None) -> None:
+                 max_weight: float = DEFAULT_MAX_WEIGHT, keyring: Keyring | None = None, compress: str = "none") -> None:
         if keyring is not None and (keyring.robot != robot or len(keyring.public) != k):
             raise ValueError(f"robot {robot} of {k} was given the keyring of robot {keyring.robot} "
                              f"of {len(keyring.public)}")
         self.keyring = keyring
         """Signing (`[learning] sign_entries`): this robot's key; None: updates go unsigned."""
+        self.compress = compress
+        """How this robot's updates travel (`[learning] compress`)."""
         self.robot = robot
         self.k = k
         self.quorum = server_quorum(q_f, k)
@@ -134,14 +136,18 @@ class ServerBoard:
 
     def put_update(self, r: int, update: Update) -> None:
         n, w = int(update.n_samples), np.asarray(update.weights, np.float32)
+        packed = None
+        if self.compress != "none":  # sign what the server will decode
+            packed = codec.encode_weights(w, self.compress)
+            w = codec.decode_weights(packed, "own update")
         sig = self.keyring.sign_update(r, n, w) if self.keyring is not None else None
-        self._uplink.append(codec.encode_fl(FlUpdate(self.robot, r, n, float(update.val_loss), w, sig)))
+        self._uplink.append(codec.encode_fl(FlUpdate(self.robot, r, n, float(update.val_loss), w, sig, packed)))
 
     def updates(self, r: int) -> dict[RobotId, Update]:
         return {}
 
     def refuses(self, update: Update) -> str | None:
-        w = np.asarray(update.weights)
+        w = codec.roundtrip_weights(update.weights, self.compress)
         if not np.isfinite(w).all():
             return NON_FINITE
         if w.size and float(np.abs(w).max()) > self.max_weight:

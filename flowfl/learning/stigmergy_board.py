@@ -129,7 +129,7 @@ class StigmergyBoard:
 
     def __init__(self, robot: RobotId, k: int, q_f: float, size: int, limits: Limits | None = None,
                  rule: AggregationRule = fedavg_rule, initial: np.ndarray | None = None,
-                 keyring: Keyring | None = None) -> None:
+                 keyring: Keyring | None = None, compress: str = "none") -> None:
         if keyring is not None and (keyring.robot != robot or len(keyring.public) != k):
             raise ValueError(f"robot {robot} of {k} was given the keyring of robot {keyring.robot} "
                              f"of {len(keyring.public)}")
@@ -138,6 +138,8 @@ class StigmergyBoard:
         """Signing (`[learning] sign_entries`): this robot's key and every robot's public key; None: unsigned."""
         self.rule = rule
         """The aggregation rule (`[learning] aggregate`)."""
+        self.compress = compress
+        """How this robot's updates travel (`[learning] compress`); received ones say their own form."""
         self.initial = initial
         """The common initial weights: round 1's base model for the rule (None: not known)."""
         self.k = k
@@ -405,11 +407,11 @@ class StigmergyBoard:
 
     def refuses(self, update: Update) -> str | None:
         """Why the other replicas would refuse this robot's own update (None: they accept it)."""
-        return check_weights(np.asarray(update.weights), update.n_samples, self.limits)
+        return check_weights(codec.roundtrip_weights(update.weights, self.compress), update.n_samples, self.limits)
 
     def put_update(self, r: int, update: Update) -> None:
         self.vs.put(weights_key(r, self.robot),
-                    codec.encode_update(update.n_samples, update.val_loss, update.weights))
+                    codec.encode_update(update.n_samples, update.val_loss, update.weights, self.compress))
 
     def dropped(self, r: int) -> frozenset[RobotId]:
         """The learners of round r some robot gave up on, as the replica holds the drop entries."""

@@ -14,6 +14,7 @@ import msgpack
 import numpy as np
 
 from flowfl.errors import MessageError
+from flowfl.wire import compress
 from flowfl.wire.messages import (
     EMPTY_INBOX,
     LEARNER,
@@ -127,6 +128,47 @@ def decode_array(
     if len(raw) != math.prod(dims) * d.itemsize:  # Python ints: no int64 overflow
         raise MessageError(f"{what}: {len(raw)} bytes do not fill shape {dims} of {d}")
     return np.frombuffer(raw, dtype=d).reshape(dims)
+
+
+def encode_weights(w: np.ndarray, scheme: str = "none") -> list:
+    """Flat weights in the wire form of `scheme` (`flowfl.wire.compress`: none, float16, int8)."""
+    w = np.ascontiguousarray(w, dtype=np.float32).reshape(-1)
+    if scheme == "none":
+        return encode_array(w)
+    if scheme == "float16":
+        return ["f16", encode_array(w.astype("<f2"))]
+    if scheme == "int8":
+        scales, codes = compress.quantize_int8(w, compress.INT8_BLOCK)
+        return ["i8", compress.INT8_BLOCK, encode_array(scales), encode_array(codes)]
+    raise ValueError(f"unknown compression {scheme!r}: expected one of {', '.join(compress.SCHEMES)}")
+
+
+def decode_weights(v: Any, what: str) -> np.ndarray:
+    """The flat float32 weights of any of the wire forms of `encode_weights`; MessageError if malformed."""
+    if isinstance(v, list) and v and v[0] == "f16":
+        _list(v, what, 2)
+        out = decode_array(v[1], what, "<f2", (None,)).astype(np.float32)
+        if not np.isfinite(out).all():
+            raise MessageError(f"{what}: float16 weights that are not finite")
+        return out
+    if isinstance(v, list) and v and v[0] == "i8":
+        _list(v, what, 4)
+        block = _int(v[1], f"{what} block", 1)
+        if block > MAX_MESSAGE_BYTES:
+            raise MessageError(f"{what}: block {block} longer than a message")
+        scales = decode_array(v[2], f"{what} scales", "<f4", (None,))
+        codes = decode_array(v[3], f"{what} codes", "|i1", (None,))
+        if len(scales) != -(-codes.size // block):
+            raise MessageError(f"{what}: {len(scales)} scales for {codes.size} codes in blocks of {block}")
+        if not (np.isfinite(scales).all() and (scales >= 0).all()):
+            raise MessageError(f"{what}: scales must be finite and >= 0")
+        return compress.dequantize_int8(scales, codes, block)
+    return decode_array(v, what, "<f4", (None,))
+
+
+def roundtrip_weights(w: np.ndarray, scheme: str) -> np.ndarray:
+    """The weights a receiver decodes from `w` sent under `scheme`."""
+    return decode_weights(encode_weights(w, scheme), "weights")
 
 
 # ---------------------------------------------------------------- View (world -> robot)
@@ -464,9 +506,9 @@ def decode_vs(data: bytes):
 TAG_UPDATE = "upd"
 
 
-def encode_update(n_samples: int, val_loss: float, weights: np.ndarray) -> bytes:
-    """A learner's shared result: its sample count, validation loss and float32 weights."""
-    return _pack([TAG_UPDATE, int(n_samples), float(val_loss), encode_array(np.asarray(weights, np.float32))])
+def encode_update(n_samples: int, val_loss: float, weights: np.ndarray, scheme: str = "none") -> bytes:
+    """A learner's shared result: its sample count, validation loss and weights (`encode_weights`)."""
+    return _pack([TAG_UPDATE, int(n_samples), float(val_loss), encode_weights(weights, scheme)])
 
 
 def decode_update(data: bytes) -> tuple[int, float, np.ndarray]:
@@ -479,7 +521,7 @@ def decode_update(data: bytes) -> tuple[int, float, np.ndarray]:
     loss = o[2]
     if isinstance(loss, bool) or not isinstance(loss, (int, float)):
         raise MessageError(f"update.val_loss: expected a number, got {loss!r}")
-    return n, float(loss), decode_array(o[3], "update.weights", "<f4", (None,))
+    return n, float(loss), decode_weights(o[3], "update.weights")
 
 
 # ---------------------------------------------------------------- Viewer frame (world -> viewer feed)
@@ -558,7 +600,7 @@ def encode_fl(msg: FlMessage) -> bytes:
         return _pack([TAG_FL, _FL_READY, msg.robot, msg.round, msg.n_samples])
     if isinstance(msg, FlUpdate):
         body = [TAG_FL, _FL_UPDATE, msg.robot, msg.round, int(msg.n_samples), float(msg.val_loss),
-                encode_array(np.asarray(msg.weights, np.float32))]
+                msg.packed if msg.packed is not None else encode_array(np.asarray(msg.weights, np.float32))]
         return _pack(body if msg.sig is None else [*body, msg.sig])  # unsigned: the 7 fields as before
     if isinstance(msg, FlStart):
         return _pack([TAG_FL, _FL_START, msg.round, list(msg.learners), encode_array(np.asarray(msg.weights, np.float32))])
@@ -591,7 +633,7 @@ def decode_fl(data: bytes) -> FlMessage:
         if isinstance(loss, bool) or not isinstance(loss, (int, float)):
             raise MessageError(f"fl update.val_loss: expected a number, got {loss!r}")
         return FlUpdate(_int(o[2], "fl update.robot"), _int(o[3], "fl update.round", 1), n, float(loss),
-                        decode_array(o[6], "fl update.weights", "<f4", (None,)),
+                        decode_weights(o[6], "fl update.weights"),
                         _bytes(o[7], "fl update.sig") if len(o) == 8 else None)
     if kind == _FL_START:
         _list(o, "fl start", 5)

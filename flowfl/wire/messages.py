@@ -393,6 +393,9 @@ class FlUpdate:
     weights: np.ndarray
     sig: bytes | None = None
     """`[learning] sign_entries`: the robot's Ed25519 signature (`flowfl.wire.signing`); None: unsigned."""
+    packed: list | None = None
+    """Sending only: the weights' wire form (`codec.encode_weights`, `[learning] compress`), of which
+    `weights` is the decoding; None: float32 as they are. Not compared."""
 
     def __eq__(self, other: object) -> bool:
         if not isinstance(other, FlUpdate):
