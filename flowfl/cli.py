@@ -251,6 +251,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="override another [learning] field, e.g. learning.lr=0.003, or replay an insider "
                         "attack, e.g. attack.kind=noise --set attack.fraction=0.2 (repeatable)")
     p.add_argument("--out", type=Path, metavar="DIR", help="output directory (default RUN_DIR/replays/<settings>)")
+    p.add_argument("--workers", type=int, default=0, metavar="N",
+                   help="run the learners' local epochs in N worker processes, the same bytes as in one "
+                        "(default 0: in the replay's process)")
     p.add_argument("--no-progress", action="store_true", help="no progress line on stderr")
 
     p = sub.add_parser("evaluate", help="ADE/FDE of a run's models and baselines on its test period, "

@@ -23,7 +23,16 @@ from pathlib import Path
 
 from flowfl.config import Config
 from flowfl.experiments import replay
+from flowfl.learning.scheduling import digest
 from flowfl.learning.training import make_train
+
+
+def _rows_digest(records) -> str:
+    """sha256 of the round records as rounds.csv holds them (to compare two replays)."""
+    import hashlib
+
+    return hashlib.sha256(repr([tuple(vars(r).values()) if hasattr(r, "__dict__") else tuple(r)
+                                for r in records]).encode()).hexdigest()[:16]
 
 
 class _TimedTrain:
@@ -53,6 +62,8 @@ def main() -> int:
     parser.add_argument("--steps", type=int, default=0, help="replay only the first N steps (0: all)")
     parser.add_argument("--out", type=Path, help="write the replay directory here")
     parser.add_argument("--profile", type=Path, help="write a cProfile of the replay loop here")
+    parser.add_argument("--workers", type=int, default=0,
+                        help="local epochs in N worker processes (flowfl replay --workers; 0: in the replay's process)")
     args = parser.parse_args()
 
     load0 = os.getloadavg()[0]
@@ -75,11 +86,16 @@ def main() -> int:
     c0, w0 = time.process_time(), time.perf_counter()
     if profiler is not None:
         profiler.enable()
-    res = replay.run(rec, cfg, train_factory=factory)
+    if args.workers:  # epochs elsewhere: their time is not this process's (children's CPU below)
+        res = replay.run(rec, cfg, workers=args.workers)
+    else:
+        res = replay.run(rec, cfg, train_factory=factory)
     if profiler is not None:
         profiler.disable()
         profiler.dump_stats(str(args.profile))
     cpu, wall = time.process_time() - c0, time.perf_counter() - w0
+    kids = resource.getrusage(resource.RUSAGE_CHILDREN)
+    workers_cpu = kids.ru_utime + kids.ru_stime
     load1 = os.getloadavg()[0]
     if args.out:
         replay.write_outputs(args.out, rec, cfg, res)
@@ -92,8 +108,12 @@ def main() -> int:
     print(f"steps/s        {steps / wall:10.0f} wall   {steps / max(cpu, 1e-9):10.0f} cpu")
     print(f"sim s / wall s {steps / 10 / wall:10.1f}        sim s / cpu s {steps / 10 / max(cpu, 1e-9):10.1f}")
     print(f"replay         {cpu:10.2f} cpu s {wall:10.2f} wall s")
-    print(f"  training     {clock['cpu']:10.2f} cpu s {clock['wall']:10.2f} wall s  ({clock['epochs']} epochs)")
-    print(f"  the rest     {cpu - clock['cpu']:10.2f} cpu s {wall - clock['wall']:10.2f} wall s")
+    if args.workers:
+        print(f"  workers      {workers_cpu:10.2f} cpu s (training, in {args.workers} processes)")
+    else:
+        print(f"  training     {clock['cpu']:10.2f} cpu s {clock['wall']:10.2f} wall s  ({clock['epochs']} epochs)")
+        print(f"  the rest     {cpu - clock['cpu']:10.2f} cpu s {wall - clock['wall']:10.2f} wall s")
+    print(f"final digest   {digest(res.final_weights)}  rounds.csv {_rows_digest(res.records)}")
     print(f"peak RSS       {rss_mib:10.0f} MiB")
     print(f"rounds         {rounds:10d} complete everywhere, final model of round {res.final_round}")
     return 0

@@ -249,9 +249,25 @@ def _initial(cfg: Config) -> np.ndarray:
     return model.initial_weights(lc.seed, lc.hidden, kind=lc.model)
 
 
-def run(rec: Recording, cfg: Config, train_factory: TrainFactory = _default_train,
-        progress: Progress | None = None, faults: ReplayFaults | None = None) -> ReplayResult:
-    """Replay `rec` with the learning settings of `cfg` (and `faults`, if given)."""
+def run(rec: Recording, cfg: Config, train_factory: TrainFactory | None = None,
+        progress: Progress | None = None, faults: ReplayFaults | None = None, workers: int = 0) -> ReplayResult:
+    """Replay `rec` with the learning settings of `cfg` (and `faults`, if given).
+
+    `workers` > 0: the local epochs run in that many worker processes (`flowfl.experiments.epochs`),
+    the same bytes as in this process (0); not with a `train_factory` of the caller's.
+    """
+    if workers > 0 and train_factory is not None:
+        raise ValueError("a replay's epoch workers train with the run's own local epoch: no train_factory")
+    if workers > 0:
+        from flowfl.experiments.epochs import EpochPool
+
+        with EpochPool(cfg, workers) as pool:  # forked before this process trains anything
+            return _run(rec, cfg, None, progress, faults, pool)
+    return _run(rec, cfg, train_factory or _default_train, progress, faults, None)
+
+
+def _run(rec: Recording, cfg: Config, train_factory: TrainFactory | None, progress: Progress | None,
+         faults: ReplayFaults | None, pool) -> ReplayResult:
     from agent.tiers import make_tier
 
     t0 = time.monotonic()
@@ -269,7 +285,13 @@ def run(rec: Recording, cfg: Config, train_factory: TrainFactory = _default_trai
              if cfg.learning.sign_entries else [None] * k)
 
     def new_tier(i: int) -> RoundScheduler:
-        t = make_tier(i, cfg, train_factory(i, cfg), InlineJob, initial, rings[i])
+        if pool is not None:
+            from flowfl.experiments.epochs import PoolJob
+
+            t = make_tier(i, cfg, pool.train(i), PoolJob, initial, rings[i])
+        else:
+            assert train_factory is not None
+            t = make_tier(i, cfg, train_factory(i, cfg), InlineJob, initial, rings[i])
         if isinstance(t.board, StigmergyBoard):
             t.board.decode = decode
         return t
@@ -337,6 +359,8 @@ def run(rec: Recording, cfg: Config, train_factory: TrainFactory = _default_trai
         if fl is not None:
             fl.after_robots(step)
         completed = min(t.completed for t in tiers)
+        if pool is not None and pool.lost:
+            raise RuntimeError(f"replay stopped at step {step}: {pool.lost}: run it again")
         if progress is not None:
             progress.update(step + 1, completed)
     if progress is not None:
@@ -447,7 +471,7 @@ def default_out(run_dir: Path, cfg: Config) -> Path:
 
 def main(run_dir: str, out: str | None = None, mode: str | None = None, q_f: float | None = None,
          quota: int | None = None, model: str | None = None, progress: bool = True,
-         sets: Sequence[str] = ()) -> int:
+         sets: Sequence[str] = (), workers: int = 0) -> int:
     """`flowfl replay`: replay RUN_DIR's learning with these settings; 0 on success, 2 on bad input.
 
     `sets`: `learning.field=value` overrides of the other [learning] fields (lr, hidden, ...).
@@ -466,7 +490,10 @@ def main(run_dir: str, out: str | None = None, mode: str | None = None, q_f: flo
     lc = cfg.learning
     log.info("replaying %s (%d robots, %d steps) in mode %s, q_F %g, quota %d -> %s", rec.path, cfg.run.robots,
              rec.steps, lc.mode, lc.q_f, lc.quota, dest)
-    res = run(rec, cfg, progress=Progress(rec.steps) if progress else None)
+    if workers < 0:
+        log.error("--workers %d: expected 0 (epochs in this process) or more", workers)
+        return ExitCode.BAD_INPUT
+    res = run(rec, cfg, progress=Progress(rec.steps) if progress else None, workers=workers)
     write_outputs(dest, rec, cfg, res)
     rounds = min((s["completed"] for s in res.summaries), default=0)
     log.info("replay done in %.1f s (%.0fx real time): %d rounds complete everywhere, final model of round %d",
@@ -477,4 +504,4 @@ def main(run_dir: str, out: str | None = None, mode: str | None = None, q_f: flo
 def cmd_replay(args: argparse.Namespace) -> int:
     """Run `flowfl replay`: replay RUN_DIR's learning with the options' settings."""
     return main(str(args.run_dir), str(args.out) if args.out else None, args.mode, args.q_f, args.quota,
-                args.model, progress=not args.no_progress, sets=args.set)
+                args.model, progress=not args.no_progress, sets=args.set, workers=args.workers)

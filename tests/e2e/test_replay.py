@@ -30,6 +30,7 @@ def test_replay_of_a_lossless_live_run_gives_the_same_rounds_and_final_weights(r
     assert sum(s["withheld_test_samples"] for s in res.summaries) > 0
     records = rundir.read_rounds(out / rundir.ROUNDS)
     assert all(r.step_ready < 2000 for r in records if r.role == "learner")
+    _same_with_epoch_workers(rec, cfg, res, tmp_path / "pooled", live_rows)
 
     # Other settings replay too (the sweep's use): q_F 1.0 needs every robot, so fewer rounds.
     cfg2 = replay.replay_config(rec.cfg, q_f=1.0)
@@ -54,6 +55,17 @@ def test_replay_of_a_live_fl_run_gives_the_same_rounds_and_server_model(run_fact
     with np.load(live.out / rundir.FINAL_MODEL) as a, np.load(out / rundir.FINAL_MODEL) as b:
         assert int(a["round"]) == int(b["round"]) >= 2
         assert a["weights"].tobytes() == b["weights"].tobytes()
+    _same_with_epoch_workers(rec, cfg, res, tmp_path / "pooled", live_rows)
+
+
+def _same_with_epoch_workers(rec, cfg, res, out, live_rows: bytes) -> None:
+    """The replay with its local epochs in 2 worker processes (`flowfl replay --workers 2`) gives
+    the same bytes as in one process, and as live."""
+    pooled = replay.run(rec, cfg, workers=2)
+    replay.write_outputs(out, rec, cfg, pooled)
+    assert (out / rundir.ROUNDS).read_bytes() == live_rows
+    assert pooled.final_round == res.final_round
+    assert pooled.final_weights.tobytes() == res.final_weights.tobytes()
 
 
 def test_replay_refuses_what_is_not_a_run(tmp_path):
