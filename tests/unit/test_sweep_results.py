@@ -232,3 +232,27 @@ def test_live_line_in_place_on_a_terminal_and_tenths_elsewhere(monkeypatch) -> N
     live.show(None, 5.0)
     lines = plain.getvalue().splitlines()
     assert [ln.split("step ")[1].split()[0] for ln in lines] == ["5000/50000", "12000/50000"]  # 10%, 20%
+
+
+def test_every_step_of_the_plan_needs_only_steps_before_it(tmp_path) -> None:
+    """The order `-j 1` runs (the plan's) is one `-j N` may run: each step after what it needs; a
+    replay needs its dataset's recording, a centralized baseline its model's Flow-FL replays, an
+    evaluation its cell's replay (and, for Flow-FL, the baseline)."""
+    plan = Plan(out=tmp_path / "cells", datasets=tmp_path / "datasets", behaviors=("avoidance", "flocking"),
+                robots=(15,), settings=((0.2, 20), (0.6, 60)), models=("paper", "delta"))
+    steps, missing = plan.all_steps()
+    assert not missing
+    seen: set[str] = set()
+    for s in steps:
+        assert set(s.after) <= seen, (s.label, s.after)
+        seen.add(s.label)
+    by = {s.label: s for s in steps}
+    assert by["avoidance-15/flowfl-q0.2-quota20-paper replay"].after == ("record avoidance-15",)
+    assert by["flocking-15/centralized-delta (2 cells)"].after == (
+        "flocking-15/flowfl-q0.2-quota20-delta replay", "flocking-15/flowfl-q0.6-quota60-delta replay")
+    assert by["avoidance-15/flowfl-q0.6-quota60-delta evaluate"].after == (
+        "avoidance-15/flowfl-q0.6-quota60-delta replay", "avoidance-15/centralized-delta (2 cells)")
+    assert by["avoidance-15/fl-q0.2-quota20-paper evaluate"].after == ("avoidance-15/fl-q0.2-quota20-paper replay",)
+    # Nothing of flocking waits for avoidance: the datasets run side by side.
+    assert not [s for s in steps if s.label.startswith("flocking") and any(a.startswith("avoid") or
+                                                                          "avoidance" in a for a in s.after)]
