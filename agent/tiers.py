@@ -38,7 +38,7 @@ def make_board(rid: RobotId, cfg: Config, size: int, initial: np.ndarray | None 
 
         limits = run_limits(cfg, size)
         return StigmergyBoard(rid, k, lc.q_f, size, limits, aggregation_rule(lc.aggregate, lc), initial,
-                              keyring if lc.sign_entries else None, lc.compress)
+                              keyring if lc.sign_entries else None, lc.compress, lc.relay)
     if lc.mode == "fl":
         from flowfl.learning.server_board import ServerBoard
 

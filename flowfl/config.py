@@ -204,6 +204,12 @@ class LearningSection:
     before it merges the entry (`flowfl.wire.signing`; the keys come with the run's credentials, so
     this needs [zenoh] auth); fl: every update a robot sends the server carries its signature, checked
     by the server before it accepts the update; false: unsigned (the writer field is a claim)."""
+    relay: str = "flood"
+    """flowfl: how a robot passes on a learner's weights it has just taken in. flood (the paper's
+    virtual stigmergy): it re-broadcasts every new entry. pruned: it sends its neighbour list
+    beside its broadcasts, and does not re-broadcast weights when each of its neighbours was a
+    neighbour of a robot it heard them from (they heard them too); what it skips, repair (the
+    queries for missing weights) still brings to a robot that missed it."""
     compress: str = "none"
     """How a learner's shared weights travel (`flowfl.wire.compress`): none (float32, 4 bytes a
     weight), float16 (2 bytes) or int8 (1 byte plus a float32 scale per 256 weights); every
@@ -511,6 +517,8 @@ def _validate(cfg: Config, origin: _Origins) -> None:
         raise bad("learning", "q_f", "expected a fraction in (0, 1]")
     if lc.model not in LEARNING_MODELS and not is_plugin_path(lc.model):
         raise bad("learning", "model", f"expected one of {', '.join(LEARNING_MODELS)} or a plug-in's package.module:name")
+    if lc.relay not in ("flood", "pruned"):
+        raise bad("learning", "relay", f"expected flood or pruned, got {lc.relay!r}")
     if lc.compress not in COMPRESSION:
         raise bad("learning", "compress", f"expected one of {', '.join(COMPRESSION)}, got {lc.compress!r}")
     if lc.aggregate not in AGGREGATE_RULES and not is_plugin_path(lc.aggregate):

@@ -236,8 +236,11 @@ class Stigmergy:
 
     # -- network ----------------------------------------------------------------------------
 
-    def receive(self, msg: object) -> bool:
-        """Handle a message from a neighbour; return whether the local replica changed."""
+    def receive(self, msg: object, relay: bool = True) -> bool:
+        """Handle a message from a neighbour; return whether the local replica changed.
+
+        `relay` False: a newer entry is stored but not re-broadcast (the caller decides later,
+        `forward`); everything else is as with True."""
         if not _well_formed(msg):
             self._rejects += 1
             return False
@@ -271,7 +274,8 @@ class Stigmergy:
             return False
         assert winner is not None
         self._store(key, winner)
-        self._queue_put(key, winner)
+        if relay:
+            self._queue_put(key, winner)
         if conflict and local is not None and local.writer == self.robot and self._on_conflict_lost:
             self._on_conflict_lost(key, local, winner)
         return True
@@ -288,6 +292,14 @@ class Stigmergy:
         if local is None or (local is not entry and local != entry):
             return False
         self._received += 1
+        return True
+
+    def forward(self, key: str) -> bool:
+        """Queue the re-broadcast of the entry held under `key` (one `receive` stored with relay False)."""
+        local = self._entries.get(key)
+        if local is None:
+            return False
+        self._queue_put(key, local)
         return True
 
     def outgoing(self) -> list[Message]:

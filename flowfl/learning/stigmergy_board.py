@@ -52,6 +52,18 @@ steps the ready lists and drop entries of the last `RECENT_ROUNDS` complete roun
 missing a learner's weights of a recent round, or behind on a round, asks for the keys it lacks
 (stigmergy `get`) every `QUERY_PERIOD` steps.
 
+Pruned relay (`[learning] relay = "pruned"`; the default "flood" re-broadcasts every new entry, as
+the paper's virtual stigmergy does). A learner's weights are most of what the flood carries, and
+in a dense swarm most of their re-broadcasts reach only robots that already heard them. A robot
+that broadcasts anything adds its neighbour list (`NEIGHBOURS_KEY`, from its view of that step);
+a robot that takes in new weights re-broadcasts them only if one of its own neighbours was a
+neighbour of none of the robots it heard them from this step (self-pruning of a broadcast: the
+sender's neighbours heard the sender). Lists are keyed by the radio's sender, not by a claimed id.
+What it decides is a function of the step's packets and neighbours, so live and replay still
+agree; a neighbour that missed the weights anyway (a lost packet, a robot that moved between
+two steps) gets them by the queries for missing weights, as with the flood. Barrier marks and
+drops are small and always flooded.
+
 Bounded replica: a replica keeps the weights of its last `KEEP_ROUNDS` complete rounds. When
 round c completes here, the updates of round c - KEEP_ROUNDS are forgotten (their model's digest
 and learner list are kept for the summary, and the newest pruned model for `final_model`), and
@@ -111,6 +123,10 @@ ANNOUNCE_PERIOD = 50
 RECENT_ROUNDS = 3
 #: The key of a rejoin request (a `Query` no replica stores: the board answers it).
 SYNC_KEY = "sync"
+#: `[learning] relay = "pruned"`: the key of a robot's neighbour list, sent beside its `Put`s (a
+#: `Query` no replica stores: the receivers read it).
+NEIGHBOURS_KEY = "nbrs"
+RELAYS = ("flood", "pruned")
 #: Complete rounds whose weights a replica keeps (the bounded replica, module docstring); more
 #: than RECENT_ROUNDS plus the rounds a neighbour may lag behind, or repair would miss them.
 KEEP_ROUNDS = 20
@@ -129,7 +145,7 @@ class StigmergyBoard:
 
     def __init__(self, robot: RobotId, k: int, q_f: float, size: int, limits: Limits | None = None,
                  rule: AggregationRule = fedavg_rule, initial: np.ndarray | None = None,
-                 keyring: Keyring | None = None, compress: str = "none") -> None:
+                 keyring: Keyring | None = None, compress: str = "none", relay: str = "flood") -> None:
         if keyring is not None and (keyring.robot != robot or len(keyring.public) != k):
             raise ValueError(f"robot {robot} of {k} was given the keyring of robot {keyring.robot} "
                              f"of {len(keyring.public)}")
@@ -140,6 +156,12 @@ class StigmergyBoard:
         """The aggregation rule (`[learning] aggregate`)."""
         self.compress = compress
         """How this robot's updates travel (`[learning] compress`); received ones say their own form."""
+        if relay not in RELAYS:
+            raise ValueError(f"relay {relay!r}: expected one of {', '.join(RELAYS)}")
+        self.relay = relay
+        """`[learning] relay`: flood (re-broadcast every new entry) or pruned (not the weights every
+        neighbour already heard; module docstring)."""
+        self.relays_skipped = 0
         self.initial = initial
         """The common initial weights: round 1's base model for the rule (None: not known)."""
         self.k = k
@@ -207,9 +229,17 @@ class StigmergyBoard:
     # ---------------------------------------------------------------- radio
 
     def receive(self, step: Step, view: View, heard: list[Heard], completed: int) -> None:
+        if view.neighbours is self._neighbour_views:
+            neighbours = self._neighbours
+        else:
+            neighbours = frozenset(n.id for n in view.neighbours)
+            self._neighbour_views = view.neighbours
         if heard:
             seen: set[bytes] = set()
             known = self._known
+            pruned = self.relay == "pruned"
+            lists: dict[int, frozenset[int]] = {}  # sender -> its neighbours, as its list of this step says
+            held_back: list[tuple[str, tuple[int, ...]]] = []  # new weights not re-broadcast yet, senders
             for h in heard:
                 payload = h.payload
                 if payload in seen:
@@ -228,17 +258,25 @@ class StigmergyBoard:
                 if type(msg) is Query and msg.key == SYNC_KEY:
                     self._sync_asked = True
                     continue
+                if type(msg) is Query and msg.key == NEIGHBOURS_KEY:
+                    ids = decode_drop(msg.value) if msg.value is not None else None
+                    if ids is not None:
+                        for sender in h.senders:  # the radio says who sent it; the claimed writer is not used
+                            lists[sender] = ids
+                    continue
                 if self._pruned_to and self._is_pruned(msg.key):
                     self.ignored_pruned += 1
                     continue
-                self.vs.receive(msg)
+                hold = pruned and type(msg) is Put and parse_weights_key(msg.key) is not None
+                if self.vs.receive(msg, relay=not hold) and hold:
+                    held_back.append((msg.key, h.senders))
                 if type(msg) is Put:
                     self._remember(payload, msg)
-        if view.neighbours is self._neighbour_views:
-            neighbours = self._neighbours
-        else:
-            neighbours = frozenset(n.id for n in view.neighbours)
-            self._neighbour_views = view.neighbours
+            for key, senders in held_back:
+                if self._covered(neighbours, senders, lists):
+                    self.relays_skipped += 1
+                else:
+                    self.vs.forward(key)
         if not self.syncing:
             if neighbours - self._neighbours:
                 self.vs.announce(barrier_prefix(completed + 1))
@@ -247,6 +285,17 @@ class StigmergyBoard:
                     self.vs.announce(barrier_prefix(r))
                     self.vs.announce(drop_prefix(r))
         self._neighbours = neighbours
+
+    @staticmethod
+    def _covered(neighbours: frozenset[int], senders: tuple[int, ...], lists: dict[int, frozenset[int]]) -> bool:
+        """Whether every one of `neighbours` heard one of `senders` (by the senders' neighbour lists)."""
+        reached: set[int] = set(senders)
+        for s in senders:
+            ids = lists.get(s)
+            if ids is None:
+                return False
+            reached |= ids
+        return neighbours <= reached
 
     def _is_pruned(self, key: object) -> bool:
         """Whether `key` is a weights key of a round whose weights this replica forgot."""
@@ -304,7 +353,11 @@ class StigmergyBoard:
         self._sync_asked = False
         if not self.syncing:
             self._prune(completed)
-        return Outgoing(radio=tuple(codec.encode_vs(m) for m in self.vs.outgoing()))
+        messages = self.vs.outgoing()
+        radio = tuple(codec.encode_vs(m) for m in messages)
+        if self.relay == "pruned" and self._neighbours and any(type(m) is Put for m in messages):
+            radio += (codec.encode_vs(Query(NEIGHBOURS_KEY, encode_drop(self._neighbours), 1, self.robot)),)
+        return Outgoing(radio=radio)
 
     def _answer_sync(self, completed: int) -> None:
         """Re-broadcast what a rejoining neighbour needs: the newest complete round and the open one."""
@@ -571,4 +624,5 @@ class StigmergyBoard:
                 "reputation": self.reputation(completed),
                 "refused": self.refused(), "syncs_answered": self.syncs_answered,
                 "pruned_rounds": self._pruned_to, "ignored_pruned": self.ignored_pruned,
+                "relays_skipped": self.relays_skipped,
                 "stigmergy": self.vs.stats().__dict__}
