@@ -307,6 +307,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cluster", metavar="ADDRESS",
                    help="run the steps on a Dask distributed cluster (tcp://HOST:8786); the datasets and cells "
                         "must be one shared path on every worker (see README, a sweep on several machines)")
+    p.add_argument("--centralized-max-steps", type=int, default=400_000, metavar="N",
+                   help="minibatch-step budget of each centralized baseline (default 400000, which cuts the K = 60 "
+                        "cells' round-matched epochs to ~100); 0: no cap")
     p.add_argument("--cluster-timeout", type=float, default=30.0, metavar="S",
                    help="with --cluster: how long to wait for the scheduler and a first worker (default 30)")
 

@@ -77,6 +77,8 @@ class Plan:
     record: bool = True
     sets: Sequence[str] = ()
     """`learning.field=value` overrides every replay (and so the centralized baseline) runs with."""
+    centralized_max_steps: int = CENTRALIZED_MAX_STEPS
+    """The centralized baselines' budget of minibatch steps; 0: none (round-matched in full)."""
     cells: list[Cell] = field(default_factory=list)
 
     def __post_init__(self) -> None:
@@ -123,7 +125,8 @@ class Plan:
                 out.append(Step(f"{group[0].dataset}/centralized-{m} ({len(group)} cells)",
                                 [d / "centralized.json" for d in dirs],
                                 _flowfl("centralized", *map(str, dirs), "--model", m,
-                                        "--max-steps", str(CENTRALIZED_MAX_STEPS)),
+                                        *(("--max-steps", str(self.centralized_max_steps))
+                                          if self.centralized_max_steps else ())),
                                 tuple(r.label for r in replays)))
                 central = out[-1].label
                 out += [self._evaluate(c, "flowfl", (r.label, central)) for c, r in zip(group, replays, strict=True)]

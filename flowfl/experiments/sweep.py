@@ -21,7 +21,7 @@ from flowfl.config import BEHAVIORS, LEARNING_MODELS, is_plugin_path
 from flowfl.errors import ConfigError, FlowflError
 from flowfl.experiments import report
 from flowfl.experiments.executors import DaskExecutor, LocalExecutor, default_jobs
-from flowfl.experiments.plan import Plan, parse_settings
+from flowfl.experiments.plan import CENTRALIZED_MAX_STEPS, Plan, parse_settings
 from flowfl.experiments.runner import Runner
 
 log = logging.getLogger("flowfl.sweep")
@@ -30,7 +30,8 @@ log = logging.getLogger("flowfl.sweep")
 def main(name: str, out: Path | None, datasets: Path | None, behaviors: Sequence[str], robots: Sequence[int],
          settings: Sequence[tuple[float, int]], models: Sequence[str], steps: int | None, record: bool,
          report_dir: Path | None, report_only: bool = False, sets: Sequence[str] = (), jobs: int | None = None,
-         cluster: str | None = None, cluster_timeout_s: float = 30.0) -> int:
+         cluster: str | None = None, cluster_timeout_s: float = 30.0,
+         centralized_max_steps: int = CENTRALIZED_MAX_STEPS) -> int:
     """`flowfl sweep`: run (or resume) the grid, then write reports/<name>/report.md."""
     from flowfl.experiments.replay import parse_learning_sets
 
@@ -52,7 +53,9 @@ def main(name: str, out: Path | None, datasets: Path | None, behaviors: Sequence
     plan = Plan(out=(out or root / "runs" / "sweeps" / name).absolute(),
                 datasets=(datasets or root / "runs" / "datasets").absolute(),
                 behaviors=behaviors, robots=robots, settings=settings, models=models, steps=steps, record=record,
-                sets=tuple(sets))
+                sets=tuple(sets), centralized_max_steps=centralized_max_steps)
+    if centralized_max_steps < 0:
+        raise FlowflError(f"--centralized-max-steps {centralized_max_steps}: expected a budget >= 1, or 0 for none")
     if jobs is not None and jobs < 1:
         raise FlowflError(f"-j {jobs}: expected at least 1 step at once")
     plan.out.mkdir(parents=True, exist_ok=True)
@@ -81,4 +84,5 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     return main(args.name, args.out, args.datasets, args.behaviors.split(","), robots,
                 parse_settings(args.settings), args.models.split(","), args.steps,
                 not args.no_record, args.report_dir, report_only=args.report_only, sets=args.set, jobs=args.jobs,
-                cluster=args.cluster, cluster_timeout_s=args.cluster_timeout)
+                cluster=args.cluster, cluster_timeout_s=args.cluster_timeout,
+                centralized_max_steps=args.centralized_max_steps)

@@ -256,3 +256,13 @@ def test_every_step_of_the_plan_needs_only_steps_before_it(tmp_path) -> None:
     # Nothing of flocking waits for avoidance: the datasets run side by side.
     assert not [s for s in steps if s.label.startswith("flocking") and any(a.startswith("avoid") or
                                                                           "avoidance" in a for a in s.after)]
+
+
+def test_the_centralized_budget_is_the_plans_and_zero_is_none(tmp_path) -> None:
+    def central(plan: Plan) -> list[str]:
+        return next(s.cmd for s in plan.all_steps()[0] if "centralized" in s.label)
+
+    kw = dict(out=tmp_path / "c", datasets=tmp_path / "d", settings=((0.2, 20),), models=("delta",))
+    assert central(Plan(**kw))[-2:] == ["--max-steps", "400000"]
+    assert "--max-steps" not in central(Plan(**kw, centralized_max_steps=0))
+    assert central(Plan(**kw, centralized_max_steps=5))[-2:] == ["--max-steps", "5"]
