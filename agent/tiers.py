@@ -38,7 +38,8 @@ def make_board(rid: RobotId, cfg: Config, size: int, initial: np.ndarray | None 
 
         limits = run_limits(cfg, size)
         return StigmergyBoard(rid, k, lc.q_f, size, limits, aggregation_rule(lc.aggregate, lc), initial,
-                              keyring if lc.sign_entries else None, lc.compress, lc.relay)
+                              keyring if lc.sign_entries else None, lc.compress, lc.relay,
+                              lc.bundle)
     if lc.mode == "fl":
         from flowfl.learning.server_board import ServerBoard
 

@@ -204,6 +204,11 @@ class LearningSection:
     before it merges the entry (`flowfl.wire.signing`; the keys come with the run's credentials, so
     this needs [zenoh] auth); fl: every update a robot sends the server carries its signature, checked
     by the server before it accepts the update; false: unsigned (the writer field is a claim)."""
+    bundle: bool = True
+    """flowfl: the Puts of barrier marks and drop entries a robot sends in one step (its periodic
+    re-broadcast of the recent ready lists, above all) go out in one radio payload; each is taken
+    in as if it had come alone, so the rounds are the same as with false (one payload each, as
+    before), with far fewer packets."""
     relay: str = "flood"
     """flowfl: how a robot passes on a learner's weights it has just taken in. flood (the paper's
     virtual stigmergy): it re-broadcasts every new entry. pruned: it sends its neighbour list

@@ -55,7 +55,7 @@ missing a learner's weights of a recent round, or behind on a round, asks for th
 Pruned relay (`[learning] relay = "pruned"`; the default "flood" re-broadcasts every new entry, as
 the paper's virtual stigmergy does). A learner's weights are most of what the flood carries, and
 in a dense swarm most of their re-broadcasts reach only robots that already heard them. A robot
-that broadcasts anything adds its neighbour list (`NEIGHBOURS_KEY`, from its view of that step);
+that broadcasts weights adds its neighbour list (`NEIGHBOURS_KEY`, from its view of that step);
 a robot that takes in new weights re-broadcasts them only if one of its own neighbours was a
 neighbour of none of the robots it heard them from this step (self-pruning of a broadcast: the
 sender's neighbours heard the sender). Lists are keyed by the radio's sender, not by a claimed id.
@@ -110,7 +110,7 @@ from flowfl.learning.robust import round_updates, treatment
 from flowfl.learning.scheduling import Outgoing, Update, digest
 from flowfl.learning.stigmergy import Entry, Put, Query, Stigmergy
 from flowfl.wire import codec
-from flowfl.wire.messages import Heard, RobotId, Step, View
+from flowfl.wire.messages import Bundle, Heard, RobotId, Step, View
 from flowfl.wire.signing import Keyring
 
 log = logging.getLogger("flowfl.learning")
@@ -127,6 +127,7 @@ SYNC_KEY = "sync"
 #: `Query` no replica stores: the receivers read it).
 NEIGHBOURS_KEY = "nbrs"
 RELAYS = ("flood", "pruned")
+WEIGHTS_PREFIX = weights_prefix(1).split("/")[0] + "/"
 #: Complete rounds whose weights a replica keeps (the bounded replica, module docstring); more
 #: than RECENT_ROUNDS plus the rounds a neighbour may lag behind, or repair would miss them.
 KEEP_ROUNDS = 20
@@ -145,7 +146,8 @@ class StigmergyBoard:
 
     def __init__(self, robot: RobotId, k: int, q_f: float, size: int, limits: Limits | None = None,
                  rule: AggregationRule = fedavg_rule, initial: np.ndarray | None = None,
-                 keyring: Keyring | None = None, compress: str = "none", relay: str = "flood") -> None:
+                 keyring: Keyring | None = None, compress: str = "none", relay: str = "flood",
+                 bundle: bool = True) -> None:
         if keyring is not None and (keyring.robot != robot or len(keyring.public) != k):
             raise ValueError(f"robot {robot} of {k} was given the keyring of robot {keyring.robot} "
                              f"of {len(keyring.public)}")
@@ -162,6 +164,8 @@ class StigmergyBoard:
         """`[learning] relay`: flood (re-broadcast every new entry) or pruned (not the weights every
         neighbour already heard; module docstring)."""
         self.relays_skipped = 0
+        self.bundle = bundle
+        """`[learning] bundle`: a step's barrier marks and drops go out in one payload."""
         self.initial = initial
         """The common initial weights: round 1's base model for the rule (None: not known)."""
         self.k = k
@@ -246,14 +250,28 @@ class StigmergyBoard:
                     continue  # the same entry in two groups (a forged view): receiving it again is a no-op
                 seen.add(payload)
                 held = known.get(payload)
-                if held is not None and self.vs.receive_known(*held):
-                    continue  # flooded again: an entry this replica holds, already checked
+                if held is not None:
+                    if type(held[0]) is str:
+                        if self.vs.receive_known(*held):
+                            continue  # flooded again: an entry this replica holds, already checked
+                    elif all(self.vs.peek(k) == e for k, e in held):
+                        for k, e in held:  # a bundle of entries all held: each taken again, a no-op
+                            self.vs.receive_known(k, e)
+                        continue
                 try:
                     msg = self.decode(payload)
                 except MessageError as exc:
                     self.malformed += 1
                     log.warning("dropped a malformed stigmergy payload heard from robot(s) %s: %s",
                                 ", ".join(map(str, h.senders)), exc)
+                    continue
+                if type(msg) is Bundle:
+                    for put in msg.puts:  # each as if it had come alone
+                        if self._pruned_to and self._is_pruned(put.key):
+                            self.ignored_pruned += 1
+                        else:
+                            self.vs.receive(put)
+                    self._remember_bundle(payload, msg)
                     continue
                 if type(msg) is Query and msg.key == SYNC_KEY:
                     self._sync_asked = True
@@ -341,6 +359,33 @@ class StigmergyBoard:
             del self._known[oldest]
             self._known_bytes -= len(oldest)
 
+    def _remember_bundle(self, payload: bytes, msg: Bundle) -> None:
+        """Remember a received `Bundle` whose every entry the replica now holds (as `_remember`)."""
+        if payload in self._known:
+            return
+        pairs = []
+        for put in msg.puts:
+            held = self.vs.peek(put.key)
+            if held is None or held != put.entry:
+                return
+            pairs.append((put.key, held))
+        self._known[payload] = tuple(pairs)
+        self._known_bytes += len(payload)
+        while self._known_bytes > KNOWN_BYTES:
+            oldest = next(iter(self._known))
+            del self._known[oldest]
+            self._known_bytes -= len(oldest)
+
+    def _encode(self, messages: list) -> tuple[bytes, ...]:
+        """The radio payloads of this step's messages: with `bundle`, the Puts of barrier marks
+        and drops (two or more) in one `Bundle`, the rest one payload each (module docstring)."""
+        if self.bundle:
+            small = [m for m in messages if type(m) is Put and not m.key.startswith(WEIGHTS_PREFIX)]
+            if len(small) >= 2:
+                rest = [m for m in messages if not (type(m) is Put and not m.key.startswith(WEIGHTS_PREFIX))]
+                return (codec.encode_bundle(small), *(codec.encode_vs(m) for m in rest))
+        return tuple(codec.encode_vs(m) for m in messages)
+
     def outgoing(self, step: Step, completed: int) -> Outgoing:
         if self.syncing:
             if step % QUERY_PERIOD == 0:
@@ -354,8 +399,9 @@ class StigmergyBoard:
         if not self.syncing:
             self._prune(completed)
         messages = self.vs.outgoing()
-        radio = tuple(codec.encode_vs(m) for m in messages)
-        if self.relay == "pruned" and self._neighbours and any(type(m) is Put for m in messages):
+        radio = self._encode(messages)
+        if self.relay == "pruned" and self._neighbours and any(
+                type(m) is Put and m.key.startswith(WEIGHTS_PREFIX) for m in messages):
             radio += (codec.encode_vs(Query(NEIGHBOURS_KEY, encode_drop(self._neighbours), 1, self.robot)),)
         return Outgoing(radio=radio)
 

@@ -21,6 +21,7 @@ from flowfl.wire.messages import (
     N_PROXIMITY,
     OBSERVER,
     Addressed,
+    Bundle,
     Command,
     FlDone,
     FlReady,
@@ -473,9 +474,47 @@ def encode_vs(msg) -> bytes:
     return _pack(fields)
 
 
+#: Most `Put`s one `Bundle` payload may carry.
+MAX_BUNDLE = 4096
+
+
+def encode_bundle(puts) -> bytes:
+    """Several Puts as one payload: [vs, "b", [[key, value, ts, writer(, sig)], ...]]."""
+    items = []
+    for m in puts:
+        item = [m.key, m.value, m.timestamp, m.writer]
+        if m.sig:
+            item.append(m.sig)
+        items.append(item)
+    return _pack([TAG_VS, "b", items])
+
+
+def _decode_bundle(o: list) -> Bundle:
+    items = _list(o[2], "vs bundle")
+    if not 1 <= len(items) <= MAX_BUNDLE:
+        raise MessageError(f"vs bundle: expected 1 to {MAX_BUNDLE} puts, got {len(items)}")
+    puts = []
+    for item in items:
+        if not isinstance(item, list) or len(item) not in (4, 5):
+            raise MessageError(f"vs bundle: expected puts of 4 or 5 fields, got {item!r:.60}")
+        key = item[0]
+        if not isinstance(key, str) or not key:
+            raise MessageError("vs bundle key: expected a non-empty string")
+        ts = _int(item[2], "vs bundle timestamp", 1)
+        sig = b""
+        if len(item) == 5:
+            sig = _bytes(item[4], "vs bundle sig")
+            if not sig:
+                raise MessageError("vs bundle sig: a signature element is not empty")
+        puts.append(Put(key, _bytes(item[1], "vs bundle value"), ts, _int(item[3], "vs bundle writer"), sig))
+    return Bundle(tuple(puts))
+
+
 def decode_vs(data: bytes):
-    """Decode a stigmergy payload into a Put or Query (the replica validates the rest)."""
+    """Decode a stigmergy payload into a Put, Query or Bundle (the replica validates the rest)."""
     o = _unpack(data, TAG_VS)
+    if isinstance(o, list) and len(o) == 3 and o[1] == "b":
+        return _decode_bundle(o)
     if not isinstance(o, list) or len(o) not in (6, 7):
         raise MessageError(f"vs: expected a list of 6 or 7, got {o!r:.60}")
     kind, key, value = o[1], o[2], o[3]

@@ -341,6 +341,17 @@ StigmergyMessage = Put | Query
 """What replicas broadcast to each other (`flowfl.learning.stigmergy`)."""
 
 
+@dataclass(frozen=True)
+class Bundle:
+    """Several `Put`s of small entries (barrier marks, drops) in one radio payload, in key order.
+
+    A receiver takes each in as if it had come alone (`flowfl.learning.stigmergy_board`); one
+    payload instead of many is what a robot's periodic re-broadcast of its recent ready lists
+    costs the radio."""
+
+    puts: tuple[Put, ...]
+
+
 # ---------------------------------------------------------------- FL with a server (mode fl)
 
 

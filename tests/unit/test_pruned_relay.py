@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from flowfl.learning.barrier import encode_drop, weights_key
+from flowfl.learning.barrier import READY, barrier_key, encode_drop, weights_key
 from flowfl.learning.scheduling import Update
 from flowfl.learning.stigmergy_board import NEIGHBOURS_KEY, StigmergyBoard
 from flowfl.wire import codec
@@ -73,6 +73,8 @@ def test_a_broadcast_carries_the_neighbour_list_of_its_view():
     msgs = [codec.decode_vs(p) for p in b.outgoing(4, 0).radio]
     lists = [m for m in msgs if isinstance(m, Query) and m.key == NEIGHBOURS_KEY]
     assert len(lists) == 1 and lists[0].value == b"1,3"
+    b.vs.put(barrier_key(2, 2), READY)  # a step without weights: no list
+    assert not [m for m in map(codec.decode_vs, b.outgoing(5, 0).radio) if isinstance(m, Query)]
 
 
 class _Pruned(Swarm):
