@@ -194,6 +194,8 @@ class Barrier:
         self._ready: dict[int, tuple[str, int, frozenset[RobotId]]] = {}
         # (`layout` stamp, known rounds ascending at that stamp)
         self._known: tuple[int, tuple[int, ...]] = (-1, ())
+        self._parsed: dict[str, int | None] = {}
+        """Barrier parent -> its round (None: not a round's), parsed once."""
 
     @property
     def robot(self) -> RobotId:
@@ -257,10 +259,14 @@ class Barrier:
         layout = self.stigmergy.layout()
         if self._known[0] != layout:
             out = []
+            parsed_of = self._parsed
             for parent in self.stigmergy.parents(f"{BARRIER}/"):
-                parsed = parse_barrier_key(parent + "0")
-                if parsed is not None:
-                    out.append(parsed[0])
+                r = parsed_of.get(parent, -1)
+                if r == -1:  # a parent seen for the first time: parse it once
+                    parsed = parse_barrier_key(parent + "0")
+                    parsed_of[parent] = r = parsed[0] if parsed is not None else None
+                if r is not None:
+                    out.append(r)
             self._known = (layout, tuple(sorted(out)))
         return self._known[1]
 

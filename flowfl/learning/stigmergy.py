@@ -35,7 +35,7 @@ is stored or dropped, and against `layout()`, which moves whenever a parent appe
 
 from __future__ import annotations
 
-from bisect import bisect_left
+from bisect import bisect_left, insort
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 
@@ -185,12 +185,11 @@ class Stigmergy:
         # O(keys under it), not O(all keys) — a replica holds thousands after a long run.
         self._by_parent: dict[str, set[str]] = {}
         # Change stamps (one counter for the replica): the last change under each parent, and
-        # the last time a parent appeared or vanished; `_sorted_parents` is valid at `_layout`.
+        # the last time a parent appeared or vanished; `_sorted_parents` holds them in order.
         self._stamp = 0
         self._changed: dict[str, int] = {}
         self._layout = 0
         self._sorted_parents: list[str] = []
-        self._sorted_at = 0
         for key, entry in (entries or {}).items():
             self._store(key, entry)
         self._queue: dict[str, Message] = {}
@@ -354,10 +353,7 @@ class Stigmergy:
         return [k for k in self._entries if k.startswith(prefix)]
 
     def _parents_sorted(self) -> list[str]:
-        if self._sorted_at != self._layout:
-            self._sorted_parents = sorted(self._by_parent)
-            self._sorted_at = self._layout
-        return self._sorted_parents
+        return self._sorted_parents  # kept sorted as parents appear and vanish
 
     def _store(self, key: str, entry: Entry) -> None:
         parent = _parent(key)
@@ -367,6 +363,7 @@ class Stigmergy:
             if siblings is None:
                 self._by_parent[parent] = siblings = set()
                 self._layout = self._stamp
+                insort(self._sorted_parents, parent)
             siblings.add(key)
         self._entries[key] = entry
         self._changed[parent] = self._stamp
@@ -378,7 +375,13 @@ class Stigmergy:
         sends it again. Return the number of entries dropped.
         """
         dropped = [k for k in self._entries if predicate(k)]
-        for key in dropped:
+        self._drop(dropped)
+        for key in [k for k in self._queue if predicate(k)]:
+            del self._queue[key]
+        return len(dropped)
+
+    def _drop(self, keys: Iterable[str]) -> None:
+        for key in keys:
             del self._entries[key]
             parent = _parent(key)
             siblings = self._by_parent[parent]
@@ -389,14 +392,22 @@ class Stigmergy:
                 del self._by_parent[parent]
                 del self._changed[parent]  # `changed` answers 0 for it, as before it existed
                 self._layout = self._stamp
-        for key in [k for k in self._queue if predicate(k)]:
-            del self._queue[key]
-        return len(dropped)
+                ordered = self._sorted_parents
+                del ordered[bisect_left(ordered, parent)]
 
     def prune(self, prefixes: str | Iterable[str]) -> int:
-        """Forget, locally, every key starting with one of `prefixes`; return how many."""
+        """Forget, locally, every key starting with one of `prefixes`; return how many.
+
+        Prefixes that end with "/" are found through the parent index (the keys under the
+        parents that start with them), not by a look at every key."""
         starts = (prefixes,) if isinstance(prefixes, str) else tuple(prefixes)
-        return self.forget(lambda key: key.startswith(starts))
+        if not all(p.endswith("/") for p in starts):
+            return self.forget(lambda key: key.startswith(starts))
+        dropped = list(dict.fromkeys(k for p in starts for k in self._keys(p)))
+        self._drop(dropped)
+        for key in [k for k in self._queue if k.startswith(starts)]:
+            del self._queue[key]
+        return len(dropped)
 
     def stats(self) -> StigmergyStats:
         """Return a frozen snapshot of the counters."""

@@ -317,7 +317,9 @@ class StigmergyBoard:
 
     def _is_pruned(self, key: object) -> bool:
         """Whether `key` is a weights key of a round whose weights this replica forgot."""
-        parsed = parse_weights_key(key) if isinstance(key, str) else None
+        if not isinstance(key, str) or not key.startswith(WEIGHTS_PREFIX):
+            return False
+        parsed = parse_weights_key(key)
         return parsed is not None and parsed[0] <= self._pruned_to
 
     def _prune(self, completed: int) -> None:
@@ -336,10 +338,8 @@ class StigmergyBoard:
             self._models.pop(r, None)
             self.vs.prune(weights_prefix(r))
             self._pruned_to = r  # round r + 1's base is now the newest pruned model
-        if self._known:  # payloads of the pruned entries are of no more use
-            kept = {p: h for p, h in self._known.items() if not self._is_pruned(h[0])}
-            self._known_bytes = sum(len(p) for p in kept)
-            self._known = kept
+        # Payloads of the pruned entries stay in `_known` until they age out: heard again, they
+        # are no longer held, so they are decoded and ignored as pruned, as if never remembered.
 
     def far_behind(self, completed: int) -> bool:
         """Whether this replica knows of a round more than `KEEP_ROUNDS` after `completed` (then it rejoins)."""
@@ -366,7 +366,7 @@ class StigmergyBoard:
         pairs = []
         for put in msg.puts:
             held = self.vs.peek(put.key)
-            if held is None or held != put.entry:
+            if held is None or held.timestamp != put.timestamp or held.writer != put.writer or held.value != put.value:
                 return
             pairs.append((put.key, held))
         self._known[payload] = tuple(pairs)
