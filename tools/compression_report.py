@@ -100,6 +100,7 @@ def main() -> int:
     ap.add_argument("--model", default="delta")
     ap.add_argument("-j", "--jobs", type=int, default=default_jobs())
     ap.add_argument("--report-dir", type=Path, default=Path("reports/compression"))
+    ap.add_argument("--also-made-by", default="", help="the earlier invocations whose cells the report holds too")
     args = ap.parse_args()
     q, n = args.setting.split(":")
     datasets, out = args.datasets.absolute(), args.out.absolute()
@@ -111,10 +112,14 @@ def main() -> int:
     runner = Runner(plan, executor=LocalExecutor(args.jobs))
     runner.steps = lambda: steps  # type: ignore[method-assign]
     code = runner.run()
-    rows = [row(cell_dir(out, nm, m, s), nm, m, s) for nm in names for m in modes for s in SCHEMES
+    # Every cell under OUT that is done, whichever invocation made it (one per dataset is fine).
+    done = sorted(p.name for p in out.iterdir() if p.is_dir() and p.name != "logs") if out.is_dir() else []
+    rows = [row(cell_dir(out, nm, m, s), nm, m, s) for nm in done for m in ("flowfl", "fl") for s in SCHEMES
             if (cell_dir(out, nm, m, s) / "eval" / "eval.json").exists()]
+    for nm in done:
+        skipped = [x for x in skipped if x != nm]
     args.report_dir.mkdir(parents=True, exist_ok=True)
-    command = "python -m tools.compression_report " + " ".join(sys.argv[1:])
+    command = "; ".join(filter(None, [args.also_made_by, "python -m tools.compression_report " + " ".join(sys.argv[1:])]))
     (args.report_dir / "report.md").write_text(render(rows, command.strip(), args.setting.replace(":", ", "),
                                                       args.model, skipped))
     (args.report_dir / "results.json").write_text(json.dumps({"command": command.strip(), "rows": rows}, indent=1))
