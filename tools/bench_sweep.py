@@ -24,6 +24,8 @@ import sys
 import time
 from pathlib import Path
 
+from flowfl import jsonio
+
 SAME = ("final_model.npz", "rounds.csv", "centralized_model.npz", "eval/eval.json", "eval/predictions.npz")
 #: Fields of eval.json that say where a cell lies, not what it holds.
 WHERE = ("wall_s", "run_dir", "test_run_dir")
@@ -42,7 +44,7 @@ def digests(cells: Path) -> dict[str, str]:
             doc = json.loads(data)
             for key in WHERE:
                 doc.pop(key, None)
-            data = json.dumps(doc, sort_keys=True).encode()
+            data = jsonio.dumps(dict(sorted(doc.items())), indent=None).encode()
         out[str(rel)] = hashlib.sha256(data).hexdigest()[:16]
     return out
 

@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from flowfl import jsonio
 from flowfl.experiments.executors import LocalExecutor, default_jobs
 from flowfl.experiments.plan import Plan, Step
 from flowfl.experiments.runner import Runner
@@ -84,7 +85,11 @@ def render(rows: list[dict], command: str, setting: str, model: str, skipped: li
         out.append(f"| {r['dataset']} | {r['mode']} | {r['compress']} | {r['rounds']} | {r['update_bytes']:,} | "
                    f"{r['sent_per_round'] / 1024:,.1f} | {r['sent_per_round'] / ref['sent_per_round']:.2f}x | "
                    f"{r['ade']:.4f} | {100 * (r['ade'] / ref['ade'] - 1):+.1f}% | {r['fde']:.4f} | "
-                   f"{r['cv_ade']:.4f} | {r['line_ade']:.4f} | {r['agreed']} |")
+                   f"{r['cv_ade']:.4f} | {r['line_ade']:.4f} | {r['agreed'] if r['mode'] == 'flowfl' else 'server'} |")
+    out += ["", "*agreed*: every Flow-FL replica ended on one model (in FL the server's model is the final one). "
+            "One replay per cell: where a compressed cell does better than the uncompressed one (FL int8 on "
+            "avoidance-15, for one), the difference is the training's own path, not the compression, and "
+            "differences of that size either way are not a cost of the scheme."]
     if skipped:
         out += ["", "Not run (no recorded dataset): " + ", ".join(skipped) + "."]
     return "\n".join(out) + "\n"
@@ -122,7 +127,7 @@ def main() -> int:
     command = "; ".join(filter(None, [args.also_made_by, "python -m tools.compression_report " + " ".join(sys.argv[1:])]))
     (args.report_dir / "report.md").write_text(render(rows, command.strip(), args.setting.replace(":", ", "),
                                                       args.model, skipped))
-    (args.report_dir / "results.json").write_text(json.dumps({"command": command.strip(), "rows": rows}, indent=1))
+    jsonio.write(args.report_dir / "results.json", {"command": command.strip(), "rows": rows})
     print(f"compression: {len(rows)} cells; {args.report_dir / 'report.md'}")
     return code
 
