@@ -143,6 +143,8 @@ class _Task:
     def __init__(self, future, client) -> None:
         self.future = future
         self.client = client
+        self.error = "(no output)"
+        """Why the task failed without an exit code of its step (a lost worker or scheduler)."""
 
     def poll(self) -> int | None:
         if not self.future.done():

@@ -75,7 +75,7 @@ class Runner:
         r.status_file.unlink(missing_ok=True)
         if code != 0 or not _fresh(r.step.done):
             tail = (r.logfile.read_text(errors="replace").strip().splitlines()[-1:] if r.logfile.exists() else []) \
-                or [getattr(r.handle, "error", "(no output)")]
+                or [getattr(r.handle, "error", "(no output)")]  # a Dask task says why it failed
             self.failed.append(f"{r.step.label}: exit {code}: {tail[0]} (log: {r.logfile})")
             line = f"sweep: FAILED {r.step.label}: {tail[0]}"
             if self.tty:  # over the live line, which the next look draws again below

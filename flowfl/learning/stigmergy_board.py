@@ -89,6 +89,7 @@ import numpy as np
 
 from flowfl.errors import MessageError
 from flowfl.learning.barrier import (
+    WEIGHTS,
     Barrier,
     barrier_key,
     barrier_prefix,
@@ -127,7 +128,7 @@ SYNC_KEY = "sync"
 #: `Query` no replica stores: the receivers read it).
 NEIGHBOURS_KEY = "nbrs"
 RELAYS = ("flood", "pruned")
-WEIGHTS_PREFIX = weights_prefix(1).split("/")[0] + "/"
+WEIGHTS_PREFIX = f"{WEIGHTS}/"
 #: Complete rounds whose weights a replica keeps (the bounded replica, module docstring); more
 #: than RECENT_ROUNDS plus the rounds a neighbour may lag behind, or repair would miss them.
 KEEP_ROUNDS = 20

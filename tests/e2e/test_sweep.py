@@ -27,15 +27,26 @@ def strict_json(text: str):
     return json.loads(text, parse_constant=refuse)
 
 
-def test_sweep_runs_every_mode_resumes_and_reports(run_factory, tmp_path):
+def tiny_dataset(run_factory, tmp_path):
+    """Record CONFIG live and return a datasets directory holding it as avoidance-6."""
     live = run_factory(CONFIG, "rec")
     live.check(300)
     datasets = tmp_path / "datasets"
     datasets.mkdir()
     (datasets / "avoidance-6").symlink_to(live.out)
-    args = flowfl("sweep", "--name", "tiny", "--robots", "6", "--settings", "0.5:6", "--models", "paper",
-                  "--datasets", str(datasets), "--out", str(tmp_path / "cells"),
-                  "--report-dir", str(tmp_path / "reports"), "--no-record", "--set", "learning.lr_decay_rounds=3")
+    return datasets
+
+
+def tiny_sweep(datasets, cells, reports, *extra: str) -> list[str]:
+    """The command of the one-setting, one-model sweep of the tiny dataset (`extra` appended)."""
+    return flowfl("sweep", "--name", "tiny", "--robots", "6", "--settings", "0.5:6", "--models", "paper",
+                  "--datasets", str(datasets), "--out", str(cells), "--report-dir", str(reports), "--no-record",
+                  "--set", "learning.lr_decay_rounds=3", *extra)
+
+
+def test_sweep_runs_every_mode_resumes_and_reports(run_factory, tmp_path):
+    datasets = tiny_dataset(run_factory, tmp_path)
+    args = tiny_sweep(datasets, tmp_path / "cells", tmp_path / "reports")
     p = subprocess.run(args, capture_output=True, text=True, timeout=600)
     assert p.returncode == 0, p.stderr[-3000:]
     assert "5 steps run, 0 already done, 0 failed" in p.stderr

@@ -5,8 +5,6 @@ a scheduler that is not there is a clear error."""
 
 from __future__ import annotations
 
-import hashlib
-import json
 import os
 import signal
 import subprocess
@@ -16,31 +14,11 @@ import time
 import pytest
 
 from flowfl.wire.transport import free_port
-from tests.e2e.test_sweep import CONFIG
+from tests.e2e.test_sweep import tiny_dataset, tiny_sweep
 from tests.helpers import flowfl
+from tools.bench_sweep import digests
 
 pytest.importorskip("distributed")
-
-#: Files of a cell that depend on nothing but the dataset and the settings (replay.json and
-#: centralized.json also hold wall times).
-SAME = ("final_model.npz", "rounds.csv", "centralized_model.npz", "eval/eval.json", "eval/predictions.npz")
-
-
-def digests(cells) -> dict[str, str]:
-    out = {}
-    for cell in sorted(p for p in cells.iterdir() if p.is_dir()):
-        for name in SAME:
-            path = cell / name
-            if path.exists():
-                data = path.read_bytes()
-                if name.endswith(".json"):
-                    doc = json.loads(data)
-                    for key in ("wall_s", "run_dir", "test_run_dir"):  # where and how long, not what
-                        doc.pop(key, None)
-                    data = json.dumps(doc, sort_keys=True).encode()
-                out[f"{cell.name}/{name}"] = hashlib.sha256(data).hexdigest()[:16]
-    return out
-
 
 def children(pid: int) -> list[int]:
     """The child processes of `pid`, started by any of its threads."""
@@ -63,17 +41,10 @@ def cmdline(pid: int) -> str:
 
 
 def test_a_sweep_on_a_dask_cluster_equals_one_at_a_time_despite_a_killed_worker(run_factory, tmp_path):
-    live = run_factory(CONFIG, "rec")
-    live.check(300)
-    datasets = tmp_path / "datasets"
-    datasets.mkdir()
-    (datasets / "avoidance-6").symlink_to(live.out)
+    datasets = tiny_dataset(run_factory, tmp_path)
 
     def sweep(cells: str, *extra: str) -> subprocess.Popen:
-        return subprocess.Popen(flowfl("sweep", "--name", "tiny", "--robots", "6", "--settings", "0.5:6", "--models",
-                                       "paper", "--datasets", str(datasets), "--out", str(tmp_path / cells),
-                                       "--report-dir", str(tmp_path / "reports"), "--no-record",
-                                       "--set", "learning.lr_decay_rounds=3", *extra),
+        return subprocess.Popen(tiny_sweep(datasets, tmp_path / cells, tmp_path / "reports", *extra),
                                 stderr=subprocess.PIPE, text=True)
 
     one = sweep("one", "-j", "1")
@@ -123,7 +94,7 @@ def test_a_sweep_on_a_dask_cluster_equals_one_at_a_time_despite_a_killed_worker(
                 proc.wait(timeout=20)
             except subprocess.TimeoutExpired:
                 proc.kill()
-    a, b = digests(tmp_path / "one" / "avoidance-6"), digests(tmp_path / "cluster" / "avoidance-6")
+    a, b = digests(tmp_path / "one"), digests(tmp_path / "cluster")  # the benchmark's comparison
     assert len(a) == 9 and a == b, (a, b)
     print(f"\ncluster sweep: worker pid {killed[0]} killed while it ran replay pid {killed[1]}; "
           f"{len(a)} cell files identical to the one-at-a-time sweep")
