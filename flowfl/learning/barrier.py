@@ -24,6 +24,7 @@ changes, and the ready list is then recomputed from that round's keys only.
 
 from __future__ import annotations
 
+import functools
 from decimal import ROUND_HALF_UP, Decimal
 
 from flowfl.learning.stigmergy import Stigmergy
@@ -70,38 +71,56 @@ def _check(round: int, robot: RobotId | None = None) -> None:
         raise ValueError(f"robot ids are ints >= 0, got {robot!r}")
 
 
+@functools.lru_cache(maxsize=1 << 14)
+def _key(kind: str, round: int, robot: RobotId | None) -> str:
+    """A key (or, robot None, a prefix) of checked plain ints, made once: keys are made at every step."""
+    return f"{kind}/{round}/" if robot is None else f"{kind}/{round}/{robot}"
+
+
 def barrier_prefix(round: int) -> str:
     """Return the prefix of the barrier keys of `round`."""
+    if type(round) is int and round >= 1:
+        return _key(BARRIER, round, None)
     _check(round)
     return f"{BARRIER}/{round}/"
 
 
 def barrier_key(round: int, robot: RobotId) -> str:
     """Return the key `robot` writes to mark itself ready for `round`."""
+    if type(round) is int and type(robot) is int and round >= 1 and robot >= 0:
+        return _key(BARRIER, round, robot)
     _check(round, robot)
     return f"{BARRIER}/{round}/{robot}"
 
 
 def weights_prefix(round: int) -> str:
     """Return the prefix of the weight keys learners write at the end of `round`."""
+    if type(round) is int and round >= 1:
+        return _key(WEIGHTS, round, None)
     _check(round)
     return f"{WEIGHTS}/{round}/"
 
 
 def weights_key(round: int, robot: RobotId) -> str:
     """Return the key under which learner `robot` shares its weights of `round`."""
+    if type(round) is int and type(robot) is int and round >= 1 and robot >= 0:
+        return _key(WEIGHTS, round, robot)
     _check(round, robot)
     return f"{WEIGHTS}/{round}/{robot}"
 
 
 def drop_prefix(round: int) -> str:
     """Return the prefix of the drop keys of `round` (learners given up on, `flowfl.learning.stigmergy_board`)."""
+    if type(round) is int and round >= 1:
+        return _key(DROP, round, None)
     _check(round)
     return f"{DROP}/{round}/"
 
 
 def drop_key(round: int, robot: RobotId) -> str:
     """Return the key under which `robot` lists the learners of `round` it gave up waiting for."""
+    if type(round) is int and type(robot) is int and round >= 1 and robot >= 0:
+        return _key(DROP, round, robot)
     _check(round, robot)
     return f"{DROP}/{round}/{robot}"
 
@@ -135,13 +154,25 @@ def _parse_natural(text: str) -> int | None:
 
 
 def _parse(key: str, kind: str) -> tuple[int, RobotId] | None:
-    parts = key.split("/") if isinstance(key, str) else []
-    if len(parts) != 3 or parts[0] != kind:
+    if not isinstance(key, str):
+        return None
+    parsed = _split(key)
+    if parsed is None or parsed[0] != kind:
+        return None
+    return parsed[1]
+
+
+@functools.lru_cache(maxsize=1 << 14)
+def _split(key: str) -> tuple[str, tuple[int, RobotId]] | None:
+    """(kind, (round, robot)) of a key "kind/round/robot", or None; parsed once per key (a
+    replica parses the keys it holds and hears at every step)."""
+    parts = key.split("/")
+    if len(parts) != 3:
         return None
     round, robot = _parse_natural(parts[1]), _parse_natural(parts[2])
     if round is None or robot is None or round < 1:
         return None
-    return round, robot
+    return parts[0], (round, robot)
 
 
 def parse_barrier_key(key: str) -> tuple[int, RobotId] | None:

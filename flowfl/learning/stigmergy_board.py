@@ -88,6 +88,7 @@ from collections.abc import Callable
 import numpy as np
 
 from flowfl.errors import MessageError
+from flowfl.learning import shared
 from flowfl.learning.barrier import (
     WEIGHTS,
     Barrier,
@@ -437,8 +438,10 @@ class StigmergyBoard:
         cached = self._judged.get(r)
         if cached is not None and cached[0] == stamp and cached[1] is base:
             return cached[2]
-        ups = {j: (u.weights, u.n_samples) for j, u in self.updates(r).items()}
-        verdicts = judge(ups, base, treatment(self.rule, round_updates(ups), base))
+        ups = {j: (u.weights, u.n_samples) for j, u in sorted(self.updates(r).items())}
+        verdicts = shared.VERDICTS.get(
+            (shared.rule_key(self.rule), tuple((j, n) for j, (_, n) in ups.items())),
+            (base, *(w for w, _ in ups.values())), lambda: judge(ups, base, treatment(self.rule, round_updates(ups), base)))
         self._judged[r] = (stamp, base, verdicts)
         return verdicts
 
@@ -630,8 +633,10 @@ class StigmergyBoard:
         cached = self._models.get(r)
         if cached is not None and cached[0] == stamp and cached[1] is base:
             return cached[2]
-        ups = {j: u for j, u in self.updates(r).items() if u.n_samples != 0}  # 0: an abstention
-        res = aggregate({j: (u.weights, u.n_samples) for j, u in ups.items()}, self.size, rule=self.rule, base=base)
+        ups = {j: (u.weights, u.n_samples) for j, u in sorted(self.updates(r).items()) if u.n_samples != 0}  # 0: an abstention
+        res = shared.AGGREGATES.get(
+            (shared.rule_key(self.rule), self.size, tuple((j, n) for j, (_, n) in ups.items())),
+            (base, *(w for w, _ in ups.values())), lambda: _read_only(aggregate(ups, self.size, rule=self.rule, base=base)))
         for j, reason in res.rejected.items():
             self._reject(f"update of robot {j} in round {r}: {reason}")
         self._models[r] = (stamp, base, res.weights)
@@ -673,3 +678,10 @@ class StigmergyBoard:
                 "pruned_rounds": self._pruned_to, "ignored_pruned": self.ignored_pruned,
                 "relays_skipped": self.relays_skipped,
                 "stigmergy": self.vs.stats().__dict__}
+
+
+def _read_only(res):
+    """An aggregate shared by the replicas of a process (`flowfl.learning.shared`): its model read-only."""
+    if res.weights is not None:
+        res.weights.flags.writeable = False
+    return res

@@ -7,6 +7,7 @@ raises `MessageError` (and only that) for anything it cannot turn into a valid `
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import Any
 
@@ -550,8 +551,29 @@ def encode_update(n_samples: int, val_loss: float, weights: np.ndarray, scheme: 
     return _pack([TAG_UPDATE, int(n_samples), float(val_loss), encode_weights(weights, scheme)])
 
 
+#: Decoded updates kept by `decode_update` (per process; a robot holds a few rounds of them).
+UPDATE_CACHE = 256
+
+
 def decode_update(data: bytes) -> tuple[int, float, np.ndarray]:
-    """(n_samples, val_loss, flat float32 weights). Values (NaN, size) are the aggregator's to check."""
+    """(n_samples, val_loss, flat float32 weights). Values (NaN, size) are the aggregator's to check.
+
+    The weights are read-only. The last `UPDATE_CACHE` payloads decoded are kept: a replica reads
+    an update when it checks it and again for each aggregate and judgement of its round, and the
+    robots of a one-process replay all decode the same payloads; decoding is a pure function of the
+    bytes, so the cached answer is the one a fresh decode gives.
+    """
+    if type(data) is bytes:
+        return _decode_update_cached(data)
+    return _decode_update(data)
+
+
+@functools.lru_cache(maxsize=UPDATE_CACHE)
+def _decode_update_cached(data: bytes) -> tuple[int, float, np.ndarray]:
+    return _decode_update(data)  # a MessageError is raised again at every call: errors are not cached
+
+
+def _decode_update(data: bytes) -> tuple[int, float, np.ndarray]:
     o = _unpack(data, TAG_UPDATE)
     _list(o, "update", 4)
     n = o[1]
@@ -560,7 +582,9 @@ def decode_update(data: bytes) -> tuple[int, float, np.ndarray]:
     loss = o[2]
     if isinstance(loss, bool) or not isinstance(loss, (int, float)):
         raise MessageError(f"update.val_loss: expected a number, got {loss!r}")
-    return n, float(loss), decode_weights(o[3], "update.weights")
+    weights = decode_weights(o[3], "update.weights")
+    weights.flags.writeable = False
+    return n, float(loss), weights
 
 
 # ---------------------------------------------------------------- Viewer frame (world -> viewer feed)
