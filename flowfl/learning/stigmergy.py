@@ -293,6 +293,15 @@ class Stigmergy:
         self._received += 1
         return True
 
+    def receive_same(self, key: str, value: bytes, timestamp: int, writer: RobotId) -> bool:
+        """`receive_known` for the fields of a decoded `Put` (the codec checked their types),
+        without making its `Entry`: a bundle re-broadcast brings a dozen entries mostly held."""
+        local = self._entries.get(key)
+        if local is None or local.timestamp != timestamp or local.writer != writer or local.value != value:
+            return False
+        self._received += 1
+        return True
+
     def forward(self, key: str) -> bool:
         """Queue the re-broadcast of the entry held under `key` (one `receive` stored with relay False)."""
         local = self._entries.get(key)

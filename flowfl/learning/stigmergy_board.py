@@ -268,11 +268,12 @@ class StigmergyBoard:
                                 ", ".join(map(str, h.senders)), exc)
                     continue
                 if type(msg) is Bundle:
+                    vs = self.vs
                     for put in msg.puts:  # each as if it had come alone
                         if self._pruned_to and self._is_pruned(put.key):
                             self.ignored_pruned += 1
-                        else:
-                            self.vs.receive(put)
+                        elif not vs.receive_same(put.key, put.value, put.timestamp, put.writer):
+                            vs.receive(put)
                     self._remember_bundle(payload, msg)
                     continue
                 if type(msg) is Query and msg.key == SYNC_KEY:
