@@ -15,6 +15,11 @@ Here, per neighbour:
 - a track whose neighbour is not seen at a step is dropped; a gap in the step numbers (a step
   other than the last one plus one) drops every open track, then the step is recorded normally.
 
+Context (`flowfl.wire.context`): given the sensor readings of each step, the recorder keeps the
+last `length` steps of what the observer sensed (its pose, its neighbours, its proximity rays and
+light) and gives each sample it emits the context of its first `CONTEXT_STEPS` steps, as float32;
+a track shorter than `CONTEXT_STEPS` gets none.
+
 Frames: pose (x, y, theta) in the arena frame, theta counter-clockwise from the arena x axis;
 in the robot's frame x points forward and y to the left.
 """
@@ -22,13 +27,15 @@ in the robot's frame x points forward and y to the left.
 from __future__ import annotations
 
 import math
+from collections import deque
 from collections.abc import Iterable
 from dataclasses import dataclass
 
 import numpy as np
 
 from flowfl.frames import to_frame
-from flowfl.wire.messages import SAMPLE_LENGTH, Neighbour, RobotId, Sample, Step
+from flowfl.wire.context import CONTEXT_DTYPE, CONTEXT_STEPS, context_row
+from flowfl.wire.messages import SAMPLE_LENGTH, Neighbour, RobotId, Sample, Sensors, Step
 
 #: Decimals of a sample's coordinates (micrometres), as trajectories.dat holds them: a robot trains
 #: on exactly the values a replay of the run reads back from the file.
@@ -73,6 +80,8 @@ class Recorder:
         self.observer = observer
         self.length = length
         self._tracks: dict[RobotId, _Track] = {}
+        self._sensed: deque[tuple[Step, tuple[float, float, float], tuple[Neighbour, ...], Sensors]] = deque(maxlen=length)
+        """The last `length` steps' readings (step, pose, neighbours, sensors), for the samples' context."""
         self._last_step: Step | None = None
         self._emitted = 0
         self._dropped = 0
@@ -83,8 +92,12 @@ class Recorder:
         step: Step,
         pose: tuple[float, float, float],
         neighbours: Iterable[Neighbour],
+        sensors: Sensors | None = None,
     ) -> list[Sample]:
-        """Record this step's sightings; return the samples completed, in neighbour-id order."""
+        """Record this step's sightings; return the samples completed, in neighbour-id order.
+
+        With `sensors` (this step's readings), each sample carries its context (module docstring);
+        without, none."""
         seen: dict[RobotId, Neighbour] = {}
         for nb in neighbours:
             if nb.id in seen:
@@ -97,7 +110,12 @@ class Recorder:
             self._gaps += 1
             self._dropped += len(self._tracks)
             self._tracks.clear()
+            self._sensed.clear()
         self._last_step = step
+        if sensors is not None:
+            self._sensed.append((step, (float(pose[0]), float(pose[1]), float(pose[2])), tuple(seen.values()), sensors))
+        else:
+            self._sensed.clear()
 
         for rid in [rid for rid in self._tracks if rid not in seen]:
             del self._tracks[rid]
@@ -117,8 +135,21 @@ class Recorder:
                 del self._tracks[rid]
                 self._emitted += 1
                 done.append(Sample(self.observer, rid, track.start, np.round(track.in_start_frame(), SAMPLE_DECIMALS),
-                                   origin=track.pose))
+                                   origin=track.pose, context=self._context(track, rid)))
         return done
+
+    def _context(self, track: _Track, rid: RobotId) -> np.ndarray | None:
+        """The context of `track`'s first CONTEXT_STEPS steps, if every one of them was sensed."""
+        if self.length < CONTEXT_STEPS or not self._sensed or self._sensed[0][0] > track.start:
+            return None
+        first = track.start - self._sensed[0][0]
+        rows = []
+        for k in range(CONTEXT_STEPS):
+            step, pose, neighbours, sensors = self._sensed[first + k]
+            if step != track.start + k:
+                return None
+            rows.append(context_row(track.pose, pose, rid, neighbours, sensors.proximity, sensors.light))
+        return np.asarray(rows, dtype=CONTEXT_DTYPE)
 
     def stats(self) -> RecorderStats:
         """Return a snapshot of the counters."""

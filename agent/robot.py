@@ -179,7 +179,7 @@ class Robot:
                         self.rid, view.step, self.last_step)
         self.stats.views += 1
         wheels = self.controller.step(view)
-        samples = self.recorder.observe(view.step, view.pose, view.neighbours)
+        samples = self.recorder.observe(view.step, view.pose, view.neighbours, view.sensors)
         self.stats.samples += len(samples)
         inbox = view.inbox
         self.stats.packets_in += inbox.n

@@ -315,7 +315,8 @@ class World:
     def _apply(self, step: int, commands: dict[int, list[Command]], links: Links, traj, rounds) -> None:
         done = self.core.apply(step, commands, links, self.relay)
         for sample in done.samples:
-            traj.write(sample)
+            for w in traj:  # trajectories.dat and context.bin
+                w.write(sample)
         self.samples_written += len(done.samples)
         for r in done.rounds:
             rounds.write(r)
@@ -352,7 +353,8 @@ class World:
         lockstep = cfg.clock.mode == "lockstep"
         tick = 0.1 / cfg.clock.speed
         next_status = 0.0
-        with Background(rundir.TrajectoryWriter(self.out / rundir.TRAJECTORIES)) as traj, \
+        with Background(rundir.TrajectoryWriter(self.out / rundir.TRAJECTORIES)) as samples, \
+                Background(rundir.ContextWriter(self.out / rundir.CONTEXT)) as contexts, \
                 rundir.CommGraphWriter(self.out / rundir.COMM_GRAPH) as graph, \
                 rundir.PoseWriter(self.out / rundir.POSES) as posef, \
                 rundir.RoundsWriter(self.out / rundir.ROUNDS) as rounds:
@@ -383,7 +385,7 @@ class World:
                 tick_end = None if lockstep else self.t_start + (step + 1) * tick
                 commands = self._collect(views, tick_end)
                 t.lap("collect")
-                self._apply(step, commands, links, traj, rounds)
+                self._apply(step, commands, links, (samples, contexts), rounds)
                 t.lap("apply")
                 posef.write(step, poses)
                 graph.write(step, pairs)
@@ -398,7 +400,7 @@ class World:
                     self._publish_status(now)  # the launcher applies a planned fault at this step
                 if now >= next_status:
                     self._publish_status(now)
-                    for f in (traj, graph, posef, rounds):
+                    for f in (samples, contexts, graph, posef, rounds):
                         f.flush()  # a crash of the world loses at most this period's rows
                     next_status = now + STATUS_PERIOD_S
         self.step = self.steps_done

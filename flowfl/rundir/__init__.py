@@ -7,6 +7,8 @@ behind it hold one file family each:
   blank line, with a parsed cache beside it), `comm_graph.dat` (rows `t robot_id neighbor_id`)
   and `poses.dat` (rows `t robot_id x y theta`); paper Section IV-B, "Data format", for the
   first two.
+- `context`: `context.bin`, each sample's context (what its observer sensed over the observed
+  steps, `flowfl.wire.context`), binary records keyed by (observer, neighbour, start).
 - `tomlfile`: `run.toml`, the resolved configuration of the run.
 - `csvfile`: `rounds.csv`, one row per robot per learning round it took part in or saw
   (`RoundRecord`).
@@ -28,6 +30,7 @@ decided by `flowfl.analysis.vote`; in mode fl the FL server writes it. Readers r
 from __future__ import annotations
 
 from flowfl.rundir.base import PathArg
+from flowfl.rundir.context import ContextWriter, read_contexts, with_contexts
 from flowfl.rundir.csvfile import ROUND_COLUMNS, RoundsWriter, read_rounds
 from flowfl.rundir.dat import (
     TRAJECTORY_CACHE_SUFFIX,
@@ -44,6 +47,7 @@ from flowfl.rundir.layout import (
     CENTRALIZED_JSON,
     CENTRALIZED_MODEL,
     COMM_GRAPH,
+    CONTEXT,
     EVAL_JSON,
     FINAL_MODEL,
     POSES,
@@ -85,6 +89,7 @@ __all__ = [
     "CENTRALIZED_JSON",
     "CENTRALIZED_MODEL",
     "COMM_GRAPH",
+    "CONTEXT",
     "EVAL_JSON",
     "FINAL_MODEL",
     "POSES",
@@ -135,4 +140,7 @@ __all__ = [
     "write_run_toml",
     "write_server",
     "write_world",
+    "ContextWriter",
+    "read_contexts",
+    "with_contexts",
 ]

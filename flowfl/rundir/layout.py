@@ -14,6 +14,7 @@ import numpy as np
 
 from flowfl.errors import RunDirError
 from flowfl.rundir.base import PathArg
+from flowfl.rundir.context import read_contexts, with_contexts
 from flowfl.rundir.csvfile import read_rounds
 from flowfl.rundir.dat import read_comm_graph, read_trajectories
 from flowfl.rundir.models import ModelFile, read_model
@@ -32,6 +33,7 @@ if TYPE_CHECKING:
 
 #: The files of a run directory, grouped by the module that writes and reads them.
 TRAJECTORIES = "trajectories.dat"  # dat
+CONTEXT = "context.bin"  # context
 COMM_GRAPH = "comm_graph.dat"  # dat
 POSES = "poses.dat"  # dat
 RUN_TOML = "run.toml"  # tomlfile
@@ -60,6 +62,7 @@ def agent_model(rid: int) -> str:
 #: Why a file is missing, said when an accessor needs it.
 _MISSING = {
     TRAJECTORIES: "the run recorded nothing",
+    CONTEXT: "the run was recorded before samples carried their context: record it again",
     WORLD_JSON: "the run did not finish (the world writes it when the run ends)",
     ROUNDS: "the run never stepped (the world writes it from the first step, empty without learning)",
     COMM_GRAPH: "the run recorded no communication graph",
@@ -116,9 +119,14 @@ class RunDir:
         """Control steps the run simulated (from `world.json`)."""
         return self.world().steps
 
-    def samples(self) -> list[Sample]:
-        """Every recorded sample (`trajectories.dat`)."""
-        return read_trajectories(self.require(TRAJECTORIES))
+    def samples(self, context: bool = False) -> list[Sample]:
+        """Every recorded sample (`trajectories.dat`); `context`: each with its context (`context.bin`)."""
+        samples = read_trajectories(self.require(TRAJECTORIES))
+        return with_contexts(samples, self.contexts()) if context else samples
+
+    def contexts(self) -> dict[tuple[int, int, int], np.ndarray]:
+        """(observer, neighbour, start) -> the sample's context (`context.bin`)."""
+        return read_contexts(self.require(CONTEXT))
 
     def rounds(self) -> list[RoundRecord]:
         """Every round record (`rounds.csv`)."""

@@ -15,7 +15,7 @@ import msgpack
 import numpy as np
 
 from flowfl.errors import MessageError
-from flowfl.wire import compress
+from flowfl.wire import compress, context
 from flowfl.wire.messages import (
     EMPTY_INBOX,
     LEARNER,
@@ -336,19 +336,32 @@ def decode_view(data: bytes) -> View:
 
 
 def encode_sample(s: Sample) -> list:
-    return [s.observer, s.neighbour, s.start, encode_array(np.asarray(s.xy, dtype=np.float64))]
+    out = [s.observer, s.neighbour, s.start, encode_array(np.asarray(s.xy, dtype=np.float64))]
+    if s.context is not None:
+        out.append(encode_array(np.asarray(s.context, dtype=context.CONTEXT_DTYPE)))
+    return out
 
 
 def decode_sample(v: Any) -> Sample:
-    o = _list(v, "sample", 4)
+    o = _list(v, "sample")
+    if len(o) not in (4, 5):
+        raise MessageError(f"sample: expected a list of 4 or 5, got {len(o)} elements")
     xy = decode_array(o[3], "sample.xy", "<f8", (None, 2))
     if not np.isfinite(xy).all():
         raise MessageError("sample.xy holds NaN or infinite values")
+    ctx = None
+    if len(o) == 5:
+        ctx = decode_array(o[4], "sample.context", context.CONTEXT_DTYPE.str,
+                           (context.CONTEXT_STEPS, context.CONTEXT_FEATURES))
+        why = context.check_context(ctx, "sample.context")
+        if why is not None:
+            raise MessageError(why)
     return Sample(
         _int(o[0], "sample.observer"),
         _int(o[1], "sample.neighbour"),
         _int(o[2], "sample.start"),
         xy,
+        context=ctx,
     )
 
 

@@ -202,6 +202,10 @@ class Sample:
     where the sample is recorded (the robot's recorder, so that its viewer can draw forecasts
     in the arena); not sent on the wire nor written to trajectories.dat, hence None in samples
     read back, and not part of a sample's equality."""
+    context: np.ndarray | None = None
+    """What the observer sensed at the sample's first observed steps (`flowfl.wire.context`: float32,
+    (CONTEXT_STEPS, CONTEXT_FEATURES)), or None (not recorded). Travels with the sample to the
+    world, which writes it to context.bin; not part of a sample's equality."""
 
     def __eq__(self, other: object) -> bool:
         if not isinstance(other, Sample):

@@ -74,3 +74,13 @@ def test_flowfl_learns_and_every_replica_agrees(run_factory):
     assert (a.out / rundir.FINAL_MODEL).exists() and (b.out / rundir.FINAL_MODEL).exists()
     with np.load(a.out / rundir.FINAL_MODEL) as za, np.load(b.out / rundir.FINAL_MODEL) as zb:
         assert np.array_equal(za["weights"], zb["weights"])
+
+    # Every sample the robots recorded came with its context, in context.bin, and a seeded run
+    # records the same bytes; the context's first row is the observer at the sample's origin.
+    from flowfl.wire.context import OWN_HEADING, OWN_XY
+
+    samples = rundir.RunDir(a.out).samples(context=True)
+    assert samples and all(s.context is not None for s in samples)
+    assert all(s.context[0, OWN_XY].tolist() == [0.0, 0.0] and s.context[0, OWN_HEADING].tolist() == [1.0, 0.0]
+               for s in samples)
+    assert (a.out / rundir.CONTEXT).read_bytes() == (b.out / rundir.CONTEXT).read_bytes()
