@@ -34,7 +34,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from flowfl.frames import to_frame
-from flowfl.wire.context import CONTEXT_DTYPE, CONTEXT_STEPS, context_row
+from flowfl.wire.context import CONTEXT_STEPS, Sensed, context_array, sensed
 from flowfl.wire.messages import SAMPLE_LENGTH, Neighbour, RobotId, Sample, Sensors, Step
 
 #: Decimals of a sample's coordinates (micrometres), as trajectories.dat holds them: a robot trains
@@ -80,8 +80,8 @@ class Recorder:
         self.observer = observer
         self.length = length
         self._tracks: dict[RobotId, _Track] = {}
-        self._sensed: deque[tuple[Step, tuple[float, float, float], tuple[Neighbour, ...], Sensors]] = deque(maxlen=length)
-        """The last `length` steps' readings (step, pose, neighbours, sensors), for the samples' context."""
+        self._sensed: deque[tuple[Step, Sensed]] = deque(maxlen=length)
+        """The last `length` steps' readings, for the samples' context."""
         self._last_step: Step | None = None
         self._emitted = 0
         self._dropped = 0
@@ -112,9 +112,7 @@ class Recorder:
             self._tracks.clear()
             self._sensed.clear()
         self._last_step = step
-        if sensors is not None:
-            self._sensed.append((step, (float(pose[0]), float(pose[1]), float(pose[2])), tuple(seen.values()), sensors))
-        else:
+        if sensors is None:
             self._sensed.clear()
 
         for rid in [rid for rid in self._tracks if rid not in seen]:
@@ -123,14 +121,18 @@ class Recorder:
 
         px, py = float(pose[0]), float(pose[1])
         cos, sin = math.cos(pose[2]), math.sin(pose[2])
+        # Local-now -> arena: rotate by theta, translate by the pose.
+        points = {rid: (px + cos * nb.x - sin * nb.y, py + sin * nb.x + cos * nb.y)
+                  for rid, nb in sorted(seen.items())}
+        if sensors is not None:  # before any sample of this step takes its context
+            self._sensed.append((step, sensed((float(pose[0]), float(pose[1]), float(pose[2])), points,
+                                              sensors.proximity, sensors.light)))
         done: list[Sample] = []
-        for rid in sorted(seen):
-            nb = seen[rid]
+        for rid, point in points.items():
             track = self._tracks.get(rid)
             if track is None:
                 track = self._tracks[rid] = _Track(step, pose)
-            # Local-now -> arena: rotate by theta, translate by the pose.
-            track.points.append((px + cos * nb.x - sin * nb.y, py + sin * nb.x + cos * nb.y))
+            track.points.append(point)
             if len(track.points) == self.length:
                 del self._tracks[rid]
                 self._emitted += 1
@@ -143,13 +145,13 @@ class Recorder:
         if self.length < CONTEXT_STEPS or not self._sensed or self._sensed[0][0] > track.start:
             return None
         first = track.start - self._sensed[0][0]
-        rows = []
+        steps = []
         for k in range(CONTEXT_STEPS):
-            step, pose, neighbours, sensors = self._sensed[first + k]
+            step, st = self._sensed[first + k]
             if step != track.start + k:
                 return None
-            rows.append(context_row(track.pose, pose, rid, neighbours, sensors.proximity, sensors.light))
-        return np.asarray(rows, dtype=CONTEXT_DTYPE)
+            steps.append(st)
+        return context_array(track.pose, rid, steps)
 
     def stats(self) -> RecorderStats:
         """Return a snapshot of the counters."""

@@ -179,7 +179,8 @@ class Robot:
                         self.rid, view.step, self.last_step)
         self.stats.views += 1
         wheels = self.controller.step(view)
-        samples = self.recorder.observe(view.step, view.pose, view.neighbours, view.sensors)
+        samples = self.recorder.observe(view.step, view.pose, view.neighbours,
+                                        view.sensors if self.cfg.run.record_context else None)
         self.stats.samples += len(samples)
         inbox = view.inbox
         self.stats.packets_in += inbox.n

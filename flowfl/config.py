@@ -37,6 +37,11 @@ class RunSection:
     """Control steps to simulate (10 per simulated second)."""
     seed: int = 0
     """Seed of the arena, sensing noise, wheel biases, radio loss and every robot's generator."""
+    record_context: bool = False
+    """Each sample carries its context (what its observer sensed over the observed steps,
+    `flowfl.wire.context`), written to context.bin. Off by default: the paper's dataset is
+    trajectories.dat alone, and at K = 60 the context costs the live swarm about a tenth of its
+    step rate (the README's run-directory section)."""
 
 
 @dataclass(frozen=True)

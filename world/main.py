@@ -114,6 +114,22 @@ class Background:
 FLUSH = object()
 
 
+class _NoWriter:
+    """Stands for a file the run does not write (context.bin without `[run] record_context`)."""
+
+    def write(self, item) -> None:
+        pass
+
+    def flush(self) -> None:
+        pass
+
+    def __enter__(self) -> _NoWriter:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        pass
+
+
 class StepTimes:
     """Wall and CPU time of the world's step loop by phase (`lap` closes the phase begun last)."""
 
@@ -354,7 +370,8 @@ class World:
         tick = 0.1 / cfg.clock.speed
         next_status = 0.0
         with Background(rundir.TrajectoryWriter(self.out / rundir.TRAJECTORIES)) as samples, \
-                Background(rundir.ContextWriter(self.out / rundir.CONTEXT)) as contexts, \
+                (Background(rundir.ContextWriter(self.out / rundir.CONTEXT)) if cfg.run.record_context
+                 else _NoWriter()) as contexts, \
                 rundir.CommGraphWriter(self.out / rundir.COMM_GRAPH) as graph, \
                 rundir.PoseWriter(self.out / rundir.POSES) as posef, \
                 rundir.RoundsWriter(self.out / rundir.ROUNDS) as rounds:

@@ -19,6 +19,7 @@ behavior = "avoidance"
 robots = 6
 steps = 3000
 seed = 5
+record_context = true
 
 [learning]
 mode = "flowfl"

@@ -172,3 +172,30 @@ def test_the_wire_carries_a_context_and_refuses_a_bad_one() -> None:
     assert "mark" in check_context(marked)
     with pytest.raises(MessageError, match="mark"):
         codec.decode_sample(codec.encode_sample(Sample(4, 5, 60, s.xy, context=marked)))
+
+
+
+def test_the_block_computation_gives_the_rows_bit_for_bit() -> None:
+    """`context_array` (all steps at once, what the recorder uses) against `context_values` row by
+    row, on random crowds with ties in distance, steps with nobody else and turning observers."""
+    from flowfl.wire.context import context_array, context_values, sensed
+
+    rng = np.random.default_rng(7)
+    for case in range(40):
+        origin = tuple(rng.uniform(-3, 3, 3))
+        rows, steps = [], []
+        for _ in range(CONTEXT_STEPS):
+            pose = tuple(rng.uniform(-3, 3, 3).tolist())
+            n = int(rng.integers(0, 9)) if case % 4 else 0
+            arena = {1: (0.5, 0.5)}
+            for j in rng.choice(np.arange(2, 30), size=n, replace=False).tolist():
+                arena[j] = ((0.5 + 0.25 * int(rng.integers(-2, 3)), 0.5) if case % 3 == 0
+                            else tuple(rng.uniform(-3, 3, 2).tolist()))
+            arena = dict(sorted(arena.items()))
+            prox, light = tuple(rng.uniform(0, 1, 8).tolist()), tuple(rng.normal(size=2).tolist())
+            rows.append(context_values(origin, pose, 1, arena, prox, light))
+            steps.append(sensed(pose, arena, prox, light))
+        got = context_array(origin, 1, steps)
+        assert got.dtype == CONTEXT_DTYPE and got.tobytes() == np.array(rows, CONTEXT_DTYPE).tobytes(), case
+    with pytest.raises(ValueError, match="not among"):
+        context_array((0.0, 0.0, 0.0), 5, steps)
