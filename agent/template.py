@@ -64,7 +64,7 @@ def warm_up(run_toml: Path) -> None:
     epoch = training.LocalEpoch(recipe, seed=0)
     rng = np.random.default_rng(0)
     n = 2 * recipe.batch_size
-    x = rng.normal(size=(n, model.OBSERVED, 2)).astype(np.float32)
+    x = rng.normal(size=(n, model.OBSERVED, model.input_width(recipe.kind))).astype(np.float32)
     y = rng.normal(size=(n, model.PREDICTED, 2)).astype(np.float32)
     epoch.run_windows(recipe.initial_weights(0), x, y, x[:4], y[:4], 0)
 

@@ -126,7 +126,8 @@ LEARNING_MODES = ("none", "flowfl", "fl")
 #: The built-in forecasters: `[learning] model` name -> its factory's dotted path. A plug-in is
 #: named by its own `package.module:name`; `flowfl.learning.plugins` resolves both alike. Strings,
 #: so that loading a config needs no torch; a new built-in is one line here (docs/plugins.md).
-MODEL_FACTORIES = {"paper": "flowfl.learning.model:Forecaster", "delta": "flowfl.learning.model:DeltaForecaster"}
+MODEL_FACTORIES = {"paper": "flowfl.learning.model:Forecaster", "delta": "flowfl.learning.model:DeltaForecaster",
+                   "context": "flowfl.learning.model:ContextForecaster"}
 #: Forecaster kinds (`flowfl.learning.model.MODELS`).
 LEARNING_MODELS = tuple(MODEL_FACTORIES)
 #: The built-in aggregation rules: `[learning] aggregate` name -> the rule's dotted path (as above).
@@ -527,6 +528,9 @@ def _validate(cfg: Config, origin: _Origins) -> None:
         raise bad("learning", "q_f", "expected a fraction in (0, 1]")
     if lc.model not in LEARNING_MODELS and not is_plugin_path(lc.model):
         raise bad("learning", "model", f"expected one of {', '.join(LEARNING_MODELS)} or a plug-in's package.module:name")
+    if lc.model == "context" and lc.mode != "none" and not cfg.run.record_context:
+        raise bad("learning", "model", "'context' trains on the samples' context: set [run] record_context = true "
+                  "(a replay: of a run recorded with it)")
     if lc.relay not in ("flood", "pruned"):
         raise bad("learning", "relay", f"expected flood or pruned, got {lc.relay!r}")
     if lc.compress not in COMPRESSION:

@@ -71,6 +71,28 @@ class Recording:
     """Steps the run recorded (its last step + 1)."""
 
 
+def with_context(rec: Recording) -> Recording:
+    """`rec` with every sample's context (context.bin), for the context model; RunDirError if a
+    sample has none."""
+    from dataclasses import replace
+
+    contexts = rundir.RunDir(rec.path).contexts()
+    samples: dict[int, dict[int, list[Sample]]] = {}
+    for step, by_robot in rec.samples.items():
+        samples[step] = {}
+        for robot, lst in by_robot.items():
+            out = []
+            for s in lst:
+                ctx = contexts.get((s.observer, s.neighbour, s.start))
+                if ctx is None:
+                    raise RunDirError(f"{rec.path / rundir.CONTEXT} has no context for the sample of robot "
+                                      f"{s.observer}, neighbour {s.neighbour}, step {s.start}: record the run again "
+                                      "with [run] record_context = true")
+                out.append(replace(s, context=ctx))
+            samples[step][robot] = out
+    return replace(rec, samples=samples)
+
+
 def load_recording(run_dir: str | Path) -> Recording:
     """Read a recorded run; RunDirError in one line if something it needs is missing."""
     path = rundir.RunDir(run_dir).path  # a missing path, a file, a directory without run.toml: one line
@@ -479,6 +501,8 @@ def main(run_dir: str, out: str | None = None, mode: str | None = None, q_f: flo
     try:
         rec = load_recording(run_dir)
         cfg = replay_config(rec.cfg, mode, q_f, quota, model, parse_learning_sets(sets))
+        if cfg.learning.model == "context":
+            rec = with_context(rec)
         plugin_checks.check(cfg.learning)  # a plug-in that breaks its contract: before any round
     except (RunDirError, ConfigError) as exc:
         log.error("%s", exc)

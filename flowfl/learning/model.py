@@ -45,7 +45,9 @@ from torch.nn import functional as F
 
 from flowfl.config import LEARNING_MODELS, is_plugin_path
 from flowfl.learning.plugins import build_forecaster, plugin_initial_weights
-from flowfl.wire.messages import Sample
+from flowfl.wire.context import CONTEXT_FEATURES, LIGHT, OTHERS, OWN_HEADING, OWN_XY, PROXIMITY
+from flowfl.wire.context import NEIGHBOURS as CONTEXT_NEIGHBOURS
+from flowfl.wire.messages import N_PROXIMITY, Sample
 
 #: Observed steps fed to the LSTM (3.2 s at 10 steps per second).
 OBSERVED = 32
@@ -60,6 +62,9 @@ RMSPROP_RHO = 0.9
 RMSPROP_EPSILON = 1e-7
 BATCH_SIZE = 32
 
+
+#: Column slices of the context part of a context model's input (the context's own columns).
+OTHERS_COLS, OWN_XY_COLS, OWN_HEADING_COLS, PROXIMITY_COLS, LIGHT_COLS = OTHERS, OWN_XY, OWN_HEADING, PROXIMITY, LIGHT
 
 #: Forecaster kinds (`[learning] model`).
 MODELS = LEARNING_MODELS
@@ -157,6 +162,77 @@ class DeltaForecaster(Forecaster):
         correction = self.dense(self._encode(features, generator)).reshape(-1, self.predicted, 2)
         anchor_w, velocity_w = _line_fit(min(FIT_STEPS, self.observed), x.dtype)
         tail = x[:, -anchor_w.shape[0]:, :]
+        anchor = torch.einsum("t,ntc->nc", anchor_w, tail)
+        velocity = torch.einsum("t,ntc->nc", velocity_w, tail)
+        ahead = torch.arange(1, self.predicted + 1, dtype=x.dtype).reshape(1, -1, 1)
+        return anchor[:, None, :] + ahead * velocity[:, None, :] + CORRECTION_SCALE * correction
+
+
+#: ContextForecaster: width of its neighbour and sensor encodings.
+CONTEXT_HIDDEN = 16
+
+
+class ContextForecaster(DeltaForecaster):
+    """The delta model plus what the observer sensed (`flowfl.wire.context`): kind "context".
+
+    Input: per observed step the tracked robot's position (2 columns, as every kind) followed by
+    the sample's context row (`CONTEXT_FEATURES` columns), so X is (N, observed, 2 + 26). Three
+    encodings meet before the dense layer:
+    - the track: the delta model's LSTM over displacements and positions relative to the last one;
+    - the other neighbours at the last observed step, each as (position relative to the tracked
+      robot) / `POSITION_SCALE` and its distance, through one shared layer (`CONTEXT_HIDDEN`,
+      tanh), averaged over the slots that hold a robot (zero when none does): a set, so the
+      slots' order does not matter;
+    - the observer's own state at the last observed step: its position relative to the tracked
+      robot, its last displacement, its heading, the proximity rays and the light, through one
+      layer (`CONTEXT_HIDDEN`, tanh).
+    The dense layer maps the three (16 + 16 + 16) to the correction on the fitted line, and starts
+    at zero, so the untrained model is the delta model's line. `inputs` ("track", "neighbours",
+    "sensors", joined by "+") switches encodings off for the information ablation: a switched-off
+    encoding is zero, the weights the same size.
+    """
+
+    KIND = "context"
+    WIDTH = 2 + CONTEXT_FEATURES
+    INPUTS_ALL = ("track", "neighbours", "sensors")
+
+    def __init__(self, hidden: int = HIDDEN, dropout: float = DROPOUT, observed: int = OBSERVED,
+                 predicted: int = PREDICTED, inputs: str = "track+neighbours+sensors") -> None:
+        super().__init__(hidden, dropout, observed, predicted)
+        used = tuple(inputs.split("+"))
+        if "track" not in used or any(u not in self.INPUTS_ALL for u in used):
+            raise ValueError(f"context inputs {inputs!r}: 'track' joined by '+' with any of neighbours, sensors")
+        self.inputs = used
+        self.neighbour = nn.Linear(3, CONTEXT_HIDDEN)
+        self.own = nn.Linear(2 + 2 + 2 + N_PROXIMITY + 2, CONTEXT_HIDDEN)
+        self.dense = nn.Linear(hidden + 2 * CONTEXT_HIDDEN, predicted * 2)
+
+    def forward(self, x: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+        track, ctx = x[..., :2], x[:, -1, 2:]
+        last = track[:, -1:, :]
+        step = track[:, 1:] - track[:, :-1]
+        features = torch.cat([step / DISPLACEMENT_SCALE, (track[:, 1:] - last) / POSITION_SCALE], dim=2)
+        parts = [self._encode(features, generator)]
+        n = x.shape[0]
+        if "neighbours" in self.inputs:
+            slots = ctx[:, OTHERS_COLS].reshape(n, CONTEXT_NEIGHBOURS, 3)
+            rel = (slots[..., :2] - track[:, -1:, :]) / POSITION_SCALE
+            present = slots[..., 2:]
+            enc = torch.tanh(self.neighbour(torch.cat([rel, rel.norm(dim=-1, keepdim=True)], dim=-1))) * present
+            parts.append(enc.sum(dim=1) / present.sum(dim=1).clamp(min=1.0))
+        else:
+            parts.append(x.new_zeros(n, CONTEXT_HIDDEN))
+        if "sensors" in self.inputs:
+            own_now = ctx[:, OWN_XY_COLS]
+            own_before = x[:, -2, 2:][:, OWN_XY_COLS]
+            own = torch.cat([(own_now - track[:, -1, :]) / POSITION_SCALE, (own_now - own_before) / DISPLACEMENT_SCALE,
+                             ctx[:, OWN_HEADING_COLS], ctx[:, PROXIMITY_COLS], ctx[:, LIGHT_COLS]], dim=1)
+            parts.append(torch.tanh(self.own(own)))
+        else:
+            parts.append(x.new_zeros(n, CONTEXT_HIDDEN))
+        correction = self.dense(torch.cat(parts, dim=1)).reshape(-1, self.predicted, 2)
+        anchor_w, velocity_w = _line_fit(min(FIT_STEPS, self.observed), x.dtype)
+        tail = track[:, -anchor_w.shape[0]:, :]
         anchor = torch.einsum("t,ntc->nc", anchor_w, tail)
         velocity = torch.einsum("t,ntc->nc", velocity_w, tail)
         ahead = torch.arange(1, self.predicted + 1, dtype=x.dtype).reshape(1, -1, 1)
@@ -278,7 +354,12 @@ def initial_weights(
         else:
             parts[name] = np.zeros(shape)
     parts["lstm.bias_ih_l0"][hidden : 2 * hidden] = 1.0
-    if kind == "delta":
+    for name in ("neighbour.weight", "own.weight"):  # the context model's encoders: Glorot-uniform
+        if name in parts:
+            fan_out, fan_in = parts[name].shape
+            parts[name] = rng.uniform(-math.sqrt(6.0 / (fan_in + fan_out)), math.sqrt(6.0 / (fan_in + fan_out)),
+                                      size=parts[name].shape)
+    if kind in ("delta", "context"):
         parts["dense.weight"][:] = 0.0
     flat = np.concatenate([parts[n].reshape(-1) for n in spec.names]).astype(np.float32)
     spec.check(flat)
@@ -294,8 +375,13 @@ def _orthogonal(rng: np.random.Generator, shape: tuple[int, ...]) -> np.ndarray:
     return q if rows >= cols else q.T
 
 
+def input_width(kind: str) -> int:
+    """Columns per observed step of a `kind` model's input: 2 (x, y), or 2 + the context's for "context"."""
+    return ContextForecaster.WIDTH if kind == "context" else 2
+
+
 def windows(
-    samples: Sequence[Sample], observed: int = OBSERVED, predicted: int = PREDICTED
+    samples: Sequence[Sample], observed: int = OBSERVED, predicted: int = PREDICTED, *, width: int = 2
 ) -> tuple[np.ndarray, np.ndarray]:
     """Cut each sample into model input X = xy[:32] and target Y = xy[32:80] (float32).
 
@@ -313,10 +399,18 @@ def windows(
             raise ValueError(f"sample xy must have shape (length, 2), got {xy.shape}")
         if xy.shape[0] < need:
             raise ValueError(f"sample has {xy.shape[0]} steps, a window needs {need}")
-        xs.append(xy[:observed])
+        if width == 2:
+            xs.append(xy[:observed])
+        else:  # the context model: each observed step's position, then that step's context row
+            if s.context is None:
+                raise ValueError(f"sample of robot {s.observer} (neighbour {s.neighbour}, step {s.start}) has no "
+                                 "context: the model 'context' needs a run recorded with [run] record_context = true")
+            if s.context.shape != (observed, width - 2):
+                raise ValueError(f"sample context has shape {s.context.shape}, this model reads {(observed, width - 2)}")
+            xs.append(np.concatenate([xy[:observed].astype(np.float32), s.context], axis=1))
         ys.append(xy[observed:need])
     if not xs:
-        return np.zeros((0, observed, 2), np.float32), np.zeros((0, predicted, 2), np.float32)
+        return np.zeros((0, observed, width), np.float32), np.zeros((0, predicted, 2), np.float32)
     return np.stack(xs).astype(np.float32), np.stack(ys).astype(np.float32)
 
 
@@ -451,8 +545,9 @@ class Trainer:
 
     def _input(self, X: np.ndarray) -> torch.Tensor:
         x = np.asarray(X, dtype=np.float32)
-        if x.ndim != 3 or x.shape[1] != self.model.observed or x.shape[2] != 2:
-            raise ValueError(f"X must have shape (N, {self.model.observed}, 2), got {x.shape}")
+        width = getattr(self.model, "WIDTH", 2)
+        if x.ndim != 3 or x.shape[1] != self.model.observed or x.shape[2] != width:
+            raise ValueError(f"X must have shape (N, {self.model.observed}, {width}), got {x.shape}")
         return torch.from_numpy(np.ascontiguousarray(x))
 
     def _tensors(self, X: np.ndarray, Y: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
@@ -492,8 +587,9 @@ class Predictor:
     def predict(self, weights_flat: np.ndarray, X: np.ndarray) -> np.ndarray:
         """Predict (N, 48, 2) float32 absolute positions from (N, 32, 2) observed positions."""
         x = np.asarray(X, dtype=np.float32)
-        if x.ndim != 3 or x.shape[1] != self.model.observed or x.shape[2] != 2:
-            raise ValueError(f"X must have shape (N, {self.model.observed}, 2), got {x.shape}")
+        width = getattr(self.model, "WIDTH", 2)
+        if x.ndim != 3 or x.shape[1] != self.model.observed or x.shape[2] != width:
+            raise ValueError(f"X must have shape (N, {self.model.observed}, {width}), got {x.shape}")
         load_flat(self.model, weights_flat)
         with torch.inference_mode():
             return self.model(torch.from_numpy(np.ascontiguousarray(x))).numpy().copy()

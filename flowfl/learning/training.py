@@ -121,7 +121,9 @@ class LocalEpoch:
         """Split `samples` 80/20 in time, train one epoch from `base`, validate the result."""
         self._refuse_test(samples)
         train_s, val_s = model.split(samples)
-        return self.run_windows(base, *model.windows(train_s), *model.windows(val_s), epoch_seed)
+        width = model.input_width(self.recipe.kind)
+        return self.run_windows(base, *model.windows(train_s, width=width), *model.windows(val_s, width=width),
+                                epoch_seed)
 
     def run_windows(self, base: np.ndarray, x: np.ndarray, y: np.ndarray, val_x: np.ndarray,
                     val_y: np.ndarray, epoch_seed: int) -> EpochResult:

@@ -62,7 +62,7 @@ def agent_model(rid: int) -> str:
 #: Why a file is missing, said when an accessor needs it.
 _MISSING = {
     TRAJECTORIES: "the run recorded nothing",
-    CONTEXT: "the run was recorded before samples carried their context: record it again",
+    CONTEXT: "the run did not record its samples' context: record it again with [run] record_context = true",
     WORLD_JSON: "the run did not finish (the world writes it when the run ends)",
     ROUNDS: "the run never stepped (the world writes it from the first step, empty without learning)",
     COMM_GRAPH: "the run recorded no communication graph",

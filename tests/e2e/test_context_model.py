@@ -1,0 +1,44 @@
+"""The context model in a live Flow-FL swarm (real robot processes, real Zenoh, real torch): every
+replica agrees, and the replay of the recording (context read back from context.bin) equals live."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+
+import numpy as np
+
+from flowfl import rundir
+from flowfl.experiments import replay
+from tests.helpers import flowfl, small_learning_config
+
+
+def _config() -> str:
+    return small_learning_config("context", 'model = "context"').replace("seed = 11\n", "seed = 11\nrecord_context = true\n")
+
+
+def test_a_context_model_swarm_agrees_and_its_replay_equals_live(run_factory, tmp_path):
+    live = run_factory(_config(), "live")
+    live.check(300)
+    agents = [json.loads((live.out / "agents" / f"robot-{i}.json").read_text())["learning"] for i in range(6)]
+    done = min(a["completed"] for a in agents)
+    assert done >= 3, f"only {done} rounds everywhere"
+    for r in range(1, done + 1):
+        assert len({a["rounds"][str(r)]["aggregate"] for a in agents}) == 1, f"round {r}: replicas differ"
+    with np.load(live.out / rundir.FINAL_MODEL) as z:
+        assert str(z["model"]) == "context" and z["weights"].size == 6448
+
+    rec = replay.with_context(replay.load_recording(live.out))
+    cfg = replay.replay_config(rec.cfg)
+    res = replay.run(rec, cfg)
+    out = tmp_path / "replayed"
+    replay.write_outputs(out, rec, cfg, res)
+    assert (out / rundir.ROUNDS).read_bytes() == (live.out / rundir.ROUNDS).read_bytes()
+    with np.load(live.out / rundir.FINAL_MODEL) as a, np.load(out / rundir.FINAL_MODEL) as b:
+        assert a["weights"].tobytes() == b["weights"].tobytes()
+
+
+def test_the_context_model_refuses_a_run_without_context(tmp_path):
+    p = subprocess.run(flowfl("up", "compose/smoke.toml", "--out", str(tmp_path / "r"), "--no-progress",
+                              "--set", 'learning.model="context"'), capture_output=True, text=True, timeout=120)
+    assert p.returncode == 2 and "record_context = true" in p.stderr and "Traceback" not in p.stderr
