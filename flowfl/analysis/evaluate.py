@@ -183,13 +183,24 @@ def evaluate(run_dir: Path, test_dir: Path | None = None, out: Path | None = Non
     x, y = (a.astype(np.float64) for a in windows(test_s))
     tx, ty = windows(train_s)
     k, train_ades = metrics.best_velocity_window(tx, ty)
+    with_context = None  # a context model's input: each test sample's track and its context
+    if any(m.model == "context" for m in models.values()):
+        from flowfl.learning.model import input_width
+
+        contexts = td.contexts()
+        missing = [s for s in test_s if (s.observer, s.neighbour, s.start) not in contexts]
+        if missing:
+            raise RunDirError(f"{td.path / rundir.CONTEXT} has no context for {len(missing)} of the {len(test_s)} "
+                              "test samples: a context model is scored on a run recorded with [run] "
+                              "record_context = true")
+        with_context, _ = windows(rundir.with_contexts(test_s, contexts), width=input_width("context"))
 
     scored: list[Scored] = []
     order = sorted(models, key=lambda n: (n != "final_model", n))
     for name in order:
         m = models[name]
-        scored.append(score(name, predict_with(m, x), y, kind="model", model=m.model, round=m.round,
-                            hidden=m.hidden))
+        scored.append(score(name, predict_with(m, with_context if m.model == "context" else x), y, kind="model",
+                            model=m.model, round=m.round, hidden=m.hidden))
     scored.append(score(CONSTANT_VELOCITY, metrics.constant_velocity(x, k, PREDICTED), y, kind="baseline", k=k))
     line_k, _line_ades = metrics.best_line_window(tx, ty)
     scored.append(score(LINEAR_FIT, metrics.linear_fit(x, line_k, PREDICTED), y, kind="baseline", k=line_k))

@@ -162,6 +162,9 @@ class Launch:
         self._faults_lock = threading.Lock()
         self.step = 0
         self.router_died = False
+        self.template_died = False
+        """The robot template exited before forking every local robot (`_read_template`)."""
+        self._stopping = False
         self.plan = faults.schedule(cfg.faults, cfg.run.robots, cfg.run.steps, cfg.run.seed)
         self.plan = [e for e in self.plan if e.robot in self.agents]  # only robots started here
         self._timers: list[tuple[float, str, int]] = []  # (wall time due, "restart" | "cont", robot)
@@ -308,6 +311,11 @@ class Launch:
                     "robot %d %s at step ~%d (see %s)", rid, how, self.step, self.logs / f"robot-{rid}.log")
             elif parts and parts[0] == "error":
                 log.error("template: %s", line.strip())
+        missing = sorted(set(self.agents) - set(self.robot_pids))
+        if missing and not self._stopping:
+            self.template_died = True  # no robot of `missing` will ever start: `watch` stops the run
+            log.error("the robot template exited (code %s) before forking robot(s) %s: stopping the run (see %s)",
+                      tpl.wait(), ", ".join(map(str, missing)), self.logs / "template.log")
         self._spawned.set()
 
     def _record(self, what: str, rid: int, **info) -> None:
@@ -443,6 +451,8 @@ class Launch:
                     log.error("the Zenoh router died (pid %d, exit code %d) at step ~%d: stopping the run "
                               "(see %s)", router.pid, router.returncode, self.step, self.logs / "router.log")
                     break
+                if self.template_died:
+                    break
                 self.apply_faults()
         if progress:
             progress.close()
@@ -450,6 +460,7 @@ class Launch:
 
     def stop_all(self) -> int:
         """Stop the world, then the robots, then the template and router; return the world's code."""
+        self._stopping = True
         world = self.procs.get("world")
         if world and self.router_died:  # it notices by itself, says so, and writes its files
             _wait(world, self.cfg.clock.router_lost_s + 10.0, quiet=True)
@@ -606,6 +617,9 @@ def up(
             launch.close_viewer(stop, keep=sys.stdin.isatty())
             for s, h in old.items():
                 signal.signal(s, h)
+    if launch.template_died:
+        log.error("the run could not start its robots: the robot template failed (see %s)", out / "logs" / "template.log")
+        return ExitCode.FAILED
     if launch.router_died or world_code == ExitCode.ROUTER_LOST:
         log.error("the run stopped because its Zenoh router died (exit %d); what it recorded up to then is in %s",
                   ExitCode.ROUTER_LOST, out)

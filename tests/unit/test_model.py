@@ -18,6 +18,7 @@ from flowfl.learning.model import (
     WeightSpec,
     flatten,
     initial_weights,
+    input_width,
     load_flat,
     split,
     weight_spec,
@@ -38,8 +39,22 @@ def _line_samples(n: int, seed: int, length: int = 100) -> list[Sample]:
         speed = rng.uniform(0.005, 0.01)
         steps = np.arange(length)[:, None]
         xy = start + steps * speed * np.array([np.cos(angle), np.sin(angle)])
-        samples.append(Sample(observer=0, neighbour=i % 7, start=10 * i, xy=xy))
+        samples.append(Sample(observer=0, neighbour=i % 7, start=10 * i, xy=xy,
+                              context=_context(np.random.default_rng([seed, i]))))
     return samples
+
+
+def _context(rng: np.random.Generator) -> np.ndarray:
+    """A made-up context (the context model reads it; the other kinds ignore it)."""
+    from flowfl.wire.context import CONTEXT_DTYPE, CONTEXT_FEATURES, CONTEXT_STEPS, OTHERS
+
+    ctx = rng.normal(0.0, 0.3, size=(CONTEXT_STEPS, CONTEXT_FEATURES))
+    ctx[:, OTHERS.start + 2:OTHERS.stop:3] = rng.integers(0, 2, size=(CONTEXT_STEPS, 4))
+    return ctx.astype(CONTEXT_DTYPE)
+
+
+def _windows(kind: str, samples: list[Sample]) -> tuple[np.ndarray, np.ndarray]:
+    return windows(samples, width=input_width(kind))
 
 
 def test_forecaster_shapes() -> None:
@@ -198,7 +213,7 @@ def test_steps_run_several_passes() -> None:
 
 @pytest.mark.parametrize("kind", MODELS)
 def test_predict_and_evaluate_agree(kind: str) -> None:
-    X, Y = windows(_line_samples(7, seed=4))
+    X, Y = _windows(kind, _line_samples(7, seed=4))
     trainer = Trainer(kind)
     w = initial_weights(1, kind=kind)
     pred = Predictor(kind).predict(w, X)
@@ -210,7 +225,7 @@ def test_predict_and_evaluate_agree(kind: str) -> None:
 
 
 def test_kinds_have_different_sizes_and_refuse_each_other() -> None:
-    assert MODELS == ("paper", "delta")
+    assert MODELS == ("paper", "delta", "context")
     paper, delta = weight_spec("paper"), weight_spec("delta")
     assert paper.size == 2912 and delta.size == 3040  # 4 inputs: 4*16*(4+16) + 2*64 + 16*96 + 96
     assert paper.names == delta.names and WeightSpec.of(DeltaForecaster()) == delta
@@ -265,9 +280,9 @@ def test_both_kinds_learn_braking(kind: str) -> None:
         heading = rng.uniform(0, 2 * np.pi)
         speed = rng.uniform(0.01, 0.02) * 0.97 ** np.arange(100)
         xy = np.cumsum(speed[:, None] * [np.cos(heading), np.sin(heading)], 0) + rng.uniform(-1, 1, 2)
-        samples.append(Sample(0, i % 5, 10 * i, xy))
+        samples.append(Sample(0, i % 5, 10 * i, xy, context=np.zeros((32, 26), np.float32)))
     train, validation = split(samples)
-    (X, Y), (vX, vY) = windows(train), windows(validation)
+    (X, Y), (vX, vY) = _windows(kind, train), _windows(kind, validation)
     trainer = Trainer(kind, lr=1e-2 if kind == "paper" else 3e-3, batch_size=8, seed=0)
     w = initial_weights(0, kind=kind)
     before = trainer.evaluate(w, vX, vY)

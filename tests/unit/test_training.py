@@ -22,8 +22,18 @@ def _line_samples(n: int, seed: int, length: int = 100) -> list[Sample]:
     for i in range(n):
         heading = rng.uniform(0.0, 2 * np.pi)
         step = rng.uniform(0.005, 0.01) * np.array([np.cos(heading), np.sin(heading)])
-        out.append(Sample(0, i % 7, 10 * i, rng.uniform(-1.0, 1.0, 2) + np.arange(length)[:, None] * step))
+        out.append(Sample(0, i % 7, 10 * i, rng.uniform(-1.0, 1.0, 2) + np.arange(length)[:, None] * step,
+                          context=_context(np.random.default_rng([seed, i]))))
     return out
+
+
+def _context(rng: np.random.Generator) -> np.ndarray:
+    """A made-up context (the context model reads it; the other kinds ignore it)."""
+    from flowfl.wire.context import CONTEXT_DTYPE, CONTEXT_FEATURES, CONTEXT_STEPS, OTHERS
+
+    ctx = rng.normal(0.0, 0.3, size=(CONTEXT_STEPS, CONTEXT_FEATURES))
+    ctx[:, OTHERS.start + 2:OTHERS.stop:3] = rng.integers(0, 2, size=(CONTEXT_STEPS, 4))
+    return ctx.astype(CONTEXT_DTYPE)
 
 
 def _cfg(kind: str = "paper", steps: int = 10_000, rule: int = -1) -> Config:
@@ -62,9 +72,10 @@ def test_local_epoch_is_the_papers_recipe(kind: str) -> None:
     r = training.make_train(5, _cfg(kind)).run(base, samples, epoch_seed=3)
     train_s, val_s = model.split(samples)
     trainer = model.Trainer(kind, 16, 1e-3, 8, seed=4 * 100_003 + 5)
-    expected, loss = trainer.train_epoch(base, *model.windows(train_s), 3, steps=len(train_s))
+    expected, loss = trainer.train_epoch(base, *model.windows(train_s, width=model.input_width(kind)), 3,
+                                          steps=len(train_s))
     assert r.weights.tobytes() == expected.tobytes() and r.train_loss == loss
-    assert r.val_loss == trainer.evaluate(expected, *model.windows(val_s))
+    assert r.val_loss == trainer.evaluate(expected, *model.windows(val_s, width=model.input_width(kind)))
     assert (r.n_train, r.n_val) == (20, 5)
     assert training.make_train(5, _cfg(kind))(base, samples, 3)[0].tobytes() == expected.tobytes()
 
