@@ -132,8 +132,9 @@ def train(
                                  **({"kind": kind} if kind is not None else {}))
     learner = training.LocalEpoch(recipe, training.robot_seed(cfg.run.seed, cfg.run.robots),
                                   test_start=pools.test_start)
-    x, y = model.windows(pools.train)
-    vx, vy = model.windows(pools.val)
+    width = model.input_width(recipe.kind)
+    x, y = model.windows(pools.train, width=width)
+    vx, vy = model.windows(pools.val, width=width)
     now = clock or (lambda: 0.0)
     t0 = now()
     weights = recipe.initial_weights(lc.seed)
@@ -180,11 +181,15 @@ def epochs_within(rounds: int, n_train: int, batches_per_epoch: int, max_steps: 
     return max(1, min(rounds, max_steps // steps_per_epoch(n_train, batches_per_epoch)))
 
 
-def load(run_dir: Path | str) -> tuple[rundir.RunDir, Config, Pools]:
-    """Open a run directory and pool its training-period samples; RunDirError says what is wrong."""
+def load(run_dir: Path | str, context: bool = False) -> tuple[rundir.RunDir, Config, Pools]:
+    """Open a run directory and pool its training-period samples (`context`: with their context,
+    for the context model); RunDirError says what is wrong."""
     rd = rundir.RunDir(run_dir)
     cfg = rd.config()
-    samples = rd.samples()
+    samples = rd.samples(context=context)
+    if context and any(s.context is None for s in samples):
+        raise RunDirError(f"{rd.path / rundir.CONTEXT} lacks the context of some samples: record the run again "
+                          "with [run] record_context = true")
     if not samples:
         raise RunDirError(f"{rd.path / rundir.TRAJECTORIES} holds no sample: nothing to train on")
     start = timesplit.test_start(run_steps(rd, cfg), cfg.learning.train_fraction)
@@ -193,6 +198,14 @@ def load(run_dir: Path | str) -> tuple[rundir.RunDir, Config, Pools]:
         raise RunDirError(f"{rd.path / rundir.TRAJECTORIES}: no sample starts before the test period "
                           f"(step {start}): nothing to train on")
     return rd, cfg, pools
+
+
+def _run_model(run_dir: Path | str) -> str | None:
+    """The run's `[learning] model`, or None if its run.toml cannot say (load reports that)."""
+    try:
+        return rundir.RunDir(run_dir).config().learning.model
+    except (RunDirError, ConfigError):
+        return None
 
 
 def default_epochs(rd: rundir.RunDir) -> int | None:
@@ -221,7 +234,7 @@ def main(
     steps if given. Raise RunDirError for a missing or empty run directory or an unknown epoch
     count.
     """
-    rd, cfg, pools = load(run_dir)
+    rd, cfg, pools = load(run_dir, context=kind == "context" or (kind is None and _run_model(run_dir) == "context"))
     rounds = default_epochs(rd) or 0
     if epochs is None:
         if not rounds:

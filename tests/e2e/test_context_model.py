@@ -37,6 +37,16 @@ def test_a_context_model_swarm_agrees_and_its_replay_equals_live(run_factory, tm
     with np.load(live.out / rundir.FINAL_MODEL) as a, np.load(out / rundir.FINAL_MODEL) as b:
         assert a["weights"].tobytes() == b["weights"].tobytes()
 
+    # The centralized baseline and the evaluation take the context model too.
+    from flowfl.analysis import evaluate
+    from flowfl.experiments import centralized
+
+    central = centralized.main(live.out, epochs=2, out=tmp_path / "central" / rundir.CENTRALIZED_JSON)
+    assert central.summary.model == "context" and central.model.weights.size == 6448
+    report = evaluate.evaluate(live.out, out=tmp_path / "eval")
+    final = report["predictors"]["final_model"]
+    assert final["model"] == "context" and np.isfinite(final["ade"])
+
 
 def test_the_context_model_refuses_a_run_without_context(tmp_path):
     p = subprocess.run(flowfl("up", "compose/smoke.toml", "--out", str(tmp_path / "r"), "--no-progress",
