@@ -214,22 +214,20 @@ class ContextForecaster(DeltaForecaster):
         features = torch.cat([step / DISPLACEMENT_SCALE, (track[:, 1:] - last) / POSITION_SCALE], dim=2)
         parts = [self._encode(features, generator)]
         n = x.shape[0]
-        if "neighbours" in self.inputs:
-            slots = ctx[:, OTHERS_COLS].reshape(n, CONTEXT_NEIGHBOURS, 3)
-            rel = (slots[..., :2] - track[:, -1:, :]) / POSITION_SCALE
-            present = slots[..., 2:]
-            enc = torch.tanh(self.neighbour(torch.cat([rel, rel.norm(dim=-1, keepdim=True)], dim=-1))) * present
-            parts.append(enc.sum(dim=1) / present.sum(dim=1).clamp(min=1.0))
-        else:
-            parts.append(x.new_zeros(n, CONTEXT_HIDDEN))
-        if "sensors" in self.inputs:
-            own_now = ctx[:, OWN_XY_COLS]
-            own_before = x[:, -2, 2:][:, OWN_XY_COLS]
-            own = torch.cat([(own_now - track[:, -1, :]) / POSITION_SCALE, (own_now - own_before) / DISPLACEMENT_SCALE,
-                             ctx[:, OWN_HEADING_COLS], ctx[:, PROXIMITY_COLS], ctx[:, LIGHT_COLS]], dim=1)
-            parts.append(torch.tanh(self.own(own)))
-        else:
-            parts.append(x.new_zeros(n, CONTEXT_HIDDEN))
+        # A switched-off encoding is computed and multiplied by zero: it adds nothing, and its
+        # weights still get a (zero) gradient, which the optimiser step expects of every weight.
+        slots = ctx[:, OTHERS_COLS].reshape(n, CONTEXT_NEIGHBOURS, 3)
+        rel = (slots[..., :2] - track[:, -1:, :]) / POSITION_SCALE
+        present = slots[..., 2:]
+        enc = torch.tanh(self.neighbour(torch.cat([rel, rel.norm(dim=-1, keepdim=True)], dim=-1))) * present
+        pooled = enc.sum(dim=1) / present.sum(dim=1).clamp(min=1.0)
+        parts.append(pooled if "neighbours" in self.inputs else pooled * 0.0)
+        own_now = ctx[:, OWN_XY_COLS]
+        own_before = x[:, -2, 2:][:, OWN_XY_COLS]
+        own = torch.cat([(own_now - track[:, -1, :]) / POSITION_SCALE, (own_now - own_before) / DISPLACEMENT_SCALE,
+                         ctx[:, OWN_HEADING_COLS], ctx[:, PROXIMITY_COLS], ctx[:, LIGHT_COLS]], dim=1)
+        sensed = torch.tanh(self.own(own))
+        parts.append(sensed if "sensors" in self.inputs else sensed * 0.0)
         correction = self.dense(torch.cat(parts, dim=1)).reshape(-1, self.predicted, 2)
         anchor_w, velocity_w = _line_fit(min(FIT_STEPS, self.observed), x.dtype)
         tail = track[:, -anchor_w.shape[0]:, :]
