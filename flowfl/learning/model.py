@@ -156,15 +156,23 @@ class DeltaForecaster(Forecaster):
 
     def forward(self, x: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
         """Predict absolute positions from absolute observed positions."""
-        last = x[:, -1:, :]
-        step = x[:, 1:] - x[:, :-1]
-        features = torch.cat([step / DISPLACEMENT_SCALE, (x[:, 1:] - last) / POSITION_SCALE], dim=2)
-        correction = self.dense(self._encode(features, generator)).reshape(-1, self.predicted, 2)
-        anchor_w, velocity_w = _line_fit(min(FIT_STEPS, self.observed), x.dtype)
-        tail = x[:, -anchor_w.shape[0]:, :]
+        return self._on_the_line(x, self.dense(self._encode(self._track_features(x), generator)))
+
+    @staticmethod
+    def _track_features(track: torch.Tensor) -> torch.Tensor:
+        """The LSTM's inputs: each step's displacement and its position relative to the last one, scaled."""
+        last = track[:, -1:, :]
+        step = track[:, 1:] - track[:, :-1]
+        return torch.cat([step / DISPLACEMENT_SCALE, (track[:, 1:] - last) / POSITION_SCALE], dim=2)
+
+    def _on_the_line(self, track: torch.Tensor, dense_out: torch.Tensor) -> torch.Tensor:
+        """The fitted line through the track's last points, plus the dense layer's correction."""
+        correction = dense_out.reshape(-1, self.predicted, 2)
+        anchor_w, velocity_w = _line_fit(min(FIT_STEPS, self.observed), track.dtype)
+        tail = track[:, -anchor_w.shape[0]:, :]
         anchor = torch.einsum("t,ntc->nc", anchor_w, tail)
         velocity = torch.einsum("t,ntc->nc", velocity_w, tail)
-        ahead = torch.arange(1, self.predicted + 1, dtype=x.dtype).reshape(1, -1, 1)
+        ahead = torch.arange(1, self.predicted + 1, dtype=track.dtype).reshape(1, -1, 1)
         return anchor[:, None, :] + ahead * velocity[:, None, :] + CORRECTION_SCALE * correction
 
 
@@ -209,10 +217,7 @@ class ContextForecaster(DeltaForecaster):
 
     def forward(self, x: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
         track, ctx = x[..., :2], x[:, -1, 2:]
-        last = track[:, -1:, :]
-        step = track[:, 1:] - track[:, :-1]
-        features = torch.cat([step / DISPLACEMENT_SCALE, (track[:, 1:] - last) / POSITION_SCALE], dim=2)
-        parts = [self._encode(features, generator)]
+        parts = [self._encode(self._track_features(track), generator)]
         n = x.shape[0]
         # A switched-off encoding is computed and multiplied by zero: it adds nothing, and its
         # weights still get a (zero) gradient, which the optimiser step expects of every weight.
@@ -228,13 +233,7 @@ class ContextForecaster(DeltaForecaster):
                          ctx[:, OWN_HEADING_COLS], ctx[:, PROXIMITY_COLS], ctx[:, LIGHT_COLS]], dim=1)
         sensed = torch.tanh(self.own(own))
         parts.append(sensed if "sensors" in self.inputs else sensed * 0.0)
-        correction = self.dense(torch.cat(parts, dim=1)).reshape(-1, self.predicted, 2)
-        anchor_w, velocity_w = _line_fit(min(FIT_STEPS, self.observed), x.dtype)
-        tail = track[:, -anchor_w.shape[0]:, :]
-        anchor = torch.einsum("t,ntc->nc", anchor_w, tail)
-        velocity = torch.einsum("t,ntc->nc", velocity_w, tail)
-        ahead = torch.arange(1, self.predicted + 1, dtype=x.dtype).reshape(1, -1, 1)
-        return anchor[:, None, :] + ahead * velocity[:, None, :] + CORRECTION_SCALE * correction
+        return self._on_the_line(track, self.dense(torch.cat(parts, dim=1)))
 
 
 @cache
