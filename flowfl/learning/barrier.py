@@ -71,58 +71,48 @@ def _check(round: int, robot: RobotId | None = None) -> None:
         raise ValueError(f"robot ids are ints >= 0, got {robot!r}")
 
 
+def _made(kind: str, round: int, robot: RobotId | None = None) -> str:
+    """The key "kind/round/robot" (robot None: the prefix "kind/round/"); ValueError unless round
+    is an int >= 1 and robot an int >= 0. Plain ints take the cached path: keys are made at every step."""
+    if type(round) is int and round >= 1 and (robot is None or (type(robot) is int and robot >= 0)):
+        return _key(kind, round, robot)
+    _check(round, robot)
+    return _key(kind, int(round), None if robot is None else int(robot))
+
+
 @functools.lru_cache(maxsize=1 << 14)
 def _key(kind: str, round: int, robot: RobotId | None) -> str:
-    """A key (or, robot None, a prefix) of checked plain ints, made once: keys are made at every step."""
     return f"{kind}/{round}/" if robot is None else f"{kind}/{round}/{robot}"
 
 
 def barrier_prefix(round: int) -> str:
     """Return the prefix of the barrier keys of `round`."""
-    if type(round) is int and round >= 1:
-        return _key(BARRIER, round, None)
-    _check(round)
-    return f"{BARRIER}/{round}/"
+    return _made(BARRIER, round)
 
 
 def barrier_key(round: int, robot: RobotId) -> str:
     """Return the key `robot` writes to mark itself ready for `round`."""
-    if type(round) is int and type(robot) is int and round >= 1 and robot >= 0:
-        return _key(BARRIER, round, robot)
-    _check(round, robot)
-    return f"{BARRIER}/{round}/{robot}"
+    return _made(BARRIER, round, robot)
 
 
 def weights_prefix(round: int) -> str:
     """Return the prefix of the weight keys learners write at the end of `round`."""
-    if type(round) is int and round >= 1:
-        return _key(WEIGHTS, round, None)
-    _check(round)
-    return f"{WEIGHTS}/{round}/"
+    return _made(WEIGHTS, round)
 
 
 def weights_key(round: int, robot: RobotId) -> str:
     """Return the key under which learner `robot` shares its weights of `round`."""
-    if type(round) is int and type(robot) is int and round >= 1 and robot >= 0:
-        return _key(WEIGHTS, round, robot)
-    _check(round, robot)
-    return f"{WEIGHTS}/{round}/{robot}"
+    return _made(WEIGHTS, round, robot)
 
 
 def drop_prefix(round: int) -> str:
     """Return the prefix of the drop keys of `round` (learners given up on, `flowfl.learning.stigmergy_board`)."""
-    if type(round) is int and round >= 1:
-        return _key(DROP, round, None)
-    _check(round)
-    return f"{DROP}/{round}/"
+    return _made(DROP, round)
 
 
 def drop_key(round: int, robot: RobotId) -> str:
     """Return the key under which `robot` lists the learners of `round` it gave up waiting for."""
-    if type(round) is int and type(robot) is int and round >= 1 and robot >= 0:
-        return _key(DROP, round, robot)
-    _check(round, robot)
-    return f"{DROP}/{round}/{robot}"
+    return _made(DROP, round, robot)
 
 
 def encode_drop(robots: frozenset[RobotId] | set[RobotId]) -> bytes:
