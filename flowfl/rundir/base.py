@@ -17,11 +17,12 @@ PathArg = str | os.PathLike[str]
 
 
 class TextWriter:
-    """A buffered text file opened for writing, usable as a context manager."""
+    """A buffered text file opened for writing, usable as a context manager (`binary`: bytes)."""
 
-    def __init__(self, path: PathArg) -> None:
+    def __init__(self, path: PathArg, binary: bool = False) -> None:
         self.path = Path(path)
-        self._file: IO[str] = open(self.path, "w", buffering=_BUFFER, encoding="ascii")
+        self._file: IO = (open(self.path, "wb", buffering=_BUFFER) if binary
+                          else open(self.path, "w", buffering=_BUFFER, encoding="ascii"))
 
     def flush(self) -> None:
         """Push buffered rows to the operating system."""

@@ -20,13 +20,12 @@ from __future__ import annotations
 import json
 import warnings
 from pathlib import Path
-from typing import IO
 
 import numpy as np
 
 from flowfl import jsonio
 from flowfl.errors import RunDirError
-from flowfl.rundir.base import PathArg
+from flowfl.rundir.base import PathArg, TextWriter
 from flowfl.wire.context import (
     CONTEXT_DTYPE,
     CONTEXT_FEATURES,
@@ -53,12 +52,11 @@ def header() -> bytes:
                           "fields": [list(f) for f in FIELDS]}, indent=None) + "\n").encode("ascii")
 
 
-class ContextWriter:
+class ContextWriter(TextWriter):
     """Append the contexts of samples to a context.bin (samples without one are skipped)."""
 
     def __init__(self, path: PathArg) -> None:
-        self.path = Path(path)
-        self._file: IO[bytes] = open(self.path, "wb", buffering=1 << 20)
+        super().__init__(path, binary=True)
         self._file.write(header())
         self.written = 0
 
@@ -70,18 +68,6 @@ class ContextWriter:
         rec["context"] = sample.context
         self._file.write(rec.tobytes())
         self.written += 1
-
-    def flush(self) -> None:
-        self._file.flush()
-
-    def close(self) -> None:
-        self._file.close()
-
-    def __enter__(self) -> ContextWriter:
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
 
 
 def read_contexts(path: PathArg) -> dict[Key, np.ndarray]:
