@@ -49,6 +49,8 @@ COMMANDS: dict[str, Command] = {
     "replay": Command("flowfl.experiments.replay:cmd_replay", "replay"),
     "evaluate": Command("flowfl.analysis.evaluate:cmd_evaluate", "flowfl"),
     "centralized": Command("flowfl.experiments.centralized:cmd_centralized", "flowfl"),
+    "ablate": Command("flowfl.experiments.ablation:cmd_ablate", "flowfl"),
+    "context": Command("flowfl.experiments.context:cmd_context", "context"),
     "sweep": Command("flowfl.experiments.sweep:cmd_sweep", "sweep"),
     "robustness": Command("flowfl.experiments.robustness_report:cmd_robustness", "robustness"),
     "bench": Command("flowfl.bench.cli:cmd_bench", None),
@@ -76,7 +78,7 @@ HELP_COLUMN = 24
 #: Subcommands that read run directories: the arguments that name them.
 RUN_DIR_ARGS = {"rounds": ("run_dir",), "vote": ("run_dir",), "replay": ("run_dir",), "evaluate": ("run_dir", "test"),
                 "centralized": ("run_dir", "more_run_dirs"), "dataset": ("run_dir",),
-                "export": ("run_dir",)}
+                "export": ("run_dir",), "ablate": ("dataset",)}
 
 #: One compute thread per process (robots are processes): set before torch is imported. With
 #: OpenMP's default pool, 60 robots training at once spin 2 threads each on 2 cores and an
@@ -282,6 +284,17 @@ def build_parser() -> argparse.ArgumentParser:
                    help="cap the round-matched epochs at N minibatch steps in all (default: no cap)")
     p.add_argument("--no-progress", action="store_true", help="no progress line on stderr")
 
+    p = sub.add_parser("ablate", help="one row of the context model's information ablation, trained centrally")
+    p.add_argument("dataset", type=Path, help="a dataset recorded with [run] record_context = true")
+    p.add_argument("--row", required=True, choices=("track", "neighbours", "sensors", "oracle"),
+                   help="what the model is fed: the track only, + the other neighbours, + the observer's sensors "
+                        "(all it recorded), or the oracle's ground truth about the tracked robot")
+    p.add_argument("--out", type=Path, required=True, metavar="DIR", help="where ablation.json and model.npz go")
+    p.add_argument("--max-steps", type=int, default=40_000, metavar="N",
+                   help="minibatch-step budget: as many whole passes as fit (default 40000)")
+    p.add_argument("--epochs", type=int, default=1000, metavar="N", help="at most this many passes (default 1000)")
+    p.add_argument("--no-progress", action="store_true", help="no progress line on stderr")
+
     p = sub.add_parser("sweep", help="the paper's Section V grid on recorded datasets (resumable) and its report")
     p.add_argument("--name", default="paper", help="sweep name: runs/sweeps/NAME and reports/NAME (default paper)")
     p.add_argument("--behaviors", default="avoidance", metavar="LIST",
@@ -312,6 +325,22 @@ def build_parser() -> argparse.ArgumentParser:
                         "cells' round-matched epochs to ~100); 0: no cap")
     p.add_argument("--cluster-timeout", type=float, default=30.0, metavar="S",
                    help="with --cluster: how long to wait for the scheduler and a first worker (default 30)")
+
+    p = sub.add_parser("context", help="the context model against delta and the baselines, and the information "
+                       "ablation, on the four datasets (resumable) and reports/context/report.md")
+    p.add_argument("--behaviors", default="avoidance,flocking", metavar="LIST",
+                   help="comma-separated behaviours (default avoidance,flocking)")
+    p.add_argument("--robots", default="15,60", metavar="LIST", help="comma-separated K values (default 15,60)")
+    p.add_argument("--datasets", type=Path, metavar="DIR", help="recorded datasets, DIR/<behavior>-<K> (default runs/datasets)")
+    p.add_argument("--out", type=Path, metavar="DIR", help="where the cells go (default runs/context)")
+    p.add_argument("--report-dir", type=Path, metavar="DIR", help="the report goes to DIR/context (default reports)")
+    p.add_argument("-j", "--jobs", type=int, metavar="N", help="steps at once (default one per core)")
+    p.add_argument("--no-record", action="store_true", help="do not record a missing dataset: skip its cells")
+    p.add_argument("--report-only", action="store_true", help="run nothing: write the report from what is there")
+    p.add_argument("--centralized-max-steps", type=int, default=400_000, metavar="N",
+                   help="minibatch-step budget of each centralized baseline (default 400000)")
+    p.add_argument("--ablation-steps", type=int, default=40_000, metavar="N",
+                   help="minibatch-step budget of each ablation row (default 40000)")
 
     p = sub.add_parser("robustness", help="every insider attack against every aggregation rule on recorded "
                                           "datasets (resumable) and reports/robustness/report.md")

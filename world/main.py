@@ -117,7 +117,7 @@ FLUSH = object()
 class _NoWriter:
     """Stands for a file the run does not write (context.bin without `[run] record_context`)."""
 
-    def write(self, item) -> None:
+    def write(self, *item) -> None:
         pass
 
     def flush(self) -> None:
@@ -374,6 +374,8 @@ class World:
                  else _NoWriter()) as contexts, \
                 rundir.CommGraphWriter(self.out / rundir.COMM_GRAPH) as graph, \
                 rundir.PoseWriter(self.out / rundir.POSES) as posef, \
+                (rundir.ReadingsWriter(self.out / rundir.READINGS, cfg.run.robots) if cfg.run.record_context
+                 else _NoWriter()) as readings, \
                 rundir.RoundsWriter(self.out / rundir.ROUNDS) as rounds:
             self.t_start = self.clock()
             for step in range(cfg.run.steps):
@@ -405,6 +407,8 @@ class World:
                 self._apply(step, commands, links, (samples, contexts), rounds)
                 t.lap("apply")
                 posef.write(step, poses)
+                if cfg.run.record_context:
+                    readings.write(step, *self.core.last_readings)
                 graph.write(step, pairs)
                 if self.showing:
                     self._publish_frame(step, poses, pairs)
@@ -417,7 +421,7 @@ class World:
                     self._publish_status(now)  # the launcher applies a planned fault at this step
                 if now >= next_status:
                     self._publish_status(now)
-                    for f in (samples, contexts, graph, posef, rounds):
+                    for f in (samples, contexts, graph, posef, readings, rounds):
                         f.flush()  # a crash of the world loses at most this period's rows
                     next_status = now + STATUS_PERIOD_S
         self.step = self.steps_done

@@ -223,15 +223,16 @@ class Sim:
 
     # -- sensors ------------------------------------------------------------------------------
 
-    def proximity(self, poses: np.ndarray | None = None) -> np.ndarray:
-        """Return the (K, 8) proximity readings in [0, 1]."""
+    def proximity(self, poses: np.ndarray | None = None, reach: float = PROXIMITY_RANGE) -> np.ndarray:
+        """Return the (K, 8) proximity readings in [0, 1] (`reach`: the rays' length, m; the
+        robots' sensors are `PROXIMITY_RANGE` long, an evaluation's oracle may look farther)."""
         p = self.poses() if poses is None else poses
         k = self.n_robots
         ang = p[:, 2:3] + _RAY_ANGLES[None, :]  # (K, 8)
         ux, uy = np.cos(ang), np.sin(ang)
         ox = p[:, 0:1] + ROBOT_RADIUS * ux
         oy = p[:, 1:2] + ROBOT_RADIUS * uy
-        L = PROXIMITY_RANGE
+        L = reach
         t = np.full((k, N_PROXIMITY), np.inf)
         h = self.half
         with np.errstate(divide="ignore", invalid="ignore"):
@@ -280,11 +281,17 @@ class Sim:
             out[:, 1] += w * (-s * dx + c * dy)
         return out
 
-    def sensors(self) -> list[Sensors]:
-        """Return every robot's `Sensors` for the current state."""
+    def readings(self) -> tuple[np.ndarray, np.ndarray]:
+        """Return every robot's proximity (K, 8) and light (K, 2) readings for the current state."""
         p = self.poses()
-        prox = self.proximity(p).tolist()
-        light = self.light(p).tolist()
+        return self.proximity(p), self.light(p)
+
+    def sensors(self, readings: tuple[np.ndarray, np.ndarray] | None = None) -> list[Sensors]:
+        """Return every robot's `Sensors` for the current state (`readings`: this state's, if made)."""
+        p = self.poses()
+        prox_a, light_a = self.readings() if readings is None else readings
+        prox = prox_a.tolist()
+        light = light_a.tolist()
         nest = self.on_nest(p).tolist()
         zones = self.zones(p).tolist()
         carrying = self.carrying.tolist()

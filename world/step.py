@@ -155,6 +155,8 @@ class StepCore:
         self.wheels = np.zeros((self.k, 2))
         self.applied: dict[int, int] = {}  # robot -> step of the last command applied
         self.states: dict[int, str] = {}  # robot -> learning-tier state it last reported
+        #: The proximity and light readings of the last step `views` made (readings.bin).
+        self.last_readings: tuple[np.ndarray, np.ndarray] | None = None
 
     def links(self, step: int, partition: bool = True) -> Links:
         """This step's poses, sensing pairs and radio links (`partition`: apply `[faults]`'s split first)."""
@@ -170,7 +172,8 @@ class StepCore:
 
     def views(self, step: int, links: Links, downlinks: dict | None = None, stop: bool = False) -> dict[int, bytes]:
         """Every live robot's encoded view of this step, by robot id in ascending order."""
-        sensors = self.sim.sensors()
+        self.last_readings = self.sim.readings()
+        sensors = self.sim.sensors(self.last_readings)
         noise = self.noise_rng.normal(0.0, self.cfg.sensing.noise, (len(links.sense), 2))
         seen = neighbour_views(links.poses, links.sense, noise)
         inbox = self.radio.deliver_grouped(step)

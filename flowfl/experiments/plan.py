@@ -113,6 +113,8 @@ class Plan:
             if self.record:
                 cmd = ["up", str(_compose(cells[0])), "--out", str(ds), "--no-progress",
                        "--set", 'learning.mode="none"']
+                if any(c.model == "context" for c in cells):  # its samples' context, and the oracle's truth
+                    cmd += ["--set", "run.record_context=true"]
                 if self.steps:
                     cmd += ["--steps", str(self.steps)]
                 out.append(Step(f"record {cells[0].dataset}", [ds / rundir.WORLD_JSON], _flowfl(*cmd)))

@@ -15,6 +15,7 @@ from __future__ import annotations
 import json
 import math
 import shutil
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -303,15 +304,17 @@ def figures(plan: Plan, dest: Path) -> list[str]:
     return made
 
 
-def write(plan: Plan, dest: Path, command: str) -> Path:
-    """Write dest/report.md (and its figures) for `plan`; return the report's path."""
+def write(plan: Plan, dest: Path, command: str, extra: Callable[[results.Collected], list[str]] | None = None,
+          title: str | None = None) -> Path:
+    """Write dest/report.md (and its figures) for `plan`; return the report's path. `extra` gives a
+    study's own sections (report lines, from the same collected rows), put after the targets."""
     dest.mkdir(parents=True, exist_ok=True)
     res = results.collect(plan)
     results.write_csv(dest / results.CSV, res.rows)
     results.write_json(dest / results.JSON, res.rows, command)
     t2, missing_ds = table2(plan)
     parts = [
-        f"# flowfl sweep: {dest.name}",
+        f"# {title or f'flowfl sweep: {dest.name}'}",
         "",
         "Made by:",
         "",
@@ -346,7 +349,9 @@ def write(plan: Plan, dest: Path, command: str) -> Path:
         chart = f"table4-{behavior}-{k}-{model}.png"
         if table4_chart(plan, res, behavior, k, model, dest / chart):
             parts += [f"![Table IV, {behavior}, K = {k}, {model} model]({chart})", ""]
-    parts += ["## Targets", "", targets(plan, res), ""]
+    parts += ["## Targets" if extra is None else "## The paper sweep's targets", "", targets(plan, res), ""]
+    if extra is not None:
+        parts += extra(res)
     made = figures(plan, dest)
     if made:
         parts += ["## Figures", ""] + [f"![{m}]({m})" for m in made] + [""]

@@ -184,56 +184,74 @@ class ContextForecaster(DeltaForecaster):
     """The delta model plus what the observer sensed (`flowfl.wire.context`): kind "context".
 
     Input: per observed step the tracked robot's position (2 columns, as every kind) followed by
-    the sample's context row (`CONTEXT_FEATURES` columns), so X is (N, observed, 2 + 26). Three
-    encodings meet before the dense layer:
-    - the track: the delta model's LSTM over displacements and positions relative to the last one;
-    - the other neighbours at the last observed step, each as (position relative to the tracked
-      robot) / `POSITION_SCALE` and its distance, through one shared layer (`CONTEXT_HIDDEN`,
-      tanh), averaged over the slots that hold a robot (zero when none does): a set, so the
-      slots' order does not matter;
-    - the observer's own state at the last observed step: its position relative to the tracked
-      robot, its last displacement, its heading, the proximity rays and the light, through one
-      layer (`CONTEXT_HIDDEN`, tanh).
-    The dense layer maps the three (16 + 16 + 16) to the correction on the fitted line, and starts
-    at zero, so the untrained model is the delta model's line. `inputs` ("track", "neighbours",
-    "sensors", joined by "+") switches encodings off for the information ablation: a switched-off
-    encoding is zero, the weights the same size.
+    the sample's context row (`CONTEXT_FEATURES` columns), so X is (N, observed, 2 + 26).
+
+    Everything is first turned into the neighbour's *motion frame*: x along the velocity of the
+    least-squares line through its last `FIT_STEPS` points (the delta model's line), y to its left.
+    An obstacle on the left then looks the same whichever way the observer faced at the sample's
+    start, so the small network need not learn every rotation of every situation; its output is a
+    correction in that frame, turned back and added to the line. Per observed step after the
+    first, the LSTM reads:
+    - the track: the step's displacement and its position relative to the last one (the delta
+      model's features, 4 values);
+    - the other neighbours at that step (`CONTEXT_NEIGHBOURS` slots): each one's position relative
+      to the tracked robot at that step and its distance, through one shared layer
+      (`CONTEXT_HIDDEN`, tanh), averaged over the slots that hold a robot (zero when none does):
+      a set, so the slots' order does not matter;
+    - the observer's own sensing at that step: its position relative to the tracked robot, its
+      displacement, its heading, its proximity rays and its light vector, through one layer
+      (`CONTEXT_HIDDEN`, tanh).
+    The dense layer maps the last hidden state to the correction, and starts at zero, so the
+    untrained model is the delta model's line. The information ablation (`reports/context/`) feeds
+    the same model context with parts zeroed, not a different model.
     """
 
     KIND = "context"
     WIDTH = 2 + CONTEXT_FEATURES
-    INPUTS_ALL = ("track", "neighbours", "sensors")
+    INPUTS = 4 + 2 * CONTEXT_HIDDEN
 
     def __init__(self, hidden: int = HIDDEN, dropout: float = DROPOUT, observed: int = OBSERVED,
-                 predicted: int = PREDICTED, inputs: str = "track+neighbours+sensors") -> None:
+                 predicted: int = PREDICTED) -> None:
         super().__init__(hidden, dropout, observed, predicted)
-        used = tuple(inputs.split("+"))
-        if "track" not in used or any(u not in self.INPUTS_ALL for u in used):
-            raise ValueError(f"context inputs {inputs!r}: 'track' joined by '+' with any of neighbours, sensors")
-        self.inputs = used
         self.neighbour = nn.Linear(3, CONTEXT_HIDDEN)
         self.own = nn.Linear(2 + 2 + 2 + N_PROXIMITY + 2, CONTEXT_HIDDEN)
-        self.dense = nn.Linear(hidden + 2 * CONTEXT_HIDDEN, predicted * 2)
 
     def forward(self, x: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
-        track, ctx = x[..., :2], x[:, -1, 2:]
-        parts = [self._encode(self._track_features(track), generator)]
-        n = x.shape[0]
-        # A switched-off encoding is computed and multiplied by zero: it adds nothing, and its
-        # weights still get a (zero) gradient, which the optimiser step expects of every weight.
-        slots = ctx[:, OTHERS_COLS].reshape(n, CONTEXT_NEIGHBOURS, 3)
-        rel = (slots[..., :2] - track[:, -1:, :]) / POSITION_SCALE
+        track, ctx = x[..., :2], x[..., 2:]
+        n, steps = x.shape[0], x.shape[1]
+        anchor_w, velocity_w = _line_fit(min(FIT_STEPS, self.observed), track.dtype)
+        velocity = torch.einsum("t,ntc->nc", velocity_w, track[:, -anchor_w.shape[0]:, :])
+        speed = velocity.norm(dim=1, keepdim=True)
+        still = speed < 1e-6
+        u = torch.where(still, torch.tensor([1.0, 0.0], dtype=x.dtype), velocity / speed.clamp(min=1e-6))
+        ux, uy = u[:, 0].reshape(n, 1, 1), u[:, 1].reshape(n, 1, 1)
+
+        def turn(v: torch.Tensor) -> torch.Tensor:  # (n, ..., 2) sample frame -> motion frame
+            shape = v.shape
+            v = v.reshape(n, -1, 2)
+            return torch.stack([v[..., 0] * ux[:, :, 0] + v[..., 1] * uy[:, :, 0],
+                                -v[..., 0] * uy[:, :, 0] + v[..., 1] * ux[:, :, 0]], dim=-1).reshape(shape)
+
+        t = turn(track)
+        feats = [self._track_features(t)]  # (n, steps - 1, 4)
+        slots = ctx[:, 1:, OTHERS_COLS].reshape(n, steps - 1, CONTEXT_NEIGHBOURS, 3)
+        rel = turn(slots[..., :2] - track[:, 1:, None, :]) / POSITION_SCALE
         present = slots[..., 2:]
         enc = torch.tanh(self.neighbour(torch.cat([rel, rel.norm(dim=-1, keepdim=True)], dim=-1))) * present
-        pooled = enc.sum(dim=1) / present.sum(dim=1).clamp(min=1.0)
-        parts.append(pooled if "neighbours" in self.inputs else pooled * 0.0)
-        own_now = ctx[:, OWN_XY_COLS]
-        own_before = x[:, -2, 2:][:, OWN_XY_COLS]
-        own = torch.cat([(own_now - track[:, -1, :]) / POSITION_SCALE, (own_now - own_before) / DISPLACEMENT_SCALE,
-                         ctx[:, OWN_HEADING_COLS], ctx[:, PROXIMITY_COLS], ctx[:, LIGHT_COLS]], dim=1)
-        sensed = torch.tanh(self.own(own))
-        parts.append(sensed if "sensors" in self.inputs else sensed * 0.0)
-        return self._on_the_line(track, self.dense(torch.cat(parts, dim=1)))
+        feats.append(enc.sum(dim=2) / present.sum(dim=2).clamp(min=1.0))
+        own_xy = ctx[..., OWN_XY_COLS]
+        own = torch.cat([turn(own_xy[:, 1:] - track[:, 1:]) / POSITION_SCALE,
+                         turn(own_xy[:, 1:] - own_xy[:, :-1]) / DISPLACEMENT_SCALE,
+                         turn(ctx[:, 1:, OWN_HEADING_COLS]), ctx[:, 1:, PROXIMITY_COLS],
+                         turn(ctx[:, 1:, LIGHT_COLS])], dim=2)
+        feats.append(torch.tanh(self.own(own)))
+        corr = CORRECTION_SCALE * self.dense(self._encode(torch.cat(feats, dim=2), generator)).reshape(
+            n, self.predicted, 2)
+        back = torch.stack([corr[..., 0] * ux[:, :, 0] - corr[..., 1] * uy[:, :, 0],
+                            corr[..., 0] * uy[:, :, 0] + corr[..., 1] * ux[:, :, 0]], dim=-1)
+        anchor = torch.einsum("t,ntc->nc", anchor_w, track[:, -anchor_w.shape[0]:, :])
+        ahead = torch.arange(1, self.predicted + 1, dtype=track.dtype).reshape(1, -1, 1)
+        return anchor[:, None, :] + ahead * velocity[:, None, :] + back
 
 
 @cache

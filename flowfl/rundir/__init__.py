@@ -53,6 +53,7 @@ from flowfl.rundir.layout import (
     POSES,
     PREDICTIONS,
     PROCESSES_JSON,
+    READINGS,
     ROUNDS,
     RUN_TOML,
     SERVER_JSON,
@@ -64,6 +65,7 @@ from flowfl.rundir.layout import (
 )
 from flowfl.rundir.models import ModelFile, read_model, write_model
 from flowfl.rundir.predictions import Predictions, read_predictions, write_predictions
+from flowfl.rundir.readings import ReadingsWriter, read_readings
 from flowfl.rundir.records import (
     SERVER_FIELDS,
     AgentSummary,
@@ -90,6 +92,7 @@ __all__ = [
     "CENTRALIZED_MODEL",
     "COMM_GRAPH",
     "CONTEXT",
+    "READINGS",
     "EVAL_JSON",
     "FINAL_MODEL",
     "POSES",
@@ -141,6 +144,8 @@ __all__ = [
     "write_server",
     "write_world",
     "ContextWriter",
+    "ReadingsWriter",
+    "read_readings",
     "read_contexts",
     "with_contexts",
 ]

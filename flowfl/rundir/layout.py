@@ -18,6 +18,7 @@ from flowfl.rundir.context import read_contexts, with_contexts
 from flowfl.rundir.csvfile import read_rounds
 from flowfl.rundir.dat import read_comm_graph, read_trajectories
 from flowfl.rundir.models import ModelFile, read_model
+from flowfl.rundir.readings import read_readings
 from flowfl.rundir.records import (
     AgentSummary,
     CentralizedSummary,
@@ -36,6 +37,7 @@ TRAJECTORIES = "trajectories.dat"  # dat
 CONTEXT = "context.bin"  # context
 COMM_GRAPH = "comm_graph.dat"  # dat
 POSES = "poses.dat"  # dat
+READINGS = "readings.bin"  # readings
 RUN_TOML = "run.toml"  # tomlfile
 ROUNDS = "rounds.csv"  # csvfile
 WORLD_JSON = "world.json"  # records
@@ -67,6 +69,7 @@ _MISSING = {
     ROUNDS: "the run never stepped (the world writes it from the first step, empty without learning)",
     COMM_GRAPH: "the run recorded no communication graph",
     POSES: "the run recorded no poses",
+    READINGS: "the run did not record its robots' sensor readings: record it again with [run] record_context = true",
 }
 
 
@@ -127,6 +130,10 @@ class RunDir:
     def contexts(self) -> dict[tuple[int, int, int], np.ndarray]:
         """(observer, neighbour, start) -> the sample's context (`context.bin`)."""
         return read_contexts(self.require(CONTEXT))
+
+    def readings(self) -> tuple[np.ndarray, np.ndarray]:
+        """(steps, every robot's proximity and light readings at each step) (`readings.bin`)."""
+        return read_readings(self.require(READINGS))
 
     def rounds(self) -> list[RoundRecord]:
         """Every round record (`rounds.csv`)."""

@@ -26,7 +26,7 @@ def test_a_context_model_swarm_agrees_and_its_replay_equals_live(run_factory, tm
     for r in range(1, done + 1):
         assert len({a["rounds"][str(r)]["aggregate"] for a in agents}) == 1, f"round {r}: replicas differ"
     with np.load(live.out / rundir.FINAL_MODEL) as z:
-        assert str(z["model"]) == "context" and z["weights"].size == 6448
+        assert str(z["model"]) == "context" and z["weights"].size == 5424
 
     rec = replay.with_context(replay.load_recording(live.out))
     cfg = replay.replay_config(rec.cfg)
@@ -42,10 +42,25 @@ def test_a_context_model_swarm_agrees_and_its_replay_equals_live(run_factory, tm
     from flowfl.experiments import centralized
 
     central = centralized.main(live.out, epochs=2, out=tmp_path / "central" / rundir.CENTRALIZED_JSON)
-    assert central.summary.model == "context" and central.model.weights.size == 6448
+    assert central.summary.model == "context" and central.model.weights.size == 5424
     report = evaluate.evaluate(live.out, out=tmp_path / "eval")
     final = report["predictors"]["final_model"]
     assert final["model"] == "context" and np.isfinite(final["ade"])
+
+    # readings.bin holds what each robot's sensors read at each step: the proximity rays recomputed
+    # from poses.dat (6 decimals) with the sensors' reach agree, robot by robot, step by step.
+    from flowfl.analysis import information
+    from flowfl.experiments import ablation
+
+    steps, poses = rundir.read_poses(live.out / rundir.POSES)
+    rsteps, readings = rundir.RunDir(live.out).readings()
+    assert rsteps.tolist() == steps.tolist() and readings.shape == (len(steps), 6, 10)
+    np.testing.assert_allclose(information.rays(rec.cfg, poses, 0.25), readings[..., :8], atol=1e-4)
+    # Two rows of the information ablation on the live run, really trained and scored.
+    for row in ("track", "oracle"):
+        a = ablation.run(live.out, row, tmp_path / f"ablation-{row}", max_steps=20)
+        assert a.row == row and a.epochs >= 1 and a.n_test > 0 and np.isfinite(a.ade)
+        assert ablation.read(tmp_path / f"ablation-{row}" / ablation.ABLATION_JSON) == a
 
 
 def test_the_context_model_refuses_a_run_without_context(tmp_path):

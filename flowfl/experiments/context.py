@@ -1,0 +1,192 @@
+"""`flowfl context`: the context model against the delta model and the kinematic baselines, and the
+information ablation, on the paper's four datasets, resumable, with `reports/context/report.md`.
+
+    flowfl context -j 2            # avoidance and flocking, K = 15 and 60, (0.2, 20) and (0.6, 60)
+
+The grid is the paper sweep's (`flowfl.experiments.plan`), restricted to (q_F, quota) = (0.2, 20)
+and (0.6, 60) and the models delta and context: per dataset, setting and model a Flow-FL and an
+FL replay, the centralized baseline and `flowfl evaluate` of each. A missing dataset is recorded
+with `[run] record_context = true` (its samples' context, `readings.bin` for the oracle); a
+dataset recorded without it cannot feed the context model and the steps that need it fail
+naming the file. Beside the grid, per dataset, the four rows of the information ablation
+(`flowfl ablate`, `flowfl.experiments.ablation`): the context model trained centrally on the
+track only, + the other neighbours, + the observer's sensors, and the oracle, each with the same
+budget of minibatch steps. A step is done when its files exist, so a second run resumes.
+
+The report is the sweep's (Tables II-IV, targets, figures) followed by this study's tables
+(`report_sections`): each dataset's ADE/FDE of the context model in C / FL / Flow-FL beside the
+delta model, the least-squares line and constant velocity, the ablation rows, and the issue's
+targets met or not, with the ablation's verdict where one is missed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+from flowfl.errors import FlowflError
+from flowfl.experiments import ablation, report
+from flowfl.experiments.executors import LocalExecutor, default_jobs
+from flowfl.experiments.plan import Cell, Plan, Step, _flowfl
+from flowfl.experiments.runner import Runner
+
+log = logging.getLogger("flowfl.context")
+
+SETTINGS = ((0.2, 20), (0.6, 60))
+MODELS = ("delta", "context")
+ROWS = ("track", "neighbours", "sensors", "oracle")
+ROW_NAMES = {"track": "(a) track only", "neighbours": "(b) + other neighbours",
+             "sensors": "(c) + the observer's sensors (the context model)",
+             "oracle": "(d) oracle: the tracked robot's ground truth"}
+#: The issue's targets: Flow-FL context ADE / line ADE at most this, per K.
+LINE_TARGET = {15: 0.85, 60: 0.75}
+#: Flow-FL within this factor of its centralized ADE.
+CENTRAL_TARGET = 1.10
+
+
+@dataclass
+class ContextPlan(Plan):
+    """The sweep's plan plus each dataset's ablation rows."""
+
+    ablation_steps: int = ablation.MAX_STEPS
+
+    def ablation_dir(self, behavior: str, k: int, row: str) -> Path:
+        return self.out / f"{behavior}-{k}" / f"ablation-{row}"
+
+    def all_steps(self) -> tuple[list[Step], list[str]]:
+        steps, missing = super().all_steps()
+        out: list[Step] = []
+        for step in steps:
+            out.append(step)
+            if step.label.startswith("record "):  # the dataset's ablation rows follow its recording
+                out += self._ablations(step.label.removeprefix("record "), (step.label,))
+        if not self.record:
+            for behavior, k in dict.fromkeys((c.behavior, c.robots) for c in self.cells):
+                name = f"{behavior}-{k}"
+                if not any(name in m for m in missing):
+                    out += self._ablations(name, ())
+        return out, missing
+
+    def _ablations(self, dataset: str, after: tuple[str, ...]) -> list[Step]:
+        behavior, k = dataset.rsplit("-", 1)
+        out = []
+        for row in ROWS:
+            d = self.ablation_dir(behavior, int(k), row)
+            out.append(Step(f"{dataset}/ablation-{row}", [d / ablation.ABLATION_JSON],
+                            _flowfl("ablate", str(self.datasets / dataset), "--row", row, "--out", str(d),
+                                    "--max-steps", str(self.ablation_steps), "--no-progress"), after))
+        return out
+
+
+def _fmt(v: float | None, fmt: str = "{:.4f}") -> str:
+    return "-" if v is None else fmt.format(v)
+
+
+def report_sections(plan: ContextPlan, res) -> list[str]:
+    """This study's tables and targets (module docstring), as report lines."""
+    parts = ["## The context model, dataset by dataset", "",
+             "ADE / FDE (m) on the test period. Flow-FL and FL: the final model of the replay; C: the centralized "
+             "baseline trained for as many epochs as the Flow-FL cell had rounds (within the sweep's budget). "
+             "The kinematic baselines fit their window on the training period, as `flowfl evaluate` does.", ""]
+    verdicts = []
+    for behavior, k in dict.fromkeys((c.behavior, c.robots) for c in plan.cells):
+        header = "| forecaster | " + " | ".join(f"({q:g}, {n}) {m}" for q, n in plan.settings
+                                              for m in ("Flow-FL", "FL", "C")) + " |"
+        lines = [f"### {behavior}, K = {k}", "", header, "|" + "---|" * (1 + 3 * len(plan.settings))]
+
+        first = Cell(behavior, k, *plan.settings[0], plan.models[0])
+        line_ade = res.value(first, "none", "ade", "linear_fit")
+        for name, predictor in (("constant velocity", "constant_velocity"), ("least-squares line", "linear_fit")):
+            v = [res.value(first, "none", m, predictor) for m in ("ade", "fde")]
+            lines.append(f"| {name} | " + " | ".join(f"{_fmt(v[0])} / {_fmt(v[1])}" for _ in range(3 * len(plan.settings)))
+                         + " |")
+        for model in plan.models:
+            row = [f"| {model} |"]
+            for q, n in plan.settings:
+                c = Cell(behavior, k, q, n, model)
+                for mode in ("flowfl", "fl", "centralized"):
+                    row.append(f" {_fmt(res.value(c, mode, 'ade'))} / {_fmt(res.value(c, mode, 'fde'))} |")
+            lines.append("".join(row))
+        abl = {r: _ablation(plan, behavior, k, r) for r in ROWS}
+        lines += ["", f"Information ablation, {behavior}, K = {k} (the context model trained centrally on the "
+                  "pooled training period, each row with the same budget of minibatch steps):", "",
+                  "| row | ADE (m) | FDE (m) | ADE / line | epochs (steps) |", "|---|---|---|---|---|"]
+        for r in ROWS:
+            a = abl[r]
+            lines.append(f"| {ROW_NAMES[r]} | {_fmt(a and a.ade)} | {_fmt(a and a.fde)} | "
+                         f"{_fmt(a and line_ade and a.ade / line_ade, '{:.3f}')} | "
+                         f"{'-' if a is None else f'{a.epochs} ({a.steps:,})'} |")
+        parts += lines + [""]
+        verdicts += _targets(plan, res, behavior, k, line_ade, abl)
+    parts += ["## Targets", ""] + verdicts + [""]
+    return parts
+
+
+def _ablation(plan: ContextPlan, behavior: str, k: int, row: str) -> ablation.Ablation | None:
+    path = plan.ablation_dir(behavior, k, row) / ablation.ABLATION_JSON
+    return ablation.read(path) if path.exists() else None
+
+
+def _targets(plan: ContextPlan, res, behavior: str, k: int, line_ade: float | None,
+             abl: dict[str, ablation.Ablation | None]) -> list[str]:
+    """One line per (dataset, setting): the issue's three targets met or not, and why where not."""
+    out = []
+    goal = LINE_TARGET.get(k)
+    for q, n in plan.settings:
+        c, d = Cell(behavior, k, q, n, "context"), Cell(behavior, k, q, n, "delta")
+        f, cen = res.value(c, "flowfl", "ade"), res.value(c, "centralized", "ade")
+        delta = res.value(d, "flowfl", "ade")
+        if f is None or line_ade is None or goal is None:
+            out.append(f"- {behavior}-{k} ({q:g}, {n}): not run yet")
+            continue
+        ratio = f / line_ade
+        parts = [f"Flow-FL context / line {ratio:.3f} (target <= {goal:.2f}: {'met' if ratio <= goal else 'missed'})"]
+        if cen:
+            parts.append(f"Flow-FL / C {f / cen:.3f} (target <= {CENTRAL_TARGET:.2f}: "
+                         f"{'met' if f / cen <= CENTRAL_TARGET else 'missed'})")
+        if delta:
+            parts.append(f"against the delta model's Flow-FL {f / delta:.3f} ({'not worse' if f <= delta else 'worse'})")
+        line = f"- **{behavior}-{k} ({q:g}, {n})**: " + "; ".join(parts)
+        oracle = abl.get("oracle")
+        if ratio > goal and oracle is not None:
+            o = oracle.ade / line_ade
+            line += (f". The oracle reaches {o:.3f} of the line: "
+                     + ("the information is missing (even ground truth about the tracked robot is near the line)"
+                        if o > goal else "the information is there (ground truth gets below the target): the model, "
+                        "or what the observer senses, is what falls short"))
+        out.append(line)
+    return out
+
+
+def main(args: argparse.Namespace) -> int:
+    root = Path.cwd()
+    behaviors = args.behaviors.split(",")
+    try:
+        robots = [int(x) for x in args.robots.split(",")]
+    except ValueError:
+        raise FlowflError(f"--robots: expected comma-separated integers, got {args.robots!r}") from None
+    if args.ablation_steps < 1:
+        raise FlowflError(f"--ablation-steps {args.ablation_steps}: expected at least 1")
+    plan = ContextPlan(out=(args.out or root / "runs" / "context").absolute(),
+                       datasets=(args.datasets or root / "runs" / "datasets").absolute(),
+                       behaviors=behaviors, robots=robots, settings=SETTINGS, models=MODELS,
+                       record=not args.no_record, centralized_max_steps=args.centralized_max_steps,
+                       ablation_steps=args.ablation_steps)
+    plan.out.mkdir(parents=True, exist_ok=True)
+    code = 0
+    if not args.report_only:
+        code = Runner(plan, executor=LocalExecutor(args.jobs or default_jobs())).run()
+    command = " ".join(["flowfl", "context", *sys.argv[2:]]) if len(sys.argv) > 1 else "flowfl context"
+    dest = (args.report_dir or root / "reports") / "context"
+    path = report.write(plan, dest, command, extra=lambda res: report_sections(plan, res),
+                        title="flowfl context: the context model and the information ablation")
+    log.info("report: %s", path)
+    return code
+
+
+def cmd_context(args: argparse.Namespace) -> int:
+    return main(args)
+

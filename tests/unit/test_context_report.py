@@ -1,0 +1,66 @@
+"""`flowfl context`'s plan (the sweep's grid plus the ablation rows) and its report's tables and verdicts."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+from flowfl import jsonio
+from flowfl.experiments import ablation, context, results
+from flowfl.experiments.plan import Cell
+
+
+def _plan(tmp_path: Path, record: bool = True) -> context.ContextPlan:
+    return context.ContextPlan(out=tmp_path / "out", datasets=tmp_path / "ds", behaviors=("avoidance",),
+                               robots=(15,), settings=context.SETTINGS, models=context.MODELS, record=record,
+                               ablation_steps=123)
+
+
+def test_the_plan_records_with_context_and_runs_the_four_rows_after_the_recording(tmp_path: Path) -> None:
+    steps, missing = _plan(tmp_path).all_steps()
+    assert not missing
+    record = steps[0]
+    assert record.label == "record avoidance-15" and "run.record_context=true" in record.cmd
+    rows = [s for s in steps if "/ablation-" in s.label]
+    assert [s.label for s in rows] == [f"avoidance-15/ablation-{r}" for r in context.ROWS]
+    for s, r in zip(rows, context.ROWS, strict=True):
+        assert s.after == (record.label,)
+        assert s.cmd[s.cmd.index("--row") + 1] == r and s.cmd[s.cmd.index("--max-steps") + 1] == "123"
+        assert s.done == [tmp_path / "out" / "avoidance-15" / f"ablation-{r}" / ablation.ABLATION_JSON]
+    # 2 settings x 2 models: a Flow-FL and an FL replay and an evaluation each, a centralized per model
+    assert sum(s.label.endswith(" replay") for s in steps) == 8
+    assert sum("centralized-" in s.label for s in steps) == 2
+    # Without recording and without the dataset: no cell and no ablation row.
+    steps, missing = _plan(tmp_path, record=False).all_steps()
+    assert steps == [] and len(missing) == 1
+
+
+def _rows(cell: Cell, mode: str, ade: float) -> list[results.Row]:
+    return [results.Row(cell.behavior, cell.robots, cell.model, mode, cell.q_f, cell.quota, "x", m, v)
+            for m, v in (("ade", ade), ("fde", 2 * ade))]
+
+
+def test_the_report_says_which_target_is_met_and_what_the_oracle_says(tmp_path: Path) -> None:
+    plan = _plan(tmp_path)
+    rows: list[results.Row] = []
+    for q, n in context.SETTINGS:
+        d, c = Cell("avoidance", 15, q, n, "delta"), Cell("avoidance", 15, q, n, "context")
+        rows += [dataclasses.replace(r, predictor="linear_fit") for r in _rows(d, "none", 0.040)]
+        rows += [dataclasses.replace(r, predictor="constant_velocity") for r in _rows(d, "none", 0.050)]
+        rows += _rows(d, "flowfl", 0.038) + _rows(d, "fl", 0.038) + _rows(d, "centralized", 0.036)
+        # (0.2, 20): 0.032 / 0.040 = 0.80, met; (0.6, 60): 0.036 / 0.040 = 0.90, missed
+        f = 0.032 if (q, n) == (0.2, 20) else 0.036
+        rows += _rows(c, "flowfl", f) + _rows(c, "fl", f) + _rows(c, "centralized", 0.031)
+    for row, ade in (("track", 0.039), ("neighbours", 0.038), ("sensors", 0.035), ("oracle", 0.030)):
+        a = ablation.Ablation("avoidance-15", row, 5, 500, 100, 30, ade, 2 * ade, (0.1,), 1.0)
+        d = plan.ablation_dir("avoidance", 15, row)
+        d.mkdir(parents=True)
+        jsonio.write(d / ablation.ABLATION_JSON, dataclasses.asdict(a))
+    text = "\n".join(context.report_sections(plan, results.Collected(rows)))
+    assert "| context | 0.0320 / 0.0640 | 0.0320 / 0.0640 | 0.0310 / 0.0620 |" in text
+    assert "| (d) oracle: the tracked robot's ground truth | 0.0300 | 0.0600 | 0.750 | 5 (500) |" in text
+    lines = [ln for ln in text.splitlines() if ln.startswith("- **avoidance-15")]
+    assert "context / line 0.800 (target <= 0.85: met)" in lines[0] and "oracle" not in lines[0]
+    assert "Flow-FL / C 1.032 (target <= 1.10: met)" in lines[0] and "(not worse)" in lines[0]
+    assert "context / line 0.900 (target <= 0.85: missed)" in lines[1]
+    assert "The oracle reaches 0.750 of the line: the information is there" in lines[1]
