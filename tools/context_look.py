@@ -47,9 +47,10 @@ def main(argv: list[str] | None = None) -> int:
         if row is None:
             p_train, x_test = pools, x2
         else:
-            p_train = centralized.Pools(information.ablate(rd, cfg, pools.train, row),
-                                        information.ablate(rd, cfg, pools.val, row), pools.test_start)
-            x_test, _ = model.windows(information.ablate(rd, cfg, test_s, row), width=model.input_width(kind))
+            changed = information.ablate(rd, cfg, [*pools.train, *pools.val, *test_s], row)
+            a, b = len(pools.train), len(pools.train) + len(pools.val)
+            p_train = centralized.Pools(changed[:a], changed[a:b], pools.test_start)
+            x_test, _ = model.windows(changed[b:], width=model.input_width(kind))
         r = centralized.train(cfg, p_train, args.epochs, kind=kind)
         p = model.Predictor(kind).predict(r.model.weights, x_test)
         a = metrics.ade(p, y).mean

@@ -66,9 +66,10 @@ def run(dataset: Path, row: str, out: Path, max_steps: int = MAX_STEPS, epochs: 
     _, test = split_samples(rd.samples(context=True), period_of(rd))
     if not test:
         raise RunDirError(f"{rd.path / rundir.TRAJECTORIES}: no sample in the test period: nothing to score")
-    train_p = centralized.Pools(information.ablate(rd, cfg, pools.train, row),
-                                information.ablate(rd, cfg, pools.val, row), pools.test_start)
-    test_s = information.ablate(rd, cfg, test, row)
+    changed = information.ablate(rd, cfg, [*pools.train, *pools.val, *test], row)  # the oracle's rays once
+    a, b = len(pools.train), len(pools.train) + len(pools.val)
+    train_p = centralized.Pools(changed[:a], changed[a:b], pools.test_start)
+    test_s = changed[b:]
     per_epoch = centralized.steps_per_epoch(len(train_p.train), 0)
     n_epochs = max(1, min(epochs, max_steps // per_epoch))
     cfg = dataclasses.replace(cfg, learning=dataclasses.replace(cfg.learning, model="context"))

@@ -376,6 +376,8 @@ def initial_weights(
                                       size=parts[name].shape)
     if kind in ("delta", "context"):
         parts["dense.weight"][:] = 0.0
+    if kind == "context":  # the context's LSTM inputs start at zero: it starts as a model of the track alone
+        parts["lstm.weight_ih_l0"][:, DeltaForecaster.INPUTS:] = 0.0
     flat = np.concatenate([parts[n].reshape(-1) for n in spec.names]).astype(np.float32)
     spec.check(flat)
     return flat

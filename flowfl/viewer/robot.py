@@ -88,7 +88,11 @@ class RobotView:
             self._predictor = model.Predictor(self.cfg.learning.model, self.cfg.learning.hidden)
         xy = np.asarray(s.xy, dtype=np.float32)
         observed, truth = xy[: model.OBSERVED], xy[model.OBSERVED : model.OBSERVED + model.PREDICTED]
-        pred = self._predictor.predict(weights, observed[None])[0]
+        width = model.input_width(self.cfg.learning.model)
+        if width != 2 and s.context is None:
+            return  # the context model forecasts from the sample's context: none, no forecast
+        x = observed[None] if width == 2 else model.windows([s], width=width)[0]
+        pred = self._predictor.predict(weights, x)[0]
         viz.log_prediction(self.out, self.rid, s.neighbour, step, observed, pred, truth)
         if s.origin is not None:
             viz.log_arena_forecast(self.out, self.rid, s.neighbour, step, s.origin, observed, pred, truth,

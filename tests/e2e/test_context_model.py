@@ -67,3 +67,21 @@ def test_the_context_model_refuses_a_run_without_context(tmp_path):
     p = subprocess.run(flowfl("up", "compose/smoke.toml", "--out", str(tmp_path / "r"), "--no-progress",
                               "--set", 'learning.model="context"'), capture_output=True, text=True, timeout=120)
     assert p.returncode == 2 and "record_context = true" in p.stderr and "Traceback" not in p.stderr
+
+
+def test_a_context_model_with_an_fl_server_replays_bit_for_bit(run_factory, tmp_path):
+    """FL with a server (a real server process) on the context model: the replay, which reads the
+    context back from context.bin, gives the server's rounds and final model byte for byte."""
+    live = run_factory(_config().replace('mode = "flowfl"', 'mode = "fl"'), "live-fl")
+    live.check(300)
+    with np.load(live.out / rundir.FINAL_MODEL) as z:
+        assert str(z["model"]) == "context" and z["weights"].size == 5424
+    assert sum(1 for _ in open(live.out / rundir.ROUNDS)) >= 3  # header + at least two rounds
+    rec = replay.with_context(replay.load_recording(live.out))
+    cfg = replay.replay_config(rec.cfg)
+    res = replay.run(rec, cfg)
+    out = tmp_path / "replayed"
+    replay.write_outputs(out, rec, cfg, res)
+    assert (out / rundir.ROUNDS).read_bytes() == (live.out / rundir.ROUNDS).read_bytes()
+    with np.load(live.out / rundir.FINAL_MODEL) as a, np.load(out / rundir.FINAL_MODEL) as b:
+        assert a["weights"].tobytes() == b["weights"].tobytes()

@@ -148,3 +148,23 @@ def test_log_suspects_marks_each_robot_it_starts_or_stops_suspecting(monkeypatch
     assert marks == {"robots/3/suspected_by/1": 1.0, "robots/5/suspected_by/1": 0.0}
     text = [kw["text"][0] for e, kw in put if e == "robots/1/events"]
     assert text == ["robot 1 suspects 3, 4"]
+
+
+def test_a_context_model_forecasts_from_the_samples_context(calls, monkeypatch) -> None:
+    """The context model's forecast is made from the sample's track and context (28 columns), and
+    it is the Predictor's; a sample without a context is not forecast."""
+    from flowfl.wire.context import CONTEXT_DTYPE, CONTEXT_FEATURES, CONTEXT_STEPS
+
+    predicted = []
+    monkeypatch.setattr(viewing.viz, "log_prediction",
+                        lambda _rec, robot, nb, step, observed, pred, truth: predicted.append(pred))
+    cfg = Config().replace("learning", mode="flowfl", model="context").replace(
+        "viewer", mode="save", forecasters=1, forecast_every=1).replace("run", record_context=True)
+    v = viewing.RobotView(0, cfg)
+    s = dataclasses.replace(sample(3, 120), context=np.zeros((CONTEXT_STEPS, CONTEXT_FEATURES), CONTEXT_DTYPE))
+    w = model.initial_weights(0, kind="context")
+    learning = FakeLearning(w)
+    v.on_step(120, learning, (), [s, dataclasses.replace(sample(4, 120), context=None)])
+    assert len(predicted) == 1
+    x, _ = model.windows([s], width=model.input_width("context"))
+    np.testing.assert_array_equal(predicted[0], model.Predictor("context").predict(w, x)[0])
