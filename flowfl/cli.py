@@ -331,6 +331,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--behaviors", default="avoidance,flocking", metavar="LIST",
                    help="comma-separated behaviours (default avoidance,flocking)")
     p.add_argument("--robots", default="15,60", metavar="LIST", help="comma-separated K values (default 15,60)")
+    p.add_argument("--models", default="delta,context", metavar="LIST",
+                   help="context, and delta beside it, in the order their steps run (default delta,context)")
     p.add_argument("--datasets", type=Path, metavar="DIR", help="recorded datasets, DIR/<behavior>-<K> (default runs/datasets)")
     p.add_argument("--out", type=Path, metavar="DIR", help="where the cells go (default runs/context)")
     p.add_argument("--report-dir", type=Path, metavar="DIR", help="the report goes to DIR/context (default reports)")

@@ -170,16 +170,22 @@ def main(args: argparse.Namespace) -> int:
         raise FlowflError(f"--robots: expected comma-separated integers, got {args.robots!r}") from None
     if args.ablation_steps < 1:
         raise FlowflError(f"--ablation-steps {args.ablation_steps}: expected at least 1")
+    models = tuple(args.models.split(","))
+    if not models or any(m not in MODELS for m in models) or "context" not in models:
+        raise FlowflError(f"--models {args.models!r}: expected context and optionally delta, comma-separated "
+                          "(the order the steps run in)")
     plan = ContextPlan(out=(args.out or root / "runs" / "context").absolute(),
                        datasets=(args.datasets or root / "runs" / "datasets").absolute(),
-                       behaviors=behaviors, robots=robots, settings=SETTINGS, models=MODELS,
+                       behaviors=behaviors, robots=robots, settings=SETTINGS, models=models,
                        record=not args.no_record, centralized_max_steps=args.centralized_max_steps,
                        ablation_steps=args.ablation_steps)
     plan.out.mkdir(parents=True, exist_ok=True)
     code = 0
     if not args.report_only:
         code = Runner(plan, executor=LocalExecutor(args.jobs or default_jobs())).run()
-    command = " ".join(["flowfl", "context", *sys.argv[2:]]) if len(sys.argv) > 1 else "flowfl context"
+    # The command that makes the whole report (a --report-only pass writes it from cells made before).
+    argv = [a for a in sys.argv[2:] if a != "--report-only"] if len(sys.argv) > 1 else []
+    command = " ".join(["flowfl", "context", *argv])
     dest = (args.report_dir or root / "reports") / "context"
     path = report.write(plan, dest, command, extra=lambda res: report_sections(plan, res),
                         title="flowfl context: the context model and the information ablation")

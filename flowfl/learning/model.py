@@ -1,13 +1,15 @@
 """The trajectory forecasters: the paper's (Section IV-A, "ML model architecture") and ours.
 
-Two built-in kinds (`MODELS`, chosen by `[learning] model`; a plug-in's `package.module:name` is
-built the same way, `flowfl.learning.plugins.ForecasterFactory`), both mapping the 32 observed
+Three built-in kinds (`MODELS`, chosen by `[learning] model`; a plug-in's `package.module:name` is
+built the same way, `flowfl.learning.plugins.ForecasterFactory`), all mapping the 32 observed
 absolute positions of a neighbour (in the observer's frame fixed at the sample's start) to its 48
 next absolute positions, trained with MSE on positions and RMSProp:
 
 - "paper" (`Forecaster`): the paper's architecture, below.
 - "delta" (`DeltaForecaster`): the same LSTM + dense budget fed scaled per-step displacements,
   predicting a correction on top of the constant-velocity extrapolation; see its docstring.
+- "context" (`ContextForecaster`): the delta model's recipe in the neighbour's own motion frame,
+  with what the observer sensed at each observed step (`flowfl.wire.context`) beside the track.
 
 Paper model: one LSTM layer (16 units, no returned sequences: only the last hidden state) over the 32
 observed (x, y) positions of a neighbour, dropout 0.2, and a dense layer to 96 values reshaped to

@@ -47,6 +47,17 @@ def test_a_context_model_swarm_agrees_and_its_replay_equals_live(run_factory, tm
     final = report["predictors"]["final_model"]
     assert final["model"] == "context" and np.isfinite(final["ade"])
 
+    # No test-period context reaches training: the pooled samples all start before the test period,
+    # each carries the context.bin record of its own key, and no test sample's key is among them.
+    rd, _cfg, pools = centralized.load(live.out, context=True)
+    contexts = rd.contexts()
+    pooled = [*pools.train, *pools.val]
+    assert pooled and all(s.start < pools.test_start for s in pooled)
+    for s in pooled:
+        assert np.array_equal(s.context, contexts[(s.observer, s.neighbour, s.start)])
+    test_keys = {k for k in contexts if k[2] >= pools.test_start}
+    assert test_keys and not test_keys & {(s.observer, s.neighbour, s.start) for s in pooled}
+
     # readings.bin holds what each robot's sensors read at each step: the proximity rays recomputed
     # from poses.dat (6 decimals) with the sensors' reach agree, robot by robot, step by step.
     from flowfl.analysis import information
