@@ -77,7 +77,7 @@ class ContextPlan(Plan):
             d = self.ablation_dir(behavior, int(k), row)
             out.append(Step(f"{dataset}/ablation-{row}", [d / ablation.ABLATION_JSON],
                             _flowfl("ablate", str(self.datasets / dataset), "--row", row, "--out", str(d),
-                                    "--max-steps", str(self.ablation_steps), "--no-progress"), after))
+                                    "--max-steps", str(self.ablation_steps)), after))
         return out
 
 

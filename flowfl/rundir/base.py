@@ -6,6 +6,7 @@ written through `TextWriter`, each with a 1 MiB buffer.
 
 from __future__ import annotations
 
+import json
 import os
 from pathlib import Path
 from types import TracebackType
@@ -42,3 +43,24 @@ class TextWriter:
         tb: TracebackType | None,
     ) -> None:
         self.close()
+
+
+def read_binary_header(path: Path, fmt: str, what: str) -> tuple[dict, int]:
+    """The JSON header line of a binary run-directory file of format `fmt`, and its length in bytes.
+
+    `what` names the file in the errors (e.g. "a context.bin"); a `RunDirError` names `path` when
+    there is no header line, it is not JSON, or it is not of format `fmt`.
+    """
+    from flowfl.errors import RunDirError
+
+    with open(path, "rb") as f:
+        line = f.readline(1 << 16)
+    if not line.endswith(b"\n"):
+        raise RunDirError(f"{path}: no header line: not {what} (write it again with this version)")
+    try:
+        head = json.loads(line)
+    except ValueError:
+        raise RunDirError(f"{path}: the header line is not JSON") from None
+    if not isinstance(head, dict) or head.get("format") != fmt:
+        raise RunDirError(f"{path}: not a {fmt} file")
+    return head, len(line)

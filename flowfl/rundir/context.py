@@ -25,7 +25,7 @@ import numpy as np
 
 from flowfl import jsonio
 from flowfl.errors import RunDirError
-from flowfl.rundir.base import PathArg, TextWriter
+from flowfl.rundir.base import PathArg, TextWriter, read_binary_header
 from flowfl.wire.context import (
     CONTEXT_DTYPE,
     CONTEXT_FEATURES,
@@ -73,22 +73,13 @@ class ContextWriter(TextWriter):
 def read_contexts(path: PathArg) -> dict[Key, np.ndarray]:
     """(observer, neighbour, start) -> the sample's context (read-only float32 views of the file's bytes)."""
     path = Path(path)
-    with open(path, "rb") as f:
-        line = f.readline(1 << 16)
-    if not line.endswith(b"\n"):
-        raise RunDirError(f"{path}: no header line: not a context.bin (write it again with this version)")
-    try:
-        head = json.loads(line)
-    except ValueError:
-        raise RunDirError(f"{path}: the header line is not JSON") from None
-    if not isinstance(head, dict) or head.get("format") != FORMAT:
-        raise RunDirError(f"{path}: not a {FORMAT} file")
+    head, offset = read_binary_header(path, FORMAT, "a context.bin")
     expected = json.loads(header())
     for field in ("version", "steps", "features", "dtype", "fields"):
         if head.get(field) != expected[field]:
             raise RunDirError(f"{path}: header field {field!r} is {head.get(field)!r}, this version reads "
                               f"{expected[field]!r}: record the run again with this version")
-    raw = np.fromfile(path, dtype=np.uint8, offset=len(line))
+    raw = np.fromfile(path, dtype=np.uint8, offset=offset)
     whole, extra = divmod(raw.size, RECORD.itemsize)
     if extra:
         warnings.warn(f"{path}: the last record is cut short ({extra} of {RECORD.itemsize} bytes): left out",

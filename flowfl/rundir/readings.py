@@ -26,7 +26,7 @@ import numpy as np
 
 from flowfl import jsonio
 from flowfl.errors import RunDirError
-from flowfl.rundir.base import PathArg, TextWriter
+from flowfl.rundir.base import PathArg, TextWriter, read_binary_header
 from flowfl.wire.messages import N_PROXIMITY
 
 FORMAT = "flowfl-readings"
@@ -66,16 +66,7 @@ class ReadingsWriter(TextWriter):
 def read_readings(path: PathArg) -> tuple[np.ndarray, np.ndarray]:
     """Return (steps (T,), readings (T, K, 10) float32, read-only) of a readings.bin."""
     path = Path(path)
-    with open(path, "rb") as f:
-        line = f.readline(1 << 16)
-    if not line.endswith(b"\n"):
-        raise RunDirError(f"{path}: no header line: not a readings.bin")
-    try:
-        head = json.loads(line)
-    except ValueError:
-        raise RunDirError(f"{path}: the header line is not JSON") from None
-    if not isinstance(head, dict) or head.get("format") != FORMAT:
-        raise RunDirError(f"{path}: not a {FORMAT} file")
+    head, offset = read_binary_header(path, FORMAT, "a readings.bin")
     robots = head.get("robots")
     if not isinstance(robots, int) or isinstance(robots, bool) or robots < 1:
         raise RunDirError(f"{path}: header field 'robots' is {robots!r}, expected a positive integer")
@@ -85,7 +76,7 @@ def read_readings(path: PathArg) -> tuple[np.ndarray, np.ndarray]:
             raise RunDirError(f"{path}: header field {field!r} is {head.get(field)!r}, this version reads "
                               f"{expected[field]!r}: record the run again with this version")
     rec = record_type(robots)
-    raw = np.fromfile(path, dtype=np.uint8, offset=len(line))
+    raw = np.fromfile(path, dtype=np.uint8, offset=offset)
     whole, extra = divmod(raw.size, rec.itemsize)
     if extra:
         warnings.warn(f"{path}: the last record is cut short ({extra} of {rec.itemsize} bytes): left out",

@@ -17,6 +17,20 @@ def _config() -> str:
     return small_learning_config("context", 'model = "context"').replace("seed = 11\n", "seed = 11\nrecord_context = true\n")
 
 
+def _replay_equals_live(live_out, tmp_path):
+    """Replay the recording (context read back from context.bin): the same rounds.csv and final
+    model bytes as live; return the recording."""
+    rec = replay.with_context(replay.load_recording(live_out))
+    cfg = replay.replay_config(rec.cfg)
+    res = replay.run(rec, cfg)
+    out = tmp_path / "replayed"
+    replay.write_outputs(out, rec, cfg, res)
+    assert (out / rundir.ROUNDS).read_bytes() == (live_out / rundir.ROUNDS).read_bytes()
+    with np.load(live_out / rundir.FINAL_MODEL) as a, np.load(out / rundir.FINAL_MODEL) as b:
+        assert a["weights"].tobytes() == b["weights"].tobytes()
+    return rec
+
+
 def test_a_context_model_swarm_agrees_and_its_replay_equals_live(run_factory, tmp_path):
     live = run_factory(_config(), "live")
     live.check(300)
@@ -28,14 +42,7 @@ def test_a_context_model_swarm_agrees_and_its_replay_equals_live(run_factory, tm
     with np.load(live.out / rundir.FINAL_MODEL) as z:
         assert str(z["model"]) == "context" and z["weights"].size == 5424
 
-    rec = replay.with_context(replay.load_recording(live.out))
-    cfg = replay.replay_config(rec.cfg)
-    res = replay.run(rec, cfg)
-    out = tmp_path / "replayed"
-    replay.write_outputs(out, rec, cfg, res)
-    assert (out / rundir.ROUNDS).read_bytes() == (live.out / rundir.ROUNDS).read_bytes()
-    with np.load(live.out / rundir.FINAL_MODEL) as a, np.load(out / rundir.FINAL_MODEL) as b:
-        assert a["weights"].tobytes() == b["weights"].tobytes()
+    rec = _replay_equals_live(live.out, tmp_path)
 
     # The centralized baseline and the evaluation take the context model too.
     from flowfl.analysis import evaluate
@@ -88,11 +95,4 @@ def test_a_context_model_with_an_fl_server_replays_bit_for_bit(run_factory, tmp_
     with np.load(live.out / rundir.FINAL_MODEL) as z:
         assert str(z["model"]) == "context" and z["weights"].size == 5424
     assert sum(1 for _ in open(live.out / rundir.ROUNDS)) >= 3  # header + at least two rounds
-    rec = replay.with_context(replay.load_recording(live.out))
-    cfg = replay.replay_config(rec.cfg)
-    res = replay.run(rec, cfg)
-    out = tmp_path / "replayed"
-    replay.write_outputs(out, rec, cfg, res)
-    assert (out / rundir.ROUNDS).read_bytes() == (live.out / rundir.ROUNDS).read_bytes()
-    with np.load(live.out / rundir.FINAL_MODEL) as a, np.load(out / rundir.FINAL_MODEL) as b:
-        assert a["weights"].tobytes() == b["weights"].tobytes()
+    _replay_equals_live(live.out, tmp_path)
