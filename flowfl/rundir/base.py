@@ -8,9 +8,14 @@ from __future__ import annotations
 
 import json
 import os
+import warnings
 from pathlib import Path
 from types import TracebackType
 from typing import IO, Self
+
+import numpy as np
+
+from flowfl.errors import RunDirError
 
 _BUFFER = 1 << 20
 
@@ -51,8 +56,6 @@ def read_binary_header(path: Path, fmt: str, what: str) -> tuple[dict, int]:
     `what` names the file in the errors (e.g. "a context.bin"); a `RunDirError` names `path` when
     there is no header line, it is not JSON, or it is not of format `fmt`.
     """
-    from flowfl.errors import RunDirError
-
     with open(path, "rb") as f:
         line = f.readline(1 << 16)
     if not line.endswith(b"\n"):
@@ -64,3 +67,22 @@ def read_binary_header(path: Path, fmt: str, what: str) -> tuple[dict, int]:
     if not isinstance(head, dict) or head.get("format") != fmt:
         raise RunDirError(f"{path}: not a {fmt} file")
     return head, len(line)
+
+
+def read_binary_records(path: Path, head: dict, offset: int, expected: dict, fields: tuple[str, ...],
+                        record) -> np.ndarray:
+    """The fixed-size records after a binary file's header, read-only, once the header's `fields`
+    are checked against `expected` (RunDirError naming the field); a last record cut short (the
+    writer was killed mid-write) is left out with a warning."""
+    for name in fields:
+        if head.get(name) != expected[name]:
+            raise RunDirError(f"{path}: header field {name!r} is {head.get(name)!r}, this version reads "
+                              f"{expected[name]!r}: record the run again with this version")
+    raw = np.fromfile(path, dtype=np.uint8, offset=offset)
+    whole, extra = divmod(raw.size, record.itemsize)
+    if extra:
+        warnings.warn(f"{path}: the last record is cut short ({extra} of {record.itemsize} bytes): left out",
+                      stacklevel=3)
+    recs = raw[: whole * record.itemsize].view(record)
+    recs.flags.writeable = False
+    return recs

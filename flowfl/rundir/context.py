@@ -18,14 +18,13 @@ else malformed is a `RunDirError` naming the file and what is wrong.
 from __future__ import annotations
 
 import json
-import warnings
 from pathlib import Path
 
 import numpy as np
 
 from flowfl import jsonio
 from flowfl.errors import RunDirError
-from flowfl.rundir.base import PathArg, TextWriter, read_binary_header
+from flowfl.rundir.base import PathArg, TextWriter, read_binary_header, read_binary_records
 from flowfl.wire.context import (
     CONTEXT_DTYPE,
     CONTEXT_FEATURES,
@@ -75,17 +74,7 @@ def read_contexts(path: PathArg) -> dict[Key, np.ndarray]:
     path = Path(path)
     head, offset = read_binary_header(path, FORMAT, "a context.bin")
     expected = json.loads(header())
-    for field in ("version", "steps", "features", "dtype", "fields"):
-        if head.get(field) != expected[field]:
-            raise RunDirError(f"{path}: header field {field!r} is {head.get(field)!r}, this version reads "
-                              f"{expected[field]!r}: record the run again with this version")
-    raw = np.fromfile(path, dtype=np.uint8, offset=offset)
-    whole, extra = divmod(raw.size, RECORD.itemsize)
-    if extra:
-        warnings.warn(f"{path}: the last record is cut short ({extra} of {RECORD.itemsize} bytes): left out",
-                      stacklevel=2)
-    recs = raw[: whole * RECORD.itemsize].view(RECORD)
-    recs.flags.writeable = False
+    recs = read_binary_records(path, head, offset, expected, ("version", "steps", "features", "dtype", "fields"), RECORD)
     out: dict[Key, np.ndarray] = {}
     for i, (o, n, s) in enumerate(zip(recs["observer"].tolist(), recs["neighbour"].tolist(),
                                       recs["start"].tolist(), strict=True)):

@@ -19,14 +19,13 @@ else malformed is a `RunDirError` naming the file and what is wrong.
 from __future__ import annotations
 
 import json
-import warnings
 from pathlib import Path
 
 import numpy as np
 
 from flowfl import jsonio
 from flowfl.errors import RunDirError
-from flowfl.rundir.base import PathArg, TextWriter, read_binary_header
+from flowfl.rundir.base import PathArg, TextWriter, read_binary_header, read_binary_records
 from flowfl.wire.messages import N_PROXIMITY
 
 FORMAT = "flowfl-readings"
@@ -71,18 +70,7 @@ def read_readings(path: PathArg) -> tuple[np.ndarray, np.ndarray]:
     if not isinstance(robots, int) or isinstance(robots, bool) or robots < 1:
         raise RunDirError(f"{path}: header field 'robots' is {robots!r}, expected a positive integer")
     expected = json.loads(header(robots))
-    for field in ("version", "dtype", "fields"):
-        if head.get(field) != expected[field]:
-            raise RunDirError(f"{path}: header field {field!r} is {head.get(field)!r}, this version reads "
-                              f"{expected[field]!r}: record the run again with this version")
-    rec = record_type(robots)
-    raw = np.fromfile(path, dtype=np.uint8, offset=offset)
-    whole, extra = divmod(raw.size, rec.itemsize)
-    if extra:
-        warnings.warn(f"{path}: the last record is cut short ({extra} of {rec.itemsize} bytes): left out",
-                      stacklevel=2)
-    recs = raw[: whole * rec.itemsize].view(rec)
-    recs.flags.writeable = False
+    recs = read_binary_records(path, head, offset, expected, ("version", "dtype", "fields"), record_type(robots))
     steps = np.array(recs["step"])
     if len(steps) and not (np.diff(steps) == 1).all():
         bad = int(np.argmax(np.diff(steps) != 1)) + 1
