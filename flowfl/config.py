@@ -39,7 +39,8 @@ class RunSection:
     """Seed of the arena, sensing noise, wheel biases, radio loss and every robot's generator."""
     record_context: bool = False
     """Each sample carries its context (what its observer sensed over the observed steps,
-    `flowfl.wire.context`), written to context.bin. Off by default: the paper's dataset is
+    `flowfl.wire.context`), written to context.bin; the world also writes every robot's own
+    readings to readings.bin (the information ablation's oracle). Off by default: the paper's dataset is
     trajectories.dat alone, and at K = 60 the context costs the live swarm about a tenth of its
     step rate (the README's run-directory section)."""
 
@@ -159,8 +160,9 @@ class LearningSection:
     (`learning.fl_server.server_quorum`)."""
     model: str = "paper"
     """Forecaster: paper (absolute positions in, the paper's architecture); delta (displacements in,
-    a correction on constant velocity out; same budget, 3,040 weights at hidden 16); or a plug-in's
-    package.module:name (docs/plugins.md)."""
+    a correction on constant velocity out; same budget, 3,040 weights at hidden 16); context (the
+    delta recipe in the neighbour's motion frame plus what the observer sensed, 5,424 weights at
+    hidden 16; needs `[run] record_context`); or a plug-in's package.module:name (docs/plugins.md)."""
     aggregate: str = "fedavg"
     """Aggregation rule of a round's updates: fedavg (the paper's); the robust median, trimmed_mean,
     clip or balance (`flowfl.learning.robust`); or a plug-in's package.module:name (docs/plugins.md);
