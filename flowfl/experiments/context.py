@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -85,8 +86,9 @@ def _fmt(v: float | None, fmt: str = "{:.4f}") -> str:
     return "-" if v is None else fmt.format(v)
 
 
-def report_sections(plan: ContextPlan, res) -> list[str]:
-    """This study's tables and targets (module docstring), as report lines."""
+def report_sections(plan: ContextPlan, res, dest: Path | None = None) -> list[str]:
+    """This study's tables and targets (module docstring), as report lines; with `dest`, each
+    dataset's ablation chart is drawn there too."""
     parts = ["## The context model, dataset by dataset", "",
              "ADE / FDE (m) on the test period. Flow-FL and FL: the final model of the replay; C: the centralized "
              "baseline trained for as many epochs as the Flow-FL cell had rounds (within the sweep's budget). "
@@ -119,10 +121,64 @@ def report_sections(plan: ContextPlan, res) -> list[str]:
             lines.append(f"| {ROW_NAMES[r]} | {_fmt(a and a.ade)} | {_fmt(a and a.fde)} | "
                          f"{_fmt(a and line_ade and a.ade / line_ade, '{:.3f}')} | "
                          f"{'-' if a is None else f'{a.epochs} ({a.steps:,})'} |")
+        floor = noise_floor(plan, behavior, k)
+        if floor is not None:
+            lines += ["", f"A forecast that knew the neighbour's true future would still score ADE {floor:.4f} m "
+                      "against the recorded one: the sightings carry white noise "
+                      f"({floor / NOISE_TO_ADE:.3f} m per axis), and the mean length of such an error is "
+                      f"{NOISE_TO_ADE:.3f} times that (the noise floor)."]
         parts += lines + [""]
+        chart = f"ablation-{behavior}-{k}.png"
+        if dest is not None and ablation_chart(res, first, abl, dest / chart, f"{behavior}, K = {k}", floor):
+            parts += [f"![information ablation, {behavior}, K = {k}]({chart})", ""]
         verdicts += _targets(plan, res, behavior, k, line_ade, abl)
     parts += ["## Targets", ""] + verdicts + [""]
     return parts
+
+
+#: Mean length of a 2-D error whose axes are independent N(0, s^2): sqrt(pi / 2) s.
+NOISE_TO_ADE = math.sqrt(math.pi / 2)
+
+
+def noise_floor(plan: ContextPlan, behavior: str, k: int) -> float | None:
+    """The ADE of a perfect forecast against the noisy recorded future (the dataset's sensing noise)."""
+    from flowfl import rundir
+    from flowfl.errors import RunDirError
+
+    try:
+        return NOISE_TO_ADE * rundir.RunDir(plan.datasets / f"{behavior}-{k}").config().sensing.noise
+    except (RunDirError, OSError):
+        return None
+
+
+def ablation_chart(res, first: Cell, abl: dict[str, ablation.Ablation | None], path: Path, title: str,
+                   floor: float | None = None) -> bool:
+    """Test ADE of the kinematic baselines and of each ablation row, one bar each; False if no row is there."""
+    if not any(abl.values()):
+        return False
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    bars = [("constant velocity", res.value(first, "none", "ade", "constant_velocity"), "0.55"),
+            ("least-squares line", res.value(first, "none", "ade", "linear_fit"), "tab:brown")]
+    bars += [(ROW_NAMES[r].split(":")[0].replace(" (the context model)", ""), a and a.ade, colour)
+             for (r, a), colour in zip(abl.items(), ("tab:olive", "tab:cyan", "tab:blue", "black"), strict=True)]
+    fig, ax = plt.subplots(figsize=(7.5, 3.6))
+    x = range(len(bars))
+    ax.bar(x, [v if v is not None else float("nan") for _, v, _ in bars], color=[c for _, _, c in bars])
+    ax.set_xticks(list(x), [name for name, _, _ in bars], rotation=20, ha="right", fontsize=8)
+    if floor is not None:
+        ax.axhline(floor, ls="--", color="tab:red", lw=1.0, label=f"noise floor {floor:.4f} m")
+        ax.legend(fontsize=8, loc="upper right")
+    ax.set_ylabel("test ADE (m)")
+    ax.grid(axis="y", alpha=0.3)
+    ax.set_title(f"Information ablation, {title} (context model, centralized)", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return True
 
 
 def _ablation(plan: ContextPlan, behavior: str, k: int, row: str) -> ablation.Ablation | None:
@@ -187,7 +243,7 @@ def main(args: argparse.Namespace) -> int:
     argv = [a for a in sys.argv[2:] if a != "--report-only"] if len(sys.argv) > 1 else []
     command = " ".join(["flowfl", "context", *argv])
     dest = (args.report_dir or root / "reports") / "context"
-    path = report.write(plan, dest, command, extra=lambda res: report_sections(plan, res),
+    path = report.write(plan, dest, command, extra=lambda res: report_sections(plan, res, dest),
                         title="flowfl context: the context model and the information ablation")
     log.info("report: %s", path)
     return code

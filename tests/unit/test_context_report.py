@@ -6,8 +6,10 @@ import dataclasses
 from pathlib import Path
 
 from flowfl import jsonio
+from flowfl.config import Config
 from flowfl.experiments import ablation, context, results
 from flowfl.experiments.plan import Cell
+from flowfl.rundir import write_run_toml
 
 
 def _plan(tmp_path: Path, record: bool = True) -> context.ContextPlan:
@@ -56,7 +58,13 @@ def test_the_report_says_which_target_is_met_and_what_the_oracle_says(tmp_path: 
         d = plan.ablation_dir("avoidance", 15, row)
         d.mkdir(parents=True)
         jsonio.write(d / ablation.ABLATION_JSON, dataclasses.asdict(a))
-    text = "\n".join(context.report_sections(plan, results.Collected(rows)))
+    ds = tmp_path / "ds" / "avoidance-15"
+    ds.mkdir(parents=True)
+    write_run_toml(ds / "run.toml", Config().replace("sensing", noise=0.02).to_dict())
+    text = "\n".join(context.report_sections(plan, results.Collected(rows), tmp_path))
+    assert "ADE 0.0251 m against the recorded one" in text and "(0.020 m per axis)" in text
+    assert (tmp_path / "ablation-avoidance-15.png").stat().st_size > 1000
+    assert "![information ablation, avoidance, K = 15](ablation-avoidance-15.png)" in text
     assert "| context | 0.0320 / 0.0640 | 0.0320 / 0.0640 | 0.0310 / 0.0620 |" in text
     assert "| (d) oracle: the tracked robot's ground truth | 0.0300 | 0.0600 | 0.750 | 5 (500) |" in text
     lines = [ln for ln in text.splitlines() if ln.startswith("- **avoidance-15")]
