@@ -25,11 +25,12 @@ import argparse
 import logging
 import math
 import sys
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 from flowfl.errors import FlowflError
-from flowfl.experiments import ablation, report
+from flowfl.experiments import ablation, report, results
 from flowfl.experiments.executors import LocalExecutor, default_jobs
 from flowfl.experiments.plan import Cell, Plan, Step, _flowfl
 from flowfl.experiments.runner import Runner
@@ -86,13 +87,19 @@ def _fmt(v: float | None, fmt: str = "{:.4f}") -> str:
     return "-" if v is None else fmt.format(v)
 
 
-def report_sections(plan: ContextPlan, res, dest: Path | None = None) -> list[str]:
+def report_sections(plan: ContextPlan, res, dest: Path | None = None, carried: Sequence[str] = ()) -> list[str]:
     """This study's tables and targets (module docstring), as report lines; with `dest`, each
-    dataset's ablation chart is drawn there too."""
+    dataset's ablation chart is drawn there too; `carried`: datasets whose rows come from an
+    earlier results.json (said in the report)."""
     parts = ["## The context model, dataset by dataset", "",
              "ADE / FDE (m) on the test period. Flow-FL and FL: the final model of the replay; C: the centralized "
              "baseline trained for as many epochs as the Flow-FL cell had rounds (within the sweep's budget). "
              "The kinematic baselines fit their window on the training period, as `flowfl evaluate` does.", ""]
+    if carried:
+        parts += [f"The rows of {', '.join(carried)} come from this report's results.json of an earlier run of the "
+                  "same command (their cells were not on the machine that wrote this version; datasets are "
+                  "recorded again bit for bit from their seeds, and a replay repeats its cell's bytes). Their loss "
+                  "and timing figures are not redrawn.", ""]
     verdicts = []
     for behavior, k in dict.fromkeys((c.behavior, c.robots) for c in plan.cells):
         header = "| forecaster | " + " | ".join(f"({q:g}, {n}) {m}" for q, n in plan.settings
@@ -112,7 +119,7 @@ def report_sections(plan: ContextPlan, res, dest: Path | None = None) -> list[st
                 for mode in ("flowfl", "fl", "centralized"):
                     row.append(f" {_fmt(res.value(c, mode, 'ade'))} / {_fmt(res.value(c, mode, 'fde'))} |")
             lines.append("".join(row))
-        abl = {r: _ablation(plan, behavior, k, r) for r in ROWS}
+        abl = {r: _ablation(res, behavior, k, r) for r in ROWS}
         lines += ["", f"Information ablation, {behavior}, K = {k} (the context model trained centrally on the "
                   "pooled training period, each row with the same budget of minibatch steps):", "",
                   "| row | ADE (m) | FDE (m) | ADE / line | epochs (steps) |", "|---|---|---|---|---|"]
@@ -151,7 +158,7 @@ def noise_floor(plan: ContextPlan, behavior: str, k: int) -> float | None:
         return None
 
 
-def ablation_chart(res, first: Cell, abl: dict[str, ablation.Ablation | None], path: Path, title: str,
+def ablation_chart(res, first: Cell, abl: dict[str, RowScore | None], path: Path, title: str,
                    floor: float | None = None) -> bool:
     """Test ADE of the kinematic baselines and of each ablation row, one bar each; False if no row is there."""
     if not any(abl.values()):
@@ -181,13 +188,60 @@ def ablation_chart(res, first: Cell, abl: dict[str, ablation.Ablation | None], p
     return True
 
 
-def _ablation(plan: ContextPlan, behavior: str, k: int, row: str) -> ablation.Ablation | None:
-    path = plan.ablation_dir(behavior, k, row) / ablation.ABLATION_JSON
-    return ablation.read(path) if path.exists() else None
+@dataclass(frozen=True)
+class RowScore:
+    """One ablation row's figures, as the report reads them from the collected rows."""
+
+    ade: float
+    fde: float
+    epochs: int
+    steps: int
+
+
+def ablation_rows(plan: ContextPlan) -> list[results.Row]:
+    """The ablation.json files of the plan's datasets as result rows: model context, mode centralized,
+    predictor `ablation_<row>`, metrics ade, fde (n: test samples), epochs and steps."""
+    out = []
+    for behavior, k in dict.fromkeys((c.behavior, c.robots) for c in plan.cells):
+        for r in ROWS:
+            path = plan.ablation_dir(behavior, k, r) / ablation.ABLATION_JSON
+            if not path.exists():
+                continue
+            a = ablation.read(path)
+            src = str(path.relative_to(plan.out))
+            for metric, value, n, unit in (("ade", a.ade, a.n_test, "m"), ("fde", a.fde, a.n_test, "m"),
+                                           ("epochs", a.epochs, None, "epoch"), ("steps", a.steps, None, "step")):
+                out.append(results.Row(behavior, k, "context", "centralized", 0.0, 0, f"ablation_{r}", metric,
+                                       value, None, n, unit, src))
+    return out
+
+
+def collect(plan: ContextPlan, earlier: Path | None = None) -> tuple[results.Collected, list[str]]:
+    """The rows of the plan's cells and ablation rows; a dataset none of whose files are here takes its
+    rows from `earlier` (a results.json this command wrote before), listed in the second value."""
+    res = results.collect(plan)
+    res.rows += ablation_rows(plan)
+    carried = []
+    old = results.read_json(earlier) if earlier is not None else []
+    for behavior, k in dict.fromkeys((c.behavior, c.robots) for c in plan.cells):
+        mine = [r for r in old if (r.dataset, r.K) == (behavior, k)]
+        if mine and not any((r.dataset, r.K) == (behavior, k) for r in res.rows):
+            res.rows += mine
+            res.missing = [m for m in res.missing if not m.startswith(f"{behavior}-{k}/")]
+            carried.append(f"{behavior}-{k}")
+    return res, carried
+
+
+def _ablation(res: results.Collected, behavior: str, k: int, row: str) -> RowScore | None:
+    got = {r.metric: r.value for r in res.rows
+           if (r.dataset, r.K, r.predictor) == (behavior, k, f"ablation_{row}")}
+    if any(got.get(m) is None for m in ("ade", "fde", "epochs", "steps")):
+        return None
+    return RowScore(got["ade"], got["fde"], int(got["epochs"]), int(got["steps"]))
 
 
 def _targets(plan: ContextPlan, res, behavior: str, k: int, line_ade: float | None,
-             abl: dict[str, ablation.Ablation | None]) -> list[str]:
+             abl: dict[str, RowScore | None]) -> list[str]:
     """One line per (dataset, setting): the issue's three targets met or not, and why where not."""
     out = []
     goal = LINE_TARGET.get(k)
@@ -243,8 +297,11 @@ def main(args: argparse.Namespace) -> int:
     argv = [a for a in sys.argv[2:] if a != "--report-only"] if len(sys.argv) > 1 else []
     command = " ".join(["flowfl", "context", *argv])
     dest = (args.report_dir or root / "reports") / "context"
-    path = report.write(plan, dest, command, extra=lambda res: report_sections(plan, res, dest),
-                        title="flowfl context: the context model and the information ablation")
+    res, carried = collect(plan, dest / results.JSON)
+    if carried:
+        log.info("rows of %s from the report's earlier results.json (no cell of theirs here)", ", ".join(carried))
+    path = report.write(plan, dest, command, extra=lambda res: report_sections(plan, res, dest, carried),
+                        title="flowfl context: the context model and the information ablation", collected=res)
     log.info("report: %s", path)
     return code
 

@@ -305,11 +305,12 @@ def figures(plan: Plan, dest: Path) -> list[str]:
 
 
 def write(plan: Plan, dest: Path, command: str, extra: Callable[[results.Collected], list[str]] | None = None,
-          title: str | None = None) -> Path:
+          title: str | None = None, collected: results.Collected | None = None) -> Path:
     """Write dest/report.md (and its figures) for `plan`; return the report's path. `extra` gives a
-    study's own sections (report lines, from the same collected rows), put after the targets."""
+    study's own sections (report lines, from the same collected rows), put after the targets;
+    `collected`: the rows to report (default: what `results.collect` finds in the plan's cells)."""
     dest.mkdir(parents=True, exist_ok=True)
-    res = results.collect(plan)
+    res = collected if collected is not None else results.collect(plan)
     results.write_csv(dest / results.CSV, res.rows)
     results.write_json(dest / results.JSON, res.rows, command)
     t2, missing_ds = table2(plan)

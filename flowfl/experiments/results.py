@@ -228,6 +228,18 @@ def write_json(path: Path, rows: Sequence[Row], command: str) -> None:
     jsonio.write(path, {"command": command, "columns": list(COLUMNS), "rows": [r.as_dict() for r in rows]})
 
 
+def read_json(path: Path) -> list[Row]:
+    """The rows of a results.json this module wrote (none if there is no such file or it is not one)."""
+    data = _load(path)
+    out: list[Row] = []
+    for r in (data or {}).get("rows") or []:
+        try:
+            out.append(Row(**{c: r[c] for c in COLUMNS}))
+        except (KeyError, TypeError):
+            return []
+    return out
+
+
 def read_csv(path: Path) -> list[dict[str, str]]:
     """results.csv's rows as dicts of strings (for tests and quick looks)."""
     with open(path, newline="", encoding="utf-8") as f:

@@ -61,6 +61,7 @@ def test_the_report_says_which_target_is_met_and_what_the_oracle_says(tmp_path: 
     ds = tmp_path / "ds" / "avoidance-15"
     ds.mkdir(parents=True)
     write_run_toml(ds / "run.toml", Config().replace("sensing", noise=0.02).to_dict())
+    rows += context.ablation_rows(plan)
     text = "\n".join(context.report_sections(plan, results.Collected(rows), tmp_path))
     assert "ADE 0.0251 m against the recorded one" in text and "(0.020 m per axis)" in text
     assert (tmp_path / "ablation-avoidance-15.png").stat().st_size > 1000
@@ -72,3 +73,23 @@ def test_the_report_says_which_target_is_met_and_what_the_oracle_says(tmp_path: 
     assert "Flow-FL / C 1.032 (target <= 1.10: met)" in lines[0] and "(not worse)" in lines[0]
     assert "context / line 0.900 (target <= 0.85: missed)" in lines[1]
     assert "The oracle reaches 0.750 of the line: the information is there" in lines[1]
+
+
+def test_a_dataset_without_cells_here_takes_its_rows_from_the_earlier_results_json(tmp_path: Path) -> None:
+    plan = _plan(tmp_path)
+    d = plan.ablation_dir("avoidance", 15, "oracle")
+    d.mkdir(parents=True)
+    a = ablation.Ablation("avoidance-15", "oracle", 5, 500, 100, 30, 0.02, 0.04, (0.1,), 1.0)
+    jsonio.write(d / ablation.ABLATION_JSON, dataclasses.asdict(a))
+    res, carried = context.collect(plan)
+    assert carried == [] and {r.predictor for r in res.rows} == {"ablation_oracle"}
+    assert res.missing  # the cells are not run
+    earlier = tmp_path / "results.json"
+    results.write_json(earlier, res.rows, "flowfl context")
+    assert results.read_json(earlier) == res.rows
+    (d / ablation.ABLATION_JSON).unlink()  # another machine: nothing of avoidance-15 here
+    res2, carried = context.collect(plan, earlier)
+    assert carried == ["avoidance-15"] and res2.rows == res.rows and res2.missing == []
+    text = "\n".join(context.report_sections(plan, res2, None, carried))
+    assert "The rows of avoidance-15 come from this report's results.json" in text
+    assert "| (d) oracle: the tracked robot's ground truth | 0.0200 | 0.0400 | - | 5 (500) |" in text
