@@ -65,11 +65,13 @@ class ContextPlan(Plan):
             out.append(step)
             if step.label.startswith("record "):  # the dataset's ablation rows follow its recording
                 out += self._ablations(step.label.removeprefix("record "), (step.label,))
-        if not self.record:
+        if not self.record:  # the datasets are there: their ablation rows first (the cheapest steps)
+            first: list[Step] = []
             for behavior, k in dict.fromkeys((c.behavior, c.robots) for c in self.cells):
                 name = f"{behavior}-{k}"
                 if not any(name in m for m in missing):
-                    out += self._ablations(name, ())
+                    first += self._ablations(name, ())
+            out = first + out
         return out, missing
 
     def _ablations(self, dataset: str, after: tuple[str, ...]) -> list[Step]:
