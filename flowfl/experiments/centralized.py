@@ -288,7 +288,7 @@ def main_many(run_dirs: Sequence[Path | str], kind: str | None = None, *, batche
     alone. RunDirError if the
     directories do not hold the same samples (trajectories.dat) or one has no completed round.
     """
-    opened = [load(d) for d in run_dirs]
+    opened = [load(d, context=kind == "context" or (kind is None and _run_model(d) == "context")) for d in run_dirs]
     if not opened:
         raise RunDirError("no run directory given")
     first = opened[0][0].path / rundir.TRAJECTORIES

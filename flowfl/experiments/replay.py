@@ -456,7 +456,8 @@ def write_outputs(out: Path, rec: Recording, cfg: Config, res: ReplayResult) -> 
     with rundir.RoundsWriter(out / rundir.ROUNDS) as w:
         for r in res.records:  # in the order the world writes them: by step, then robot id
             w.write(r)
-    for name in (rundir.TRAJECTORIES, rundir.COMM_GRAPH, rundir.WORLD_JSON, rundir.POSES):
+    for name in (rundir.TRAJECTORIES, rundir.COMM_GRAPH, rundir.WORLD_JSON, rundir.POSES, rundir.CONTEXT,
+                 rundir.READINGS):
         if not (rec.path / name).exists():
             continue
         link = out / name

@@ -96,3 +96,15 @@ def test_a_context_model_with_an_fl_server_replays_bit_for_bit(run_factory, tmp_
         assert str(z["model"]) == "context" and z["weights"].size == 5424
     assert sum(1 for _ in open(live.out / rundir.ROUNDS)) >= 3  # header + at least two rounds
     _replay_equals_live(live.out, tmp_path)
+    # What a sweep does with a replay's directory: its centralized baseline and its evaluation read the
+    # recording's context through the links the replay left (context.bin, readings.bin).
+    from flowfl.analysis import evaluate
+    from flowfl.experiments import centralized
+
+    cell = tmp_path / "replayed"
+    assert (cell / rundir.CONTEXT).is_symlink() and (cell / rundir.READINGS).is_symlink()
+    (got,) = centralized.main_many([cell], "context", max_steps=20).values()
+    assert got.summary.model == "context" and (cell / rundir.CENTRALIZED_JSON).exists()
+    report = evaluate.evaluate(cell, out=cell / "eval")
+    assert report["predictors"]["final_model"]["model"] == "context"
+    assert np.isfinite(report["predictors"]["final_model"]["ade"])
