@@ -36,7 +36,8 @@ def one_line(p: subprocess.CompletedProcess, stream: str = "stderr") -> str:
 # ------------------------------------------------------------------------------- flowfl --help
 
 
-USER_COMMANDS = ("up", "kill", "agent", "rounds", "vote", "replay", "evaluate", "centralized", "sweep", "dataset", "robustness",
+USER_COMMANDS = ("up", "kill", "agent", "rounds", "vote", "replay", "evaluate", "centralized", "ablate", "sweep", "context",
+                 "dataset", "robustness",
                  "view", "bench", "export")
 INTERNAL_COMMANDS = ("world", "server", "router", "viewer-feed", "template")
 
