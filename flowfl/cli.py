@@ -339,6 +339,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-j", "--jobs", type=int, metavar="N", help="steps at once (default one per core)")
     p.add_argument("--no-record", action="store_true", help="do not record a missing dataset: skip its cells")
     p.add_argument("--report-only", action="store_true", help="run nothing: write the report from what is there")
+    p.add_argument("--fresh", action="store_true",
+                   help="run every step, even those whose rows the report's results.json already holds")
     p.add_argument("--centralized-max-steps", type=int, default=400_000, metavar="N",
                    help="minibatch-step budget of each centralized baseline (default 400000)")
     p.add_argument("--ablation-steps", type=int, default=40_000, metavar="N",

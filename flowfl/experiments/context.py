@@ -54,6 +54,9 @@ class ContextPlan(Plan):
     """The sweep's plan plus each dataset's ablation rows."""
 
     ablation_steps: int = ablation.MAX_STEPS
+    carried: frozenset[str] = frozenset()
+    """Files (relative to `out`) whose rows the report keeps from its earlier results.json: the
+    steps that would write them are not run again (nor the replays and recordings only they need)."""
 
     def ablation_dir(self, behavior: str, k: int, row: str) -> Path:
         return self.out / f"{behavior}-{k}" / f"ablation-{row}"
@@ -72,7 +75,27 @@ class ContextPlan(Plan):
                 if not any(name in m for m in missing):
                     first += self._ablations(name, ())
             out = first + out
-        return out, missing
+        return self._without_carried(out), missing
+
+    def _without_carried(self, steps: list[Step]) -> list[Step]:
+        """`steps` less those whose files are all carried, and less the replays and recordings that no
+        remaining step needs (their files are only other steps' inputs)."""
+        if not self.carried:
+            return steps
+
+        def carried(s: Step) -> bool:
+            return bool(s.done) and all(p.is_relative_to(self.out) and str(p.relative_to(self.out)) in self.carried
+                                        for p in s.done)
+
+        def intermediate(s: Step) -> bool:
+            return s.label.endswith(" replay") or s.label.startswith("record ")
+
+        keep = {s.label for s in steps if not intermediate(s) and not carried(s)}
+        while True:
+            more = {a for s in steps if s.label in keep for a in s.after} - keep
+            if not more:
+                return [s for s in steps if s.label in keep]
+            keep |= more
 
     def _ablations(self, dataset: str, after: tuple[str, ...]) -> list[Step]:
         behavior, k = dataset.rsplit("-", 1)
@@ -98,10 +121,11 @@ def report_sections(plan: ContextPlan, res, dest: Path | None = None, carried: S
              "baseline trained for as many epochs as the Flow-FL cell had rounds (within the sweep's budget). "
              "The kinematic baselines fit their window on the training period, as `flowfl evaluate` does.", ""]
     if carried:
-        parts += [f"The rows of {', '.join(carried)} come from this report's results.json of an earlier run of the "
-                  "same command (their cells were not on the machine that wrote this version; datasets are "
-                  "recorded again bit for bit from their seeds, and a replay repeats its cell's bytes). Their loss "
-                  "and timing figures are not redrawn.", ""]
+        parts += [f"Some rows of {', '.join(carried)} come from this report's results.json of an earlier run of "
+                  "the same command (their cells were made on another machine or in an earlier session: a dataset "
+                  "is recorded again bit for bit from its seed and a replay repeats its cell's bytes, so they are "
+                  "not run again; `--fresh` runs everything). The loss and timing figures of those cells are not "
+                  "redrawn.", ""]
     verdicts = []
     for behavior, k in dict.fromkeys((c.behavior, c.robots) for c in plan.cells):
         header = "| forecaster | " + " | ".join(f"({q:g}, {n}) {m}" for q, n in plan.settings
@@ -219,19 +243,18 @@ def ablation_rows(plan: ContextPlan) -> list[results.Row]:
 
 
 def collect(plan: ContextPlan, earlier: Path | None = None) -> tuple[results.Collected, list[str]]:
-    """The rows of the plan's cells and ablation rows; a dataset none of whose files are here takes its
-    rows from `earlier` (a results.json this command wrote before), listed in the second value."""
+    """The rows of the plan's cells and ablation rows, and the rows of `earlier` (a results.json this
+    command wrote before) whose file is not here (its cell was made on another machine or in an
+    earlier session); the second value lists the datasets some of whose rows are such."""
     res = results.collect(plan)
     res.rows += ablation_rows(plan)
-    carried = []
-    old = results.read_json(earlier) if earlier is not None else []
-    for behavior, k in dict.fromkeys((c.behavior, c.robots) for c in plan.cells):
-        mine = [r for r in old if (r.dataset, r.K) == (behavior, k)]
-        if mine and not any((r.dataset, r.K) == (behavior, k) for r in res.rows):
-            res.rows += mine
-            res.missing = [m for m in res.missing if not m.startswith(f"{behavior}-{k}/")]
-            carried.append(f"{behavior}-{k}")
-    return res, carried
+    here = {r.source for r in res.rows}
+    old = [r for r in (results.read_json(earlier) if earlier is not None else []) if r.source and r.source not in here]
+    if old:
+        res.rows += old
+        got = {r.source for r in old}
+        res.missing = [m for m in res.missing if m not in got]
+    return res, sorted({f"{r.dataset}-{r.K}" for r in old})
 
 
 def _ablation(res: results.Collected, behavior: str, k: int, row: str) -> RowScore | None:
@@ -291,6 +314,10 @@ def main(args: argparse.Namespace) -> int:
                        behaviors=behaviors, robots=robots, settings=SETTINGS, models=models,
                        record=not args.no_record, centralized_max_steps=args.centralized_max_steps,
                        ablation_steps=args.ablation_steps)
+    dest = (args.report_dir or root / "reports") / "context"
+    earlier = None if args.fresh else dest / results.JSON
+    if earlier is not None:
+        plan.carried = frozenset(r.source for r in results.read_json(earlier) if r.source)
     plan.out.mkdir(parents=True, exist_ok=True)
     code = 0
     if not args.report_only:
@@ -298,10 +325,9 @@ def main(args: argparse.Namespace) -> int:
     # The command that makes the whole report (a --report-only pass writes it from cells made before).
     argv = [a for a in sys.argv[2:] if a != "--report-only"] if len(sys.argv) > 1 else []
     command = " ".join(["flowfl", "context", *argv])
-    dest = (args.report_dir or root / "reports") / "context"
-    res, carried = collect(plan, dest / results.JSON)
+    res, carried = collect(plan, earlier)
     if carried:
-        log.info("rows of %s from the report's earlier results.json (no cell of theirs here)", ", ".join(carried))
+        log.info("rows of %s kept from the report's earlier results.json (their files are not here)", ", ".join(carried))
     path = report.write(plan, dest, command, extra=lambda res: report_sections(plan, res, dest, carried),
                         title="flowfl context: the context model and the information ablation", collected=res)
     log.info("report: %s", path)

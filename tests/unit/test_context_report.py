@@ -75,7 +75,7 @@ def test_the_report_says_which_target_is_met_and_what_the_oracle_says(tmp_path: 
     assert "The oracle reaches 0.750 of the line: the information is there" in lines[1]
 
 
-def test_a_dataset_without_cells_here_takes_its_rows_from_the_earlier_results_json(tmp_path: Path) -> None:
+def test_a_row_whose_file_is_not_here_is_kept_from_the_earlier_results_json(tmp_path: Path) -> None:
     plan = _plan(tmp_path)
     d = plan.ablation_dir("avoidance", 15, "oracle")
     d.mkdir(parents=True)
@@ -89,7 +89,24 @@ def test_a_dataset_without_cells_here_takes_its_rows_from_the_earlier_results_js
     assert results.read_json(earlier) == res.rows
     (d / ablation.ABLATION_JSON).unlink()  # another machine: nothing of avoidance-15 here
     res2, carried = context.collect(plan, earlier)
-    assert carried == ["avoidance-15"] and res2.rows == res.rows and res2.missing == []
+    assert carried == ["avoidance-15"] and res2.rows == res.rows and res2.missing == res.missing
     text = "\n".join(context.report_sections(plan, res2, None, carried))
-    assert "The rows of avoidance-15 come from this report's results.json" in text
+    assert "Some rows of avoidance-15 come from this report's results.json" in text
     assert "| (d) oracle: the tracked robot's ground truth | 0.0200 | 0.0400 | - | 5 (500) |" in text
+
+
+def test_steps_whose_rows_the_report_already_holds_are_not_run_again(tmp_path: Path) -> None:
+    plan = _plan(tmp_path)
+    steps, _ = plan.all_steps()
+    outputs = {str(p.relative_to(plan.out)) for s in steps for p in s.done if p.is_relative_to(plan.out)
+               and not p.name == "replay.json"}
+    plan.carried = frozenset(outputs)
+    assert plan.all_steps()[0] == []  # everything carried: not even the recording
+    fl_eval = "avoidance-15/fl-q0.6-quota60-context/eval/eval.json"
+    plan.carried = frozenset(outputs - {fl_eval})
+    left = [s.label for s in plan.all_steps()[0]]
+    assert left == ["record avoidance-15", "avoidance-15/fl-q0.6-quota60-context replay",
+                    "avoidance-15/fl-q0.6-quota60-context evaluate"]
+    oracle = "avoidance-15/ablation-oracle/ablation.json"
+    plan.carried = frozenset(outputs - {oracle})
+    assert [s.label for s in plan.all_steps()[0]] == ["record avoidance-15", "avoidance-15/ablation-oracle"]
