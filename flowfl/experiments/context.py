@@ -281,17 +281,22 @@ def _targets(plan: ContextPlan, res, behavior: str, k: int, line_ade: float | No
         parts = [f"Flow-FL context / line {ratio:.3f} (target <= {goal:.2f}: {'met' if ratio <= goal else 'missed'})"]
         if cen:
             parts.append(f"Flow-FL / C {f / cen:.3f} (target <= {CENTRAL_TARGET:.2f}: "
-                         f"{'met' if f / cen <= CENTRAL_TARGET else 'missed'})")
+                         f"{'met' if f / cen <= CENTRAL_TARGET else 'missed'}; C / line {cen / line_ade:.3f})")
         if delta:
             parts.append(f"against the delta model's Flow-FL {f / delta:.3f} ({'not worse' if f <= delta else 'worse'})")
         line = f"- **{behavior}-{k} ({q:g}, {n})**: " + "; ".join(parts)
-        oracle = abl.get("oracle")
+        oracle, sensed = abl.get("oracle"), abl.get("sensors")
         if ratio > goal and oracle is not None:
             o = oracle.ade / line_ade
-            line += (f". The oracle reaches {o:.3f} of the line: "
-                     + ("the information is missing (even ground truth about the tracked robot is near the line)"
-                        if o > goal else "the information is there (ground truth gets below the target): the model, "
-                        "or what the observer senses, is what falls short"))
+            line += f". Why: the oracle reaches {o:.3f} of the line"
+            if o > goal:
+                line += ": the information is missing (even ground truth about the tracked robot is not below the target)"
+            elif sensed is not None and sensed.ade / line_ade > goal:
+                line += (f", the observer's whole context {sensed.ade / line_ade:.3f} (centralized): the information "
+                         "exists but the observer does not sense it")
+            elif sensed is not None:
+                line += (f", the observer's whole context {sensed.ade / line_ade:.3f} (centralized): what the observer "
+                         "senses is enough when trained centrally; the federated training falls short")
         out.append(line)
     return out
 
