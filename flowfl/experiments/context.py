@@ -132,7 +132,9 @@ def report_sections(plan: ContextPlan, res, dest: Path | None = None, carried: S
                                               for m in ("Flow-FL", "FL", "C")) + " |"
         lines = [f"### {behavior}, K = {k}", "", header, "|" + "---|" * (1 + 3 * len(plan.settings))]
 
-        first = Cell(behavior, k, *plan.settings[0], plan.models[0])
+        # the baselines are the same in every cell's evaluation: the first cell evaluated has them
+        cells = [Cell(behavior, k, q, n, m) for m in plan.models for q, n in plan.settings]
+        first = next((c for c in cells if res.value(c, "none", "ade", "linear_fit") is not None), cells[0])
         line_ade = res.value(first, "none", "ade", "linear_fit")
         for name, predictor in (("constant velocity", "constant_velocity"), ("least-squares line", "linear_fit")):
             v = [res.value(first, "none", m, predictor) for m in ("ade", "fde")]
