@@ -293,12 +293,16 @@ def _targets(plan: ContextPlan, res, behavior: str, k: int, line_ade: float | No
             line += f". Why: the oracle reaches {o:.3f} of the line"
             if o > goal:
                 line += ": the information is missing (even ground truth about the tracked robot is not below the target)"
-            elif sensed is not None and sensed.ade / line_ade > goal:
-                line += (f", the observer's whole context {sensed.ade / line_ade:.3f} (centralized): the information "
-                         "exists but the observer does not sense it")
-            elif sensed is not None:
-                line += (f", the observer's whole context {sensed.ade / line_ade:.3f} (centralized): what the observer "
-                         "senses is enough when trained centrally; the federated training falls short")
+            else:
+                # the model on the observer's whole context, trained centrally: the ablation's row (c) or C
+                central = [v for v in (sensed and sensed.ade, cen) if v]
+                best = min(central) / line_ade if central else None
+                if best is not None and best > goal:
+                    line += (f", the observer's whole context {best:.3f} at best (centralized): the information "
+                             "exists but the observer does not sense it")
+                elif best is not None:
+                    line += (f", the observer's whole context {best:.3f} at best (centralized): what the observer "
+                             "senses is enough when trained centrally; the federated training falls short")
         out.append(line)
     return out
 

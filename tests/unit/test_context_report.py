@@ -72,8 +72,9 @@ def test_the_report_says_which_target_is_met_and_what_the_oracle_says(tmp_path: 
     assert "context / line 0.800 (target <= 0.85: met)" in lines[0] and "oracle" not in lines[0]
     assert "Flow-FL / C 1.032 (target <= 1.10: met; C / line 0.775)" in lines[0] and "(not worse)" in lines[0]
     assert "context / line 0.900 (target <= 0.85: missed)" in lines[1]
-    assert ("Why: the oracle reaches 0.750 of the line, the observer's whole context 0.875 (centralized): the "
-            "information exists but the observer does not sense it") in lines[1]
+    # its C (0.031 m, 0.775 of the line) is below the target: the federated training is what falls short
+    assert ("Why: the oracle reaches 0.750 of the line, the observer's whole context 0.775 at best (centralized): "
+            "what the observer senses is enough when trained centrally; the federated training falls short") in lines[1]
 
 
 def test_a_row_whose_file_is_not_here_is_kept_from_the_earlier_results_json(tmp_path: Path) -> None:
