@@ -29,6 +29,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+from flowfl.analysis import information
 from flowfl.errors import FlowflError
 from flowfl.experiments import ablation, report, results
 from flowfl.experiments.executors import LocalExecutor, default_jobs
@@ -39,7 +40,7 @@ log = logging.getLogger("flowfl.context")
 
 SETTINGS = ((0.2, 20), (0.6, 60))
 MODELS = ("delta", "context")
-ROWS = ("track", "neighbours", "sensors", "oracle")
+ROWS = information.ROWS
 ROW_NAMES = {"track": "(a) track only", "neighbours": "(b) + other neighbours",
              "sensors": "(c) + the observer's sensors (the context model)",
              "oracle": "(d) oracle: the tracked robot's ground truth"}
