@@ -24,7 +24,7 @@ import numpy as np
 from flowfl import rundir
 from flowfl.analysis import paper
 from flowfl.experiments import results
-from flowfl.experiments.plan import CENTRALIZED_MAX_STEPS, Cell, Plan
+from flowfl.experiments.plan import Cell, Plan
 
 MODES = results.MODES
 MODE_NAMES = {"centralized": "C", "fl": "FL", "flowfl": "Flow-FL"}
@@ -337,9 +337,11 @@ def write(plan: Plan, dest: Path, command: str, extra: Callable[[results.Collect
         "",
     ]
     groups = sorted({(c.behavior, c.robots, c.model) for c in plan.cells})
+    budget = (f"by the budget of {plan.centralized_max_steps:,} minibatch steps" if plan.centralized_max_steps
+              else "(none here: no budget)")
     parts += ["## Table III: convergence", "",
-              "C's epochs equal the Flow-FL cell's rounds; `N* (of R)` marks a baseline cut at N epochs by "
-              f"the sweep's budget of {CENTRALIZED_MAX_STEPS:,} minibatch steps.", ""]
+              f"C's epochs equal the Flow-FL cell's rounds; `N* (of R)` marks a baseline cut at N epochs {budget}.",
+              ""]
     for behavior, k, model in groups:
         parts += [f"### {behavior}, K = {k}, {model} model", "", table3(plan, res, behavior, k, model), ""]
     parts += ["## Table IV: prediction quality on the test period", "",

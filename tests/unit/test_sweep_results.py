@@ -107,6 +107,7 @@ def test_report_tables_chart_and_data_files_agree(swept: Plan, tmp_path) -> None
     assert "| *paper* | *Flow-FL* | *0.08 ± 0.03* | *0.10 ± 0.04* |" in text  # K = 60, paper model
     assert "| validation loss | C | 0.0500 | - |" in text and "| rounds | Flow-FL | 7 | - |" in text
     assert "| epochs | C | 5* (of 7) | - |" in text
+    assert f"cut at N epochs by the budget of {swept.centralized_max_steps:,} minibatch steps." in text
     # The data files hold the same rows.
     csv_rows = results.read_csv(dest / results.CSV)
     assert [tuple(r.values()) for r in csv_rows][0] == results.COLUMNS or csv_rows[0].keys() == set(results.COLUMNS)
@@ -266,3 +267,6 @@ def test_the_centralized_budget_is_the_plans_and_zero_is_none(tmp_path) -> None:
     assert central(Plan(**kw))[-2:] == ["--max-steps", "400000"]
     assert "--max-steps" not in central(Plan(**kw, centralized_max_steps=0))
     assert central(Plan(**kw, centralized_max_steps=5))[-2:] == ["--max-steps", "5"]
+    # The report says the plan's budget, not the default.
+    text = report.write(Plan(**kw, centralized_max_steps=60000), tmp_path / "r", "flowfl sweep").read_text()
+    assert "by the budget of 60,000 minibatch steps" in text and "400,000" not in text
