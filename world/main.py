@@ -34,7 +34,7 @@ import numpy as np
 
 from flowfl import rundir
 from flowfl.config import Config
-from flowfl.errors import ExitCode, FlowflError, MessageError
+from flowfl.errors import ExitCode, FlowflError, MessageError, RunDirError
 from flowfl.log import Drops
 from flowfl.wire import codec, keys
 from flowfl.wire.messages import Command, Frame
@@ -81,25 +81,38 @@ class RouterCheck:
 
 class Background:
     """Runs a writer's `write` on a thread of its own: formatting thousands of trajectory rows
-    per step would otherwise sit on the lockstep path while the world could wait for robots."""
+    per step would otherwise sit on the lockstep path while the world could wait for robots.
+
+    A write that fails (a full disk) stops the thread; the error is raised again on the world's own
+    thread at its next `write`, `flush` or exit, so the run stops instead of dropping rows unseen."""
 
     def __init__(self, writer) -> None:
         self.writer = writer
+        self.error: Exception | None = None
         self._q: queue.Queue = queue.Queue()
         self._thread = threading.Thread(target=self._run, name=f"writer-{writer.path.name}", daemon=True)
         self._thread.start()
 
     def _run(self) -> None:
-        while (item := self._q.get()) is not None:
-            if item is FLUSH:
-                self.writer.flush()
-            else:
-                self.writer.write(item)
+        try:
+            while (item := self._q.get()) is not None:
+                if item is FLUSH:
+                    self.writer.flush()
+                else:
+                    self.writer.write(item)
+        except Exception as exc:  # noqa: BLE001 - handed to the world's thread, which stops the run
+            self.error = exc
+
+    def _raise(self) -> None:
+        if self.error is not None:
+            raise self.error
 
     def write(self, item) -> None:
+        self._raise()
         self._q.put(item)
 
     def flush(self) -> None:
+        self._raise()
         self._q.put(FLUSH)
 
     def __enter__(self) -> Background:
@@ -108,7 +121,10 @@ class Background:
     def __exit__(self, *exc) -> None:
         self._q.put(None)
         self._thread.join()
-        self.writer.close()
+        try:
+            self.writer.close()
+        finally:
+            self._raise()
 
 
 FLUSH = object()
@@ -427,8 +443,9 @@ class World:
         self.step = self.steps_done
         self.finish()
 
-    def finish(self) -> None:
-        """Tell every live robot the run is over, publish a final status, write the summary."""
+    def finish(self, summary: bool = True) -> None:
+        """Tell every live robot the run is over, publish a final status, write the summary (with
+        `summary`; a run whose files could not be written gets none, so nothing takes it for whole)."""
         for i, payload in self._views(self.step, self.core.links(self.step, partition=False), stop=True).items():
             self.pubs[i].put(payload)
         if self.relay is not None:
@@ -436,7 +453,9 @@ class World:
         now = self.clock()
         self._publish_status(now, final=True)
         wall = now - self.t_start
-        summary = rundir.WorldSummary(
+        if not summary:
+            return
+        written = rundir.WorldSummary(
             steps=self.steps_done, wall_s=wall, steps_per_s=self.steps_done / wall if wall > 0 else 0.0,
             samples=self.samples_written, rounds=self.rounds_seen, live_at_end=tuple(sorted(self.members.live)),
             membership=tuple(tuple(e) for e in self.members.events), late_commands=self.late_commands,
@@ -446,10 +465,10 @@ class World:
             faults={**self.susp.summary(), "partition_steps": self.core.partition_steps},
             step_time_s=self.times.as_dict(),
         )
-        rundir.write_world(self.out / rundir.WORLD_JSON, summary)
+        rundir.write_world(self.out / rundir.WORLD_JSON, written)
 
         log.info("done: %d steps in %.1f s (%.1f steps/s), %d samples, dropped %s",
-                 self.steps_done, wall, summary.steps_per_s, self.samples_written, summary.dropped or "nothing")
+                 self.steps_done, wall, written.steps_per_s, self.samples_written, written.dropped or "nothing")
 
 
 def main(cfg: Config, out: Path, connect: str, credentials=None) -> int:
@@ -479,6 +498,11 @@ def main(cfg: Config, out: Path, connect: str, credentials=None) -> int:
                 world.step = world.steps_done
                 world.finish()
                 return ExitCode.ROUTER_LOST
+            except RunDirError as exc:  # a full disk: stop the run (and its robots) rather than lose rows
+                log.error("%s: the run stops at step %d", exc, world.steps_done)
+                world.step = world.steps_done
+                world.finish(summary=False)
+                return ExitCode.FAILED
     except TransportError as exc:
         log.error("%s", exc)
         return ExitCode.BAD_INPUT

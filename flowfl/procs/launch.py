@@ -630,8 +630,19 @@ def up(
     if stop.is_set() and world_code == ExitCode.OK:
         log.info("run stopped early; what it recorded is in %s", out)
         return ExitCode.INTERRUPTED
-    log.error("the world exited with code %s: see %s", world_code, out / "logs" / "world.log")
+    world_log = out / "logs" / "world.log"
+    why = _last_error(world_log)
+    log.error("the world exited with code %s%s: see %s", world_code, f" ({why})" if why else "", world_log)
     return ExitCode.FAILED
+
+
+def _last_error(path: Path) -> str | None:
+    """The message of the last ERROR line of a process's log, if it has one."""
+    try:
+        lines = path.read_text(errors="replace").splitlines()
+    except OSError:
+        return None
+    return next((line.split(" ERROR ", 1)[1] for line in reversed(lines) if " ERROR " in line), None)
 
 
 def cmd_up(args: argparse.Namespace) -> int:

@@ -30,13 +30,30 @@ class TextWriter:
         self._file: IO = (open(self.path, "wb", buffering=_BUFFER) if binary
                           else open(self.path, "w", buffering=_BUFFER, encoding="ascii"))
 
+    def _put(self, data: str | bytes) -> None:
+        """Append `data` (a full buffer goes to the operating system here)."""
+        try:
+            self._file.write(data)
+        except OSError as exc:
+            raise self._cannot_write(exc) from exc
+
     def flush(self) -> None:
         """Push buffered rows to the operating system."""
-        self._file.flush()
+        try:
+            self._file.flush()
+        except OSError as exc:
+            raise self._cannot_write(exc) from exc
 
     def close(self) -> None:
-        """Flush and close the file (idempotent)."""
-        self._file.close()
+        """Flush and close the file (idempotent; the file is closed even when the flush fails)."""
+        try:
+            self._file.close()
+        except OSError as exc:
+            raise self._cannot_write(exc) from exc
+
+    def _cannot_write(self, exc: OSError) -> RunDirError:
+        return RunDirError(f"cannot write: {exc.strerror or exc}; is its disk full? Free space and run again "
+                           "(the file holds what was written before)", self.path)
 
     def __enter__(self) -> Self:
         return self

@@ -56,7 +56,7 @@ class ContextWriter(TextWriter):
 
     def __init__(self, path: PathArg) -> None:
         super().__init__(path, binary=True)
-        self._file.write(header())
+        self._put(header())
         self.written = 0
 
     def write(self, sample: Sample) -> None:
@@ -65,7 +65,7 @@ class ContextWriter(TextWriter):
         rec = np.zeros((), RECORD)
         rec["observer"], rec["neighbour"], rec["start"] = sample.observer, sample.neighbour, sample.start
         rec["context"] = sample.context
-        self._file.write(rec.tobytes())
+        self._put(rec.tobytes())
         self.written += 1
 
 

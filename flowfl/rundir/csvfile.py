@@ -21,11 +21,11 @@ class RoundsWriter(TextWriter):
 
     def __init__(self, path: PathArg) -> None:
         super().__init__(path)
-        self._file.write(",".join(ROUND_COLUMNS) + "\n")
+        self._put(",".join(ROUND_COLUMNS) + "\n")
 
     def write(self, r: RoundRecord) -> None:
         loss = "" if math.isnan(r.val_loss) else repr(float(r.val_loss))
-        self._file.write(f"{r.round},{r.robot},{r.role},{r.step_ready},{r.step_quorum_seen},{r.step_shared},"
+        self._put(f"{r.round},{r.robot},{r.role},{r.step_ready},{r.step_quorum_seen},{r.step_shared},"
                          f"{r.step_done},{r.n_samples},{loss},{r.bytes_sent},{r.bytes_received}\n")
 
 

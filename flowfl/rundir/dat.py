@@ -39,7 +39,7 @@ class TrajectoryWriter(TextWriter):
         rows[:, 0] = np.arange(sample.start, sample.start + n)
         rows[:, 1:] = xy
         template = (f"{sample.observer} {sample.neighbour} %d %.6f %.6f 0\n") * n + "\n"
-        self._file.write(template % tuple(rows.ravel().tolist()))
+        self._put(template % tuple(rows.ravel().tolist()))
 
 
 def iter_trajectories(path: PathArg) -> Iterator[Sample]:
@@ -210,7 +210,7 @@ class CommGraphWriter(TextWriter):
             n = self._size
             self._names = np.array([f"{i} {j}" for i in range(n) for j in range(n)], dtype=object)
         names = self._names.take(links[:, 0] * self._size + links[:, 1]).tolist()
-        self._file.write(f"{step} " + f"\n{step} ".join(names) + "\n")
+        self._put(f"{step} " + f"\n{step} ".join(names) + "\n")
 
 
 def _load(path: PathArg, columns: int, kind: type = float) -> np.ndarray:
@@ -303,7 +303,7 @@ class PoseWriter(TextWriter):
         if k != self._robots:
             self._template = "".join(f"{{t}} {i} %.6f %.6f %.6f\n" for i in range(k))
             self._robots = k
-        self._file.write(self._template.replace("{t}", str(step)) % tuple(arr.ravel().tolist()))
+        self._put(self._template.replace("{t}", str(step)) % tuple(arr.ravel().tolist()))
 
 
 def read_poses(path: PathArg) -> tuple[np.ndarray, np.ndarray]:

@@ -50,7 +50,7 @@ class ReadingsWriter(TextWriter):
 
     def __init__(self, path: PathArg, robots: int) -> None:
         super().__init__(path, binary=True)
-        self._file.write(header(robots))
+        self._put(header(robots))
         self._rec = np.zeros((), record_type(robots))
         self.robots = robots
 
@@ -59,7 +59,7 @@ class ReadingsWriter(TextWriter):
         self._rec["step"] = step
         self._rec["readings"][:, :N_PROXIMITY] = proximity
         self._rec["readings"][:, N_PROXIMITY:] = light
-        self._file.write(self._rec.tobytes())
+        self._put(self._rec.tobytes())
 
 
 def read_readings(path: PathArg) -> tuple[np.ndarray, np.ndarray]:
