@@ -9,6 +9,8 @@ from __future__ import annotations
 import json
 import os
 import warnings
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from types import TracebackType
 from typing import IO, Self
@@ -30,30 +32,29 @@ class TextWriter:
         self._file: IO = (open(self.path, "wb", buffering=_BUFFER) if binary
                           else open(self.path, "w", buffering=_BUFFER, encoding="ascii"))
 
+    @contextmanager
+    def _writing(self) -> Iterator[None]:
+        """An OSError inside (a full disk) becomes a RunDirError naming this file."""
+        try:
+            yield
+        except OSError as exc:
+            raise RunDirError(f"cannot write: {exc.strerror or exc}; is its disk full? Free space and run again "
+                              "(the file holds what was written before)", self.path) from exc
+
     def _put(self, data: str | bytes) -> None:
         """Append `data` (a full buffer goes to the operating system here)."""
-        try:
+        with self._writing():
             self._file.write(data)
-        except OSError as exc:
-            raise self._cannot_write(exc) from exc
 
     def flush(self) -> None:
         """Push buffered rows to the operating system."""
-        try:
+        with self._writing():
             self._file.flush()
-        except OSError as exc:
-            raise self._cannot_write(exc) from exc
 
     def close(self) -> None:
         """Flush and close the file (idempotent; the file is closed even when the flush fails)."""
-        try:
+        with self._writing():
             self._file.close()
-        except OSError as exc:
-            raise self._cannot_write(exc) from exc
-
-    def _cannot_write(self, exc: OSError) -> RunDirError:
-        return RunDirError(f"cannot write: {exc.strerror or exc}; is its disk full? Free space and run again "
-                           "(the file holds what was written before)", self.path)
 
     def __enter__(self) -> Self:
         return self

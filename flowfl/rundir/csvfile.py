@@ -26,7 +26,7 @@ class RoundsWriter(TextWriter):
     def write(self, r: RoundRecord) -> None:
         loss = "" if math.isnan(r.val_loss) else repr(float(r.val_loss))
         self._put(f"{r.round},{r.robot},{r.role},{r.step_ready},{r.step_quorum_seen},{r.step_shared},"
-                         f"{r.step_done},{r.n_samples},{loss},{r.bytes_sent},{r.bytes_received}\n")
+                  f"{r.step_done},{r.n_samples},{loss},{r.bytes_sent},{r.bytes_received}\n")
 
 
 def read_rounds(path: PathArg) -> list[RoundRecord]:
