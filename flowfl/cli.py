@@ -122,6 +122,13 @@ class _ViewerOption(argparse.Action):
         setattr(namespace, self.dest, values)
 
 
+def stall_option(p: argparse.ArgumentParser) -> None:
+    """`--stall-minutes` of the commands that run sweep steps (`flowfl.experiments.runner.stall_s`)."""
+    p.add_argument("--stall-minutes", type=float, default=30.0, metavar="M",
+                   help="kill a step as hung when it writes neither its log nor its progress for M minutes "
+                        "and count it as failed (default 30; 0: never)")
+
+
 def parse_ids(text: str) -> list[int]:
     """'0-4,7' -> [0, 1, 2, 3, 4, 7]."""
     ids: set[int] = set()
@@ -325,6 +332,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "cells' round-matched epochs to ~100); 0: no cap")
     p.add_argument("--cluster-timeout", type=float, default=30.0, metavar="S",
                    help="with --cluster: how long to wait for the scheduler and a first worker (default 30)")
+    stall_option(p)
 
     p = sub.add_parser("context", help="the context model against delta and the baselines, and the information "
                        "ablation, on the four datasets (resumable) and reports/context/report.md")
@@ -345,6 +353,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="minibatch-step budget of each centralized baseline (default 400000)")
     p.add_argument("--ablation-steps", type=int, default=40_000, metavar="N",
                    help="minibatch-step budget of each ablation row (default 40000)")
+    stall_option(p)
 
     p = sub.add_parser("robustness", help="every insider attack against every aggregation rule on recorded "
                                           "datasets (resumable) and reports/robustness/report.md")
@@ -360,6 +369,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="rerun every cell, even those the report dir's results.json holds for the same dataset")
     p.add_argument("--report-only", action="store_true",
                    help="run nothing: write the report of what the cells hold now")
+    stall_option(p)
 
     p = sub.add_parser("bench", help="benchmark whole runs: speed, start-up, CPU and memory per process, "
                                      "Zenoh messages and bytes per step, local epochs, barrier times")

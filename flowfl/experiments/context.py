@@ -34,7 +34,7 @@ from flowfl.errors import FlowflError
 from flowfl.experiments import ablation, report, results
 from flowfl.experiments.executors import LocalExecutor, default_jobs
 from flowfl.experiments.plan import Cell, Plan, Step, _flowfl
-from flowfl.experiments.runner import Runner
+from flowfl.experiments.runner import Runner, stall_s
 
 log = logging.getLogger("flowfl.context")
 
@@ -333,7 +333,8 @@ def main(args: argparse.Namespace) -> int:
     plan.out.mkdir(parents=True, exist_ok=True)
     code = 0
     if not args.report_only:
-        code = Runner(plan, executor=LocalExecutor(args.jobs or default_jobs())).run()
+        code = Runner(plan, executor=LocalExecutor(args.jobs or default_jobs()),
+                      stall_s=stall_s(args.stall_minutes)).run()
     # The command that makes the whole report (a --report-only pass writes it from cells made before).
     argv = [a for a in sys.argv[2:] if a != "--report-only"] if len(sys.argv) > 1 else []
     command = " ".join(["flowfl", "context", *argv])

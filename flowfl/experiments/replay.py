@@ -208,10 +208,12 @@ class ReplayResult:
 class Progress:
     """A live line on a terminal (or a line every 10% elsewhere): step, simulated time, speed, rounds, ETA."""
 
-    def __init__(self, total: int, stream=None, label: str = "replay") -> None:
+    def __init__(self, total: int, stream=None, label: str = "replay", show: bool = True) -> None:
         self.total = max(total, 1)
         self.stream = stream or sys.stderr
         self.label = label
+        self.show = show
+        """False (`--no-progress`): no line, only the status a sweep that runs this reads."""
         self.tty = getattr(self.stream, "isatty", lambda: False)()
         self.t0 = time.monotonic()
         self._next = 0.0
@@ -221,6 +223,8 @@ class Progress:
 
     def update(self, step: int, rounds: int) -> None:
         self.status.publish(step, self.total, rounds=rounds)
+        if not self.show:
+            return
         now = time.monotonic()
         decile = 10 * step // self.total
         if self.tty and now < self._next:
@@ -236,21 +240,22 @@ class Progress:
             self.stream.flush()
 
     @staticmethod
-    def format(step: int, total: int, rounds: int, elapsed: float, label: str = "replay",
+    def format(step: int, total: int, rounds: int | None, elapsed: float, label: str = "replay",
                width: int | None = None) -> str:
         """The line after `elapsed` wall seconds, at most `width` columns (None: all of it); a
-        narrow terminal drops the sim time first, then the speed, the rounds and the ETA."""
+        narrow terminal drops the sim time first, then the speed, the rounds and the ETA. No
+        rounds field with `rounds` None (a run that does not learn)."""
         speed = step / elapsed if elapsed > 0 else 0.0
         eta = (total - step) / speed if speed > 0 else float("nan")
         fields = [(f"{label}: step {step}/{total}", 0)]
         if eta == eta:
-            fields += [(f"sim {step / 10:.0f} s", 4), (f"{speed / 10:.0f}x real time", 3), (f"rounds {rounds}", 2),
-                       (f"ETA {eta:.0f} s", 1)]
+            fields += [(f"sim {step / 10:.0f} s", 4), (f"{speed / 10:.0f}x real time", 3),
+                       ("" if rounds is None else f"rounds {rounds}", 2), (f"ETA {eta:.0f} s", 1)]
         return flog.fit_fields(fields, width)
 
     def close(self) -> None:
         self.status.close()
-        if self.tty:
+        if self.tty and self.show:
             flog.end_status(self.stream)
 
 
@@ -518,7 +523,7 @@ def main(run_dir: str, out: str | None = None, mode: str | None = None, q_f: flo
     if workers < 0:
         log.error("--workers %d: expected 0 (epochs in this process) or more", workers)
         return ExitCode.BAD_INPUT
-    res = run(rec, cfg, progress=Progress(rec.steps) if progress else None, workers=workers)
+    res = run(rec, cfg, progress=Progress(rec.steps, show=progress), workers=workers)
     write_outputs(dest, rec, cfg, res)
     rounds = min((s["completed"] for s in res.summaries), default=0)
     log.info("replay done in %.1f s (%.0fx real time): %d rounds complete everywhere, final model of round %d",

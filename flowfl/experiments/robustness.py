@@ -29,6 +29,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+import os
 import subprocess
 import sys
 import time
@@ -40,6 +41,7 @@ import numpy as np
 from flowfl import jsonio, rundir
 from flowfl.config import ATTACK_KINDS, STIGMERGY_ATTACKS
 from flowfl.errors import FlowflError
+from flowfl.experiments import runner, status
 from flowfl.learning import reputation
 
 log = logging.getLogger("flowfl.robustness")
@@ -153,8 +155,9 @@ def _flowfl(*args: str) -> list[str]:
     return [sys.executable, "-m", "flowfl.cli", *args]
 
 
-def run_cell(cell: Cell, datasets: Path, out: Path) -> dict:
-    """Replay and evaluate one cell (skipped if done); return its result row."""
+def run_cell(cell: Cell, datasets: Path, out: Path, stall_s: float | None = runner.STALL_S) -> dict:
+    """Replay and evaluate one cell (skipped if done); return its result row. A command of it that
+    writes nothing for `stall_s` is killed as hung (`_check`)."""
     d = cell.dir(out)
     ev = d / "eval" / "eval.json"
     if not ev.exists():
@@ -162,8 +165,9 @@ def run_cell(cell: Cell, datasets: Path, out: Path) -> dict:
         cmd = _flowfl("replay", str(datasets / cell.dataset), "--mode", "flowfl", "--q-f", str(q_f), "--quota",
                       str(quota), "--model", MODEL, "--out", str(d), "--no-progress", "--log-level", "warning",
                       *(a for s in cell.sets() for a in ("--set", s)))
-        _check(cmd, d.parent / f"{cell.name}.log")
-        _check(_flowfl("evaluate", str(d), "--json", "--log-level", "warning"), d.parent / f"{cell.name}.eval.log")
+        _check(cmd, d.parent / f"{cell.name}.log", stall_s)
+        _check(_flowfl("evaluate", str(d), "--json", "--log-level", "warning"), d.parent / f"{cell.name}.eval.log",
+               stall_s)
     return row(cell, out, cached_digest(datasets / cell.dataset))
 
 
@@ -190,10 +194,36 @@ def no_majority_rounds(run: Path, attackers: set[int]) -> int:
     return sum(1 for ls in learners.values() if 2 * len(ls & attackers) >= len(ls))
 
 
-def _check(cmd: list[str], logfile: Path) -> None:
+#: Seconds between two looks at a running command of a cell.
+POLL_S = 2.0
+
+
+def _check(cmd: list[str], logfile: Path, stall_s: float | None = runner.STALL_S) -> None:
+    """Run one command of a cell to its end, its stderr to `logfile`; a FlowflError if it failed, or
+    if it wrote neither its log nor its status file for `stall_s` (killed as hung; None: never)."""
     logfile.parent.mkdir(parents=True, exist_ok=True)
+    status_file = logfile.with_suffix(".status.json")
+    status_file.unlink(missing_ok=True)
+    started = time.time()
     with open(logfile, "w") as f:
-        rc = subprocess.run(cmd, stdout=subprocess.DEVNULL, stderr=f).returncode
+        p = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=f,
+                             env={**os.environ, status.STATUS_ENV: str(status_file)})
+        try:
+            while True:
+                try:
+                    rc = p.wait(timeout=POLL_S)
+                    break
+                except subprocess.TimeoutExpired:
+                    quiet = status.quiet_s([logfile, status_file], started)
+                    if stall_s is not None and quiet >= stall_s:
+                        raise FlowflError(f"{' '.join(cmd[2:5])}... wrote nothing for {quiet / 60:.0f} min (its log and "
+                                          f"status unchanged): killed as hung; see {logfile}; running the command "
+                                          "again retries the cell") from None
+        finally:
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+    status_file.unlink(missing_ok=True)
     if rc != 0:
         raise FlowflError(f"{' '.join(cmd[2:5])}... failed with exit code {rc}: see {logfile}")
 
@@ -283,7 +313,7 @@ def run_forge(dataset: str, datasets: Path, out: Path) -> dict:
 # ------------------------------------------------------------------------------------ live
 
 
-def run_live(attack: str, out: Path) -> dict:
+def run_live(attack: str, out: Path, stall_s: float | None = runner.STALL_S) -> dict:
     """One real run of compose/smoke.toml with robot 2 attacking, and its replay (module docstring)."""
     d = out / "live" / attack
     dest = out / "live" / f"{attack}.json"
@@ -295,9 +325,10 @@ def run_live(attack: str, out: Path) -> dict:
 
         shutil.rmtree(d)
     _check(_flowfl("up", LIVE_CONFIG, "--steps", str(LIVE_STEPS), "--out", str(d), "--no-progress",
-                   *(a for s in sets for a in ("--set", s))), out / "live" / f"{attack}.up.log")
+                   *(a for s in sets for a in ("--set", s))), out / "live" / f"{attack}.up.log", stall_s)
     again = d.parent / f"{attack}-replay"
-    _check(_flowfl("replay", str(d), "--out", str(again), "--no-progress"), out / "live" / f"{attack}.replay.log")
+    _check(_flowfl("replay", str(d), "--out", str(again), "--no-progress"), out / "live" / f"{attack}.replay.log",
+           stall_s)
     with np.load(d / rundir.FINAL_MODEL) as a, np.load(again / rundir.FINAL_MODEL) as b:
         same_model = a["weights"].tobytes() == b["weights"].tobytes() and int(a["round"]) == int(b["round"])
         final_round = int(a["round"])

@@ -16,6 +16,7 @@ from flowfl import jsonio, rundir
 from flowfl import log as flog
 from flowfl.errors import ExitCode, FlowflError
 from flowfl.experiments import robustness as rb
+from flowfl.experiments.runner import stall_s
 from flowfl.learning.barrier import quorum_for
 
 log = logging.getLogger("flowfl.robustness")
@@ -340,6 +341,7 @@ def write(out: Path, report_dir: Path, cells: list, kept: dict[tuple, dict] | No
 
 def run(args: argparse.Namespace) -> int:
     out, datasets = args.out, args.datasets
+    stall = stall_s(args.stall_minutes)
     cells = rb.grid()
     kept = kept_rows(args.report_dir, None)
     digests = {d: rb.cached_digest(datasets / d) for d in rb.DATASETS if (datasets / d / rundir.TRAJECTORIES).exists()}
@@ -357,7 +359,7 @@ def run(args: argparse.Namespace) -> int:
                  sum(1 for c in cells if c.key in kept), args.report_dir / "results.json", len(todo), args.jobs, out)
         t0, done, failed = time.monotonic(), 0, 0
         with concurrent.futures.ThreadPoolExecutor(max(1, args.jobs)) as pool:
-            futures = {pool.submit(rb.run_cell, c, datasets, out): c for c in todo}
+            futures = {pool.submit(rb.run_cell, c, datasets, out, stall): c for c in todo}
             for fut in concurrent.futures.as_completed(futures):
                 c = futures[fut]
                 done += 1
@@ -381,7 +383,7 @@ def run(args: argparse.Namespace) -> int:
             log.info("forgeries on %s: %s", d, rb.run_forge(d, datasets, out))
         if not args.no_live:
             for a in rb.ATTACKS:
-                log.info("live %s: %s", a, rb.run_live(a, out))
+                log.info("live %s: %s", a, rb.run_live(a, out, stall))
     path = write(out, args.report_dir, cells, kept, digests)
     log.info("report: %s", path)
     return ExitCode.OK

@@ -6,7 +6,9 @@ cell's directory; a step whose files are there (`_fresh`) is skipped, so an inte
 resumes where it stopped. Steps start in the plan's order as soon as the steps they need
 (`Step.after`) are done and the executor has a free slot (`flowfl sweep -j N` on this machine,
 `--cluster` on a Dask cluster: `flowfl.experiments.executors`); with one slot that is the plan's
-order exactly. With several steps running, a terminal shows them all on one line.
+order exactly. With several steps running, a terminal shows them all on one line. A step that
+writes neither its log nor its status file for `--stall-minutes` (30 by default) is hung, not
+slow: it is killed and counted as failed, and the sweep goes on with the steps that do not need it.
 
 Progress on stderr: the running step's own (a replay's step, rounds, speed and ETA, a
 centralized training's epoch and losses, which the step's command publishes to its status file,
@@ -29,18 +31,31 @@ from flowfl.experiments import status
 from flowfl.experiments.executors import Executor, Handle, LocalExecutor
 from flowfl.experiments.plan import Plan, Step
 
+#: Default of `Runner.stall_s`: 30 minutes without a line of log or a status (`--stall-minutes`).
+STALL_S = 1800.0
+
+
+def stall_s(minutes: float) -> float | None:
+    """`Runner.stall_s` from `--stall-minutes` (None for 0: never); a negative one is refused."""
+    if not minutes >= 0:
+        raise FlowflError(f"--stall-minutes {minutes}: expected minutes >= 0 (0: never kill a quiet step)")
+    return minutes * 60.0 if minutes > 0 else None
+
 
 class Runner:
     """Run the plan's steps not done yet, `executor.slots` at once, each once the steps it needs
     are done (a step after a failed one is skipped and counted as failed); count what ran."""
 
     def __init__(self, plan: Plan, stream: TextIO | None = None, poll_s: float | None = None,
-                 executor: Executor | None = None) -> None:
+                 executor: Executor | None = None, stall_s: float | None = STALL_S) -> None:
         self.plan = plan
         self.stream = stream or sys.stderr
         self.tty = getattr(self.stream, "isatty", lambda: False)()
         self.poll_s = poll_s if poll_s is not None else 0.5 if self.tty else 2.0
         """Seconds between two looks at the running steps' status files."""
+        self.stall_s = stall_s
+        """A step that writes neither its log nor its status file for this long is killed as hung
+        (`status.quiet_s`) and counted as failed; None: never."""
         self.executor = executor or LocalExecutor(1)
         self.log_dir = plan.out / "logs"
         self.failed: list[str] = []
@@ -67,14 +82,25 @@ class Runner:
         prefix = ("" if self.tty else "sweep ") + f"[{index}/{total}] "  # a terminal's line has no room to spare
         handle = self.executor.start(stem, step.cmd, logfile, status_file)
         return _Running(step, handle, logfile, status_file, time.monotonic(),
-                        _Live(self.stream, self.tty, prefix, step.label, sweep_eta))
+                        _Live(self.stream, self.tty, prefix, step.label, sweep_eta), time.time())
 
-    def _finish(self, r: _Running, code: int) -> bool:
+    def _hung(self, r: _Running) -> str | None:
+        """Why `r` is to be killed as hung, or None if it shows signs of life."""
+        if self.stall_s is None:
+            return None
+        quiet = status.quiet_s([r.logfile, r.status_file], r.started)
+        if quiet < self.stall_s:
+            return None
+        return (f"no output for {_duration(quiet)} (its log and status file unchanged): killed as hung; "
+                "running the command again retries it")
+
+    def _finish(self, r: _Running, code: int, hung: str | None = None) -> bool:
         self.ran += 1
         last = status.read(r.status_file)
         r.status_file.unlink(missing_ok=True)
-        if code != 0 or not _fresh(r.step.done):
-            tail = (r.logfile.read_text(errors="replace").strip().splitlines()[-1:] if r.logfile.exists() else []) \
+        if hung is not None or code != 0 or not _fresh(r.step.done):
+            tail = [hung] if hung is not None else \
+                (r.logfile.read_text(errors="replace").strip().splitlines()[-1:] if r.logfile.exists() else []) \
                 or [getattr(r.handle, "error", "(no output)")]  # a Dask task says why it failed
             self.failed.append(f"{r.step.label}: exit {code}: {tail[0]} (log: {r.logfile})")
             line = f"sweep: FAILED {r.step.label}: {tail[0]}"
@@ -135,9 +161,14 @@ class Runner:
                 time.sleep(self.poll_s)
                 for r in list(running):
                     code = r.handle.poll()
+                    hung = self._hung(r) if code is None else None
+                    if hung is not None:
+                        r.handle.kill()
+                        code = r.handle.poll()
+                        code = -9 if code is None else code  # a Dask task: cancelled, no exit code
                     if code is not None:
                         running.remove(r)
-                        (ok if self._finish(r, code) else bad).add(r.step.label)
+                        (ok if self._finish(r, code, hung) else bad).add(r.step.label)
                 if running:
                     self._show(running)
         except BaseException:  # Ctrl-C (local steps got it too) or anything else: the steps end with us
@@ -171,6 +202,8 @@ class _Running:
     status_file: Path
     t: float
     live: _Live
+    started: float
+    """When it started, as a `time.time()` (the clock of the files' times)."""
 
 
 def _fresh(done: list[Path]) -> bool:
@@ -191,6 +224,8 @@ def _fresh(done: list[Path]) -> bool:
     return True
 
 
+#: The status kinds that count a run's steps: a replay's, and a live run's (`flowfl up`, a recording).
+STEPPED = ("replay", "run")
 #: Columns kept free for the ETA beside a status line's first field when its head is shortened.
 ETA_ROOM = len("  ETA 9999 s")
 
@@ -205,11 +240,11 @@ def step_line(st: status.Status, prefix: str, name: str, width: int | None = Non
     terminal the least important fields go first, then the start of `name` (the end names the
     cell's setting and step), so that the step or epoch and the ETA show.
     """
-    if st.kind == "replay":
+    if st.kind in STEPPED:
         from flowfl.experiments.replay import Progress
 
         first = len(f": step {st.total}/{st.total}")
-        return Progress.format(st.done, st.total, st.rounds or 0, st.elapsed_s,
+        return Progress.format(st.done, st.total, st.rounds if st.kind == "run" else st.rounds or 0, st.elapsed_s,
                                label=head(prefix, name, None if width is None else width - first - ETA_ROOM),
                                width=width)
     done = max(st.done, 1)
@@ -273,7 +308,7 @@ class _Live:
         """Replace the live line by one that stays: the step is done, in how long, and its last status."""
         last = ""
         if st is not None:
-            last = f"step {st.done}/{st.total}" if st.kind == "replay" else f"epoch {st.done}/{st.total}" \
+            last = f"step {st.done}/{st.total}" if st.kind in STEPPED else f"epoch {st.done}/{st.total}" \
                 if st.kind == "centralized" else f"{st.done}/{st.total}"
             if st.rounds is not None:
                 last += f", {st.rounds} rounds"

@@ -2,8 +2,8 @@
 
 The sweep's runner (`flowfl.experiments.runner`) starts each step with `STATUS_ENV` set to a
 file of its own (SWEEP_DIR/logs/<step>.status.json). A command that knows its progress
-publishes it there (`Publisher`): `flowfl replay` its step, total and completed rounds,
-`flowfl centralized` its epoch and losses; at most once a second, atomically, and once more at
+publishes it there (`Publisher`): `flowfl replay` and `flowfl up` their step, total and
+completed rounds, `flowfl centralized` its epoch and losses; at most once a second, atomically, and once more at
 the end. The runner reads the file while it waits (`read`) and draws the step's line from it
 (`flowfl.experiments.runner.step_line`: a replay's with `replay.Progress.format`, so a cell in
 the sweep shows what `flowfl replay` shows when run alone). Without `STATUS_ENV` (a command run
@@ -33,7 +33,7 @@ class Status:
     """A command's progress: `done` of `total` units (steps, epochs) after `elapsed_s` wall seconds."""
 
     kind: str
-    """The command: "replay" or "centralized"."""
+    """The command: "replay", "run" (`flowfl up`) or "centralized"."""
     done: int
     total: int
     elapsed_s: float
@@ -85,6 +85,24 @@ class Publisher:
             for name in ("kind", "final"):
                 del last[name]
             self.publish(final=True, **last)
+
+
+def quiet_s(files: list[Path], started: float, now: float | None = None) -> float:
+    """Wall seconds since a step last showed a sign of life: the newest change of its `files`
+    (its log and status file), or its start (`started`, a `time.time()`) if none changed since.
+
+    A step that writes neither for long is hung (a process blocked on a dead peer, a deadlock),
+    not slow: a replay or a run writes its status every second, a centralized training at every
+    epoch (a minute or two on a K = 60 dataset), and a command that tells no progress
+    (`flowfl evaluate`) ends in minutes.
+    """
+    last = started
+    for f in files:
+        try:
+            last = max(last, f.stat().st_mtime)
+        except OSError:
+            pass
+    return (time.time() if now is None else now) - last
 
 
 def read(path: Path) -> Status | None:

@@ -22,7 +22,7 @@ from flowfl.errors import ConfigError, FlowflError
 from flowfl.experiments import report
 from flowfl.experiments.executors import DaskExecutor, LocalExecutor, default_jobs
 from flowfl.experiments.plan import CENTRALIZED_MAX_STEPS, Plan, parse_settings
-from flowfl.experiments.runner import Runner
+from flowfl.experiments.runner import STALL_S, Runner, stall_s
 
 log = logging.getLogger("flowfl.sweep")
 
@@ -31,7 +31,7 @@ def main(name: str, out: Path | None, datasets: Path | None, behaviors: Sequence
          settings: Sequence[tuple[float, int]], models: Sequence[str], steps: int | None, record: bool,
          report_dir: Path | None, report_only: bool = False, sets: Sequence[str] = (), jobs: int | None = None,
          cluster: str | None = None, cluster_timeout_s: float = 30.0,
-         centralized_max_steps: int = CENTRALIZED_MAX_STEPS) -> int:
+         centralized_max_steps: int = CENTRALIZED_MAX_STEPS, stall_minutes: float = STALL_S / 60) -> int:
     """`flowfl sweep`: run (or resume) the grid, then write reports/<name>/report.md."""
     from flowfl.experiments.replay import parse_learning_sets
 
@@ -56,6 +56,7 @@ def main(name: str, out: Path | None, datasets: Path | None, behaviors: Sequence
                 sets=tuple(sets), centralized_max_steps=centralized_max_steps)
     if centralized_max_steps < 0:
         raise FlowflError(f"--centralized-max-steps {centralized_max_steps}: expected a budget >= 1, or 0 for none")
+    stall = stall_s(stall_minutes)
     if jobs is not None and jobs < 1:
         raise FlowflError(f"-j {jobs}: expected at least 1 step at once")
     plan.out.mkdir(parents=True, exist_ok=True)
@@ -67,7 +68,7 @@ def main(name: str, out: Path | None, datasets: Path | None, behaviors: Sequence
         else:
             executor = LocalExecutor(jobs or default_jobs())
         log.info("sweep: %d steps at once (%s)", executor.slots, cluster or "this machine")
-        code = Runner(plan, executor=executor).run()
+        code = Runner(plan, executor=executor, stall_s=stall).run()
     dest = (report_dir or root / "reports") / name
     command = " ".join(["flowfl", "sweep", *sys.argv[2:]]) if len(sys.argv) > 1 else "flowfl sweep"
     path = report.write(plan, dest, command)
@@ -85,4 +86,4 @@ def cmd_sweep(args: argparse.Namespace) -> int:
                 parse_settings(args.settings), args.models.split(","), args.steps,
                 not args.no_record, args.report_dir, report_only=args.report_only, sets=args.set, jobs=args.jobs,
                 cluster=args.cluster, cluster_timeout_s=args.cluster_timeout,
-                centralized_max_steps=args.centralized_max_steps)
+                centralized_max_steps=args.centralized_max_steps, stall_minutes=args.stall_minutes)

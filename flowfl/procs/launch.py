@@ -423,10 +423,16 @@ class Launch:
             viewer_url=v.url if v is not None else None, viewer_grpc=v.grpc_url if v is not None else None))
 
     def watch(self, stop: threading.Event, progress: Progress | None) -> int:
-        """Follow the world's status until it exits (or `stop`); return its exit code."""
+        """Follow the world's status until it exits (or `stop`); return its exit code.
+
+        The world's step also goes to the status file of a sweep that runs this as a step (with or
+        without `progress`): the sweep shows it, and tells a run that goes on from one that hangs.
+        """
+        from flowfl.experiments import status
         from flowfl.wire.transport import ZenohBus
 
         world = self.procs["world"]
+        sweep = status.Publisher.from_env("run")
 
         def on_status(_key: str, payload: bytes) -> None:
             try:
@@ -439,6 +445,9 @@ class Launch:
                     self.apply_faults()  # at once: the world steps on meanwhile
             if progress:
                 progress.update(st)
+            if isinstance(st.get("step"), int) and isinstance(st.get("steps"), int):
+                rounds = st.get("rounds")
+                sweep.publish(st["step"], st["steps"], rounds=rounds if isinstance(rounds, int) else None)
 
         with ZenohBus(connect=self.endpoint, credentials=self.credentials("observer")) as bus:
             bus.subscribe(keys.world_status(self.cfg.run.name), on_status)
@@ -456,6 +465,7 @@ class Launch:
                 self.apply_faults()
         if progress:
             progress.close()
+        sweep.close()
         return world.poll() if world.poll() is not None else -1
 
     def stop_all(self) -> int:

@@ -366,3 +366,18 @@ def test_radio_loss_and_delay_are_applied_by_the_world(run_factory):
     for step, receiver, sender, sent in tap.beacons:
         assert step == sent + 1 + 3, f"beacon of {sender} sent at {sent} reached {receiver} at {step}"
         assert sender != receiver
+
+
+def test_a_run_tells_the_sweep_that_started_it_its_step(run_factory, tmp_path, monkeypatch):
+    """`flowfl up` run as a sweep's step (a recording) writes its step to the status file the
+    sweep gave it, even with --no-progress: the sweep's line shows it, and its stall watch tells a
+    long recording from a hung one."""
+    from flowfl.experiments import status
+
+    path = tmp_path / "record.status.json"
+    monkeypatch.setenv(status.STATUS_ENV, str(path))
+    run = run_factory(cfg_text("told", 4, 300), "told")
+    run.check()
+    st = status.read(path)
+    assert st is not None, "no status written"
+    assert (st.kind, st.done, st.total, st.final, st.rounds) == ("run", 300, 300, True, None)

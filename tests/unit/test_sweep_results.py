@@ -205,6 +205,12 @@ def test_a_cell_line_fits_and_keeps_the_step_and_eta(width: int) -> None:
     assert len(cen) <= width and "epoch 3/280" in cen and "ETA 2770 s" in cen
     narrow = step_line(status.Status("replay", 25_000, 50_000, 600.0, rounds=40), "[12/40] ", name, 45)
     assert len(narrow) <= 45 and narrow.endswith("paper replay: step 25000/50000")
+    # A recording (`flowfl up`, kind "run") is drawn as a replay is; with no learning it has no rounds.
+    rec = step_line(status.Status("run", 10_000, 50_000, 500.0), "[1/13] ", "flocking-60 record")
+    assert rec.startswith("[1/13] flocking-60 record: step 10000/50000") and "ETA 2000 s" in rec
+    assert "rounds" not in rec
+    learning = step_line(status.Status("run", 10_000, 50_000, 500.0, rounds=7), "[1/13] ", "flocking-60 record")
+    assert "rounds 7" in learning
 
 
 class _Terminal(io.StringIO):
