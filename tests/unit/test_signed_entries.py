@@ -257,3 +257,27 @@ def test_a_live_robot_counts_and_times_what_signing_costs_it():
     per_step = _signing(agents)
     assert per_step["signed"] == 0.1 and per_step["verified"] == 0.1 and per_step["cpu_us"] > 0
     assert _signing([{"views": 10, "signing": {"signed": 0, "verified": 0, "cpu_s": 0.0}}]) is None
+
+
+def test_a_forged_entry_inside_a_bundle_is_refused_and_its_honest_neighbours_are_taken():
+    """A bundle's entries are checked one by one, as if each had come alone: one forgery among
+    honest marks is refused and counted, the honest ones merge; the bundle is never remembered as
+    known (its forgery is not held), so hearing it again checks and refuses the forgery again."""
+    from flowfl.wire.messages import Heard, Neighbour, View
+
+    def view(step: int) -> View:
+        return View(step, 0, (0.0, 0.0, 0.0), (Neighbour(1, 0.0, 0.0),))
+
+    marks = [honest(1, barrier_key(1, 1), READY), honest(3, barrier_key(1, 3), READY)]
+    forged = forgeries(1)["barrier mark of another robot"]
+    tampered = replace(honest(2, drop_key(1, 2), encode_drop({1})), value=encode_drop({1, 3}))
+    payload = codec.encode_bundle([marks[0], forged, tampered, marks[1]])
+    b = signed_board(0)
+    b.receive(1, view(1), [Heard(payload, (1,))], 0)
+    assert b.ready(1) == {1, 3}, "the honest marks merged, the forged mark of robot 3's next round did not"
+    assert b.vs.peek(forged.key) is None and b.vs.peek(tampered.key) is None
+    assert b.dropped(1) == frozenset()
+    assert b.refused() == {BAD_SIGNATURE: 2}
+    assert {p.key for p in b.vs.outgoing()} == {m.key for m in marks}, "only the honest entries are relayed"
+    b.receive(2, view(2), [Heard(payload, (1,))], 0)
+    assert b.refused() == {BAD_SIGNATURE: 4} and b.ready(1) == {1, 3} and not b.vs.outgoing()
