@@ -55,7 +55,7 @@ def fetch_config(bus, run: str | None, timeout_s: float = 30.0) -> Config:
 def main(rid: int, connect: str, run: str | None = None, out: Path | None = None,
          cfg: Config | None = None, credentials=None) -> int:
     """Run robot `rid` against the router at `connect` until the world says stop (`credentials`: robot rid's)."""
-    from flowfl.errors import FlowflError, TransportError
+    from flowfl.errors import FlowflError, TransportError, WriteError
     from flowfl.wire import access
     from flowfl.wire.transport import RefusedError, ZenohBus
 
@@ -123,15 +123,24 @@ def main(rid: int, connect: str, run: str | None = None, out: Path | None = None
     if out is not None:
         from flowfl import rundir
 
-        (out / rundir.AGENTS).mkdir(parents=True, exist_ok=True)
-        rundir.write_agent(out / rundir.agent_json(rid), rundir.AgentSummary.of(summary))
-        if robot.learning is not None:
-            final_round, weights = robot.learning.final_model()
-            try:
-                rundir.write_model(out / rundir.agent_model(rid), rundir.ModelFile(
-                    weights, final_round, cfg.learning.hidden, cfg.learning.model))
-            except FlowflError as exc:  # NaN weights: no model file, the swarm's vote goes without it
-                log.error("robot %d: final model not written: %s", rid, exc)
+        try:
+            (out / rundir.AGENTS).mkdir(parents=True, exist_ok=True)
+            rundir.write_agent(out / rundir.agent_json(rid), rundir.AgentSummary.of(summary))
+            if robot.learning is not None:
+                final_round, weights = robot.learning.final_model()
+                try:
+                    rundir.write_model(out / rundir.agent_model(rid), rundir.ModelFile(
+                        weights, final_round, cfg.learning.hidden, cfg.learning.model))
+                except WriteError:
+                    raise
+                except FlowflError as exc:  # NaN weights: no model file, the swarm's vote goes without it
+                    log.error("robot %d: final model not written: %s", rid, exc)
+        except WriteError as exc:  # a full disk: said, and the launcher counts the robot as failed
+            log.error("robot %d: %s", rid, exc)
+            return ExitCode.FAILED
+        except OSError as exc:  # agents/ could not be made
+            log.error("robot %d: cannot make %s: %s", rid, out / rundir.AGENTS, exc.strerror or exc)
+            return ExitCode.FAILED
     log.info("robot %d done: %d views, %d samples, dropped %s", rid, summary["views"], summary["samples"],
              summary["dropped"] or "nothing")
     return code

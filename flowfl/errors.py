@@ -61,3 +61,8 @@ class RunDirError(FlowflError):
         self.line = line
         where = "" if self.path is None else self.path if line is None else f"{self.path}:{line}"
         super().__init__(f"{where}: {message}" if where else message)
+
+
+class WriteError(RunDirError):
+    """A run-directory file could not be written (a full disk, a read-only directory); the message
+    names the file and says what to do. Unlike a malformed file, nothing is wrong with the data."""

@@ -41,5 +41,9 @@ def dumps(value: Any, indent: int | None = 1) -> str:
 def write(path: str | os.PathLike[str], value: Any, indent: int | None = 1) -> None:
     """Write `dumps(value)` and a newline to `path` atomically (write aside, then rename)."""
     tmp = Path(f"{os.fspath(path)}.tmp")
-    tmp.write_text(dumps(value, indent) + "\n", encoding="utf-8")
-    os.replace(tmp, path)
+    try:
+        tmp.write_text(dumps(value, indent) + "\n", encoding="utf-8")
+        os.replace(tmp, path)
+    except OSError:  # a full disk: no half-written file left beside `path`
+        tmp.unlink(missing_ok=True)
+        raise

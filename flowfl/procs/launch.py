@@ -43,7 +43,14 @@ from flowfl import jsonio, rundir
 from flowfl import log as flog
 from flowfl.analysis import vote
 from flowfl.config import Config
-from flowfl.errors import ConfigError, ExitCode, FlowflError, MessageError, TransportError
+from flowfl.errors import (
+    ConfigError,
+    ExitCode,
+    FlowflError,
+    MessageError,
+    TransportError,
+    WriteError,
+)
 from flowfl.wire import codec, keys
 from flowfl.wire.transport import free_port
 from world import faults
@@ -409,7 +416,8 @@ class Launch:
                             for e in planned],
                 "partition": {"at": self.cfg.faults.partition_at, "steps": self.cfg.faults.partition_steps},
                 "events": self.done, "exits": {str(r): c for r, c in sorted(self.robot_exits.items())}}
-        jsonio.write(self.out / FAULTS_JSON, data)
+        with rundir.whole_file(self.out / FAULTS_JSON) as tmp:
+            tmp.write_text(jsonio.dumps(data, 1) + "\n", encoding="utf-8")
 
     def write_processes(self) -> None:
         with self._tpl_lock:  # the template reader rewrites it on a restart
@@ -467,6 +475,15 @@ class Launch:
             progress.close()
         sweep.close()
         return world.poll() if world.poll() is not None else -1
+
+    def failed_at_end(self) -> list[str]:
+        """The robots (not restarted since) and the FL server that exited with `ExitCode.FAILED`:
+        one that could not write its end-of-run files (a full disk), or crashed."""
+        names = [f"robot {rid}" for rid, c in sorted(self.robot_exits.items()) if c == ExitCode.FAILED]
+        server = self.procs.get("server")
+        if server is not None and server.poll() == ExitCode.FAILED:
+            names.append("server")
+        return names
 
     def stop_all(self) -> int:
         """Stop the world, then the robots, then the template and router; return the world's code."""
@@ -599,6 +616,7 @@ def up(
     old = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
     code = ExitCode.FAILED
     world_code = None
+    unwritten = False
     try:
         log.info("run directory: %s", out)
         launch.start()
@@ -620,9 +638,13 @@ def up(
                 if rid not in launch.robot_exits:
                     _kill(pid, signal.SIGCONT)
             world_code = launch.stop_all()
-            launch.write_faults()
-            if cfg.learning.mode == "flowfl":  # in mode fl the server wrote it
-                vote.write_final_model(out, sorted(set(range(cfg.run.robots)) - set(launch.agents)))
+            try:
+                launch.write_faults()
+                if cfg.learning.mode == "flowfl":  # in mode fl the server wrote it
+                    vote.write_final_model(out, sorted(set(range(cfg.run.robots)) - set(launch.agents)))
+            except WriteError as exc:  # a full disk at the end: said, and the run fails
+                log.error("%s", exc)
+                unwritten = True
         finally:  # whatever failed above, the viewer's rerun child is stopped
             launch.close_viewer(stop, keep=sys.stdin.isatty())
             for s, h in old.items():
@@ -634,6 +656,13 @@ def up(
         log.error("the run stopped because its Zenoh router died (exit %d); what it recorded up to then is in %s",
                   ExitCode.ROUTER_LOST, out)
         return ExitCode.ROUTER_LOST
+    failed = launch.failed_at_end()
+    if failed or unwritten:
+        if failed:
+            log.error("%s failed (exit code %d): see %s", " and ".join(failed), ExitCode.FAILED,
+                      ", ".join(str(launch.logs / f"{name.replace(' ', '-')}.log") for name in failed))
+        log.error("the run's files are not all written; what was written is in %s", out)
+        return ExitCode.FAILED
     if code == ExitCode.OK and world_code == ExitCode.OK:
         log.info("run finished: %s", out)
         return ExitCode.OK

@@ -17,7 +17,7 @@ from agent import participant
 from agent.participant import Ending
 from flowfl import rundir
 from flowfl.config import Config
-from flowfl.errors import ExitCode, MessageError, TransportError
+from flowfl.errors import ExitCode, MessageError, TransportError, WriteError
 from flowfl.learning.entry_checks import run_limits
 from flowfl.learning.fl_server import FLServer
 from flowfl.learning.scheduling import member_timeout
@@ -123,8 +123,12 @@ def main(cfg: Config, out: Path, connect: str, credentials=None) -> int:
     except TransportError as exc:
         log.error("server: %s", exc)
         return ExitCode.BAD_INPUT
-    write_outputs(core, out, lc.hidden, lc.model, {"ended": ENDED[end.ending], "views": shell.views,
-                                                   "last_step": shell.last_step, "dropped": shell.drops.as_dict()})
+    try:
+        write_outputs(core, out, lc.hidden, lc.model, {"ended": ENDED[end.ending], "views": shell.views,
+                                                       "last_step": shell.last_step, "dropped": shell.drops.as_dict()})
+    except WriteError as exc:  # a full disk: said; the launcher's run fails with it
+        log.error("server: %s", exc)
+        return ExitCode.FAILED
     st = core.stats()
     log.info("server done: %d rounds, %d rejected updates", st.completed, st.rejected)
     return ExitCode.OK

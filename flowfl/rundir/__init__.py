@@ -29,7 +29,7 @@ decided by `flowfl.analysis.vote`; in mode fl the FL server writes it. Readers r
 
 from __future__ import annotations
 
-from flowfl.rundir.base import PathArg
+from flowfl.rundir.base import PathArg, whole_file
 from flowfl.rundir.context import ContextWriter, read_contexts, with_contexts
 from flowfl.rundir.csvfile import ROUND_COLUMNS, RoundsWriter, read_rounds
 from flowfl.rundir.dat import (
@@ -139,6 +139,7 @@ __all__ = [
     "write_eval",
     "write_model",
     "write_predictions",
+    "whole_file",
     "write_processes",
     "write_run_toml",
     "write_server",

@@ -1,4 +1,5 @@
-"""What the run directory's file families share: the path argument type and the buffered text writer.
+"""What the run directory's file families share: the path argument type, the buffered text writer
+and the whole-file writer (`whole_file`).
 
 The text files (`dat`: trajectories.dat, comm_graph.dat, poses.dat; `csvfile`: rounds.csv) are
 written through `TextWriter`, each with a 1 MiB buffer.
@@ -17,7 +18,7 @@ from typing import IO, Self
 
 import numpy as np
 
-from flowfl.errors import RunDirError
+from flowfl.errors import RunDirError, WriteError
 
 _BUFFER = 1 << 20
 
@@ -34,12 +35,11 @@ class TextWriter:
 
     @contextmanager
     def _writing(self) -> Iterator[None]:
-        """An OSError inside (a full disk) becomes a RunDirError naming this file."""
+        """An OSError inside (a full disk) becomes a WriteError naming this file."""
         try:
             yield
         except OSError as exc:
-            raise RunDirError(f"cannot write: {exc.strerror or exc}; is its disk full? Free space and run again "
-                              "(the file holds what was written before)", self.path) from exc
+            raise cannot_write(self.path, exc, "the file holds what was written before") from exc
 
     def _put(self, data: str | bytes) -> None:
         """Append `data` (a full buffer goes to the operating system here)."""
@@ -66,6 +66,29 @@ class TextWriter:
         tb: TracebackType | None,
     ) -> None:
         self.close()
+
+
+def cannot_write(path: PathArg, exc: OSError, kept: str) -> WriteError:
+    """The WriteError of `path` that `exc` (ENOSPC, EFBIG, EROFS, ...) could not write; `kept`
+    says what the file holds now."""
+    return WriteError(f"cannot write: {exc.strerror or exc}; is its disk full? Free space and run again ({kept})", path)
+
+
+@contextmanager
+def whole_file(path: PathArg) -> Iterator[Path]:
+    """Write `path` whole or not at all: yields a temporary path beside it to write, which then
+    replaces `path`. On an OSError (a full disk) the temporary file is removed, `path` keeps what
+    it held, and a WriteError names `path`."""
+    tmp = Path(f"{os.fspath(path)}.tmp")
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    except OSError as exc:
+        try:
+            tmp.unlink(missing_ok=True)
+        except OSError:
+            pass
+        raise cannot_write(path, exc, "it was not written; what it held before stands") from exc
 
 
 def read_binary_header(path: Path, fmt: str, what: str) -> tuple[dict, int]:

@@ -9,15 +9,13 @@ refuse NaN or infinite weights and, unless told not to, a size that does not fit
 from __future__ import annotations
 
 import dataclasses
-import os
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
 from flowfl.config import LEARNING_MODELS, is_plugin_path
 from flowfl.errors import ConfigError, RunDirError
-from flowfl.rundir.base import PathArg
+from flowfl.rundir.base import PathArg, whole_file
 
 
 @dataclass(frozen=True)
@@ -69,10 +67,9 @@ def _check_model(path: PathArg, m: ModelFile, shape: bool = True) -> None:
 def write_model(path: PathArg, m: ModelFile, *, check_shape: bool = True) -> None:
     """Write a model file (checked as `read_model` checks it), atomically."""
     _check_model(path, m, check_shape)
-    tmp = Path(f"{os.fspath(path)}.tmp.npz")
-    np.savez(tmp, weights=np.asarray(m.weights, dtype=np.float32), round=np.int64(m.round),
-             hidden=np.int64(m.hidden), model=np.str_(m.model))
-    os.replace(tmp, path)
+    with whole_file(path) as tmp, open(tmp, "wb") as f:
+        np.savez(f, weights=np.asarray(m.weights, dtype=np.float32), round=np.int64(m.round),
+                 hidden=np.int64(m.hidden), model=np.str_(m.model))
 
 
 def read_model(path: PathArg, *, check_shape: bool = True) -> ModelFile:

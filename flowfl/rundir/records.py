@@ -27,12 +27,14 @@ from typing import Any
 
 from flowfl import jsonio
 from flowfl.errors import RunDirError
-from flowfl.rundir.base import PathArg
+from flowfl.rundir.base import PathArg, whole_file
 
 
 def _write_json(path: PathArg, data: Any) -> None:
-    """Write `data` as indented strict JSON (NaN and infinities as null), atomically."""
-    jsonio.write(path, data)
+    """Write `data` as indented strict JSON (NaN and infinities as null), atomically; a WriteError
+    names a file the disk could not take."""
+    with whole_file(path) as tmp:
+        tmp.write_text(jsonio.dumps(data, 1) + "\n", encoding="utf-8")
 
 
 def _read_json_object(path: PathArg) -> dict[str, Any]:

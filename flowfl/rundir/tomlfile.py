@@ -3,17 +3,15 @@
 from __future__ import annotations
 
 import math
-import os
 import re
 import tomllib
 from collections.abc import Mapping
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from flowfl.errors import RunDirError
-from flowfl.rundir.base import PathArg
+from flowfl.rundir.base import PathArg, whole_file
 
 _BARE_KEY = re.compile(r"^[A-Za-z0-9_-]+$")
 _ESCAPES = {
@@ -88,9 +86,8 @@ def dumps_toml(mapping: Mapping[str, Any]) -> str:
 def write_run_toml(path: PathArg, mapping: Mapping[str, Any]) -> None:
     """Write the resolved configuration to `path`, atomically (write aside, then rename)."""
     text = dumps_toml(mapping)
-    tmp = Path(f"{os.fspath(path)}.tmp")
-    tmp.write_text(text, encoding="utf-8")
-    os.replace(tmp, path)
+    with whole_file(path) as tmp:
+        tmp.write_text(text, encoding="utf-8")
 
 
 def read_run_toml(path: PathArg) -> dict[str, Any]:

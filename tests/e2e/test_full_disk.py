@@ -35,3 +35,45 @@ def test_a_full_disk_stops_the_run_naming_the_file_and_the_robots_exit_cleanly(t
     assert not (out / rundir.WORLD_JSON).exists()
     last = int((out / rundir.POSES).read_text().splitlines()[-1].split()[0])
     assert last < 799, "the world went on writing after its disk filled"
+
+
+def test_a_full_disk_at_the_end_fails_the_run_naming_the_robot_and_its_file(tmp_path):
+    """The disk fills as robot 2 writes its summary at the run's end: robot 2 says which file and
+    exits 1, the other robots' files, the world's and the vote's are written, and `flowfl up`
+    fails naming robot 2 and its log (before: a traceback in robot-2.log and a run said finished)."""
+    cfg = write_config(tmp_path / "run.toml", small_learning_config("full-end"))
+    out = tmp_path / "out"
+    (out / rundir.AGENTS).mkdir(parents=True)
+    summary = out / rundir.agent_json(2)
+    os.symlink("/dev/full", f"{summary}.tmp")
+    run = start_run(cfg, out, "--steps", "600")
+    code = run.wait(timeout=180)
+    said = run.output()
+    logs = dump_logs(out)
+    assert code == 1, f"{said}\n{logs}"
+    robot_log = (out / "logs" / "robot-2.log").read_text()
+    assert f"robot 2: {summary}: cannot write: No space left on device" in robot_log, robot_log
+    assert "Traceback" not in said + logs, logs
+    assert re.search(r"ERROR .*robot 2 failed \(exit code 1\): see \S*logs/robot-2\.log", said), said
+    assert "the run's files are not all written" in said and "run finished" not in said, said
+    assert not summary.exists() and not os.path.lexists(f"{summary}.tmp")
+    assert all((out / rundir.agent_json(r)).exists() for r in (0, 1, 3, 4, 5))
+    assert (out / rundir.WORLD_JSON).exists() and (out / rundir.FINAL_MODEL).exists()
+
+
+def test_a_full_disk_under_the_fl_servers_files_fails_the_run_naming_them(tmp_path):
+    cfg = write_config(tmp_path / "run.toml", small_learning_config("full-server").replace(
+        'mode = "flowfl"', 'mode = "fl"'))
+    out = tmp_path / "out"
+    out.mkdir()
+    os.symlink("/dev/full", f"{out / rundir.SERVER_JSON}.tmp")
+    run = start_run(cfg, out, "--steps", "600")
+    code = run.wait(timeout=180)
+    said = run.output()
+    logs = dump_logs(out)
+    assert code == 1, f"{said}\n{logs}"
+    server_log = (out / "logs" / "server.log").read_text()
+    assert f"server: {out / rundir.SERVER_JSON}: cannot write: No space left on device" in server_log, server_log
+    assert "Traceback" not in said + logs, logs
+    assert re.search(r"ERROR .*server failed \(exit code 1\): see \S*logs/server\.log", said), said
+    assert all((out / rundir.agent_json(r)).exists() for r in range(6))

@@ -51,3 +51,37 @@ def test_the_background_writer_hands_its_error_to_the_worlds_thread():
         bg.write("1 2 3")
     with pytest.raises(RunDirError):
         bg.__exit__(None, None, None)
+
+
+def _full_beside(path) -> None:
+    """Make the temporary file a whole-file writer writes beside `path` a link to /dev/full."""
+    import os
+
+    os.symlink(FULL, f"{path}.tmp")
+
+
+#: A server.json's fields, as `rundir.write_server` checks them.
+SERVER = {name: kind() for name, kind in rundir.SERVER_FIELDS.items()}
+WHOLE = {
+    "agents/robot-N.json": lambda p: rundir.write_agent(p, rundir.AgentSummary(2, 10, 10, 3, {})),
+    "model.npz": lambda p: rundir.write_model(p, rundir.ModelFile(np.zeros(3, np.float32), 1, 16, "paper"),
+                                              check_shape=False),
+    "run.toml": lambda p: rundir.write_run_toml(p, {"run": {"name": "x"}}),
+    "server.json": lambda p: rundir.write_server(p, SERVER),
+}
+
+
+@pytest.mark.parametrize("name", sorted(WHOLE))
+def test_a_whole_file_on_a_full_disk_is_not_written_and_what_it_held_stands(tmp_path, name):
+    from flowfl.errors import WriteError
+
+    path = tmp_path / name.replace("/", "-")
+    path.write_bytes(b"held before")
+    _full_beside(path)
+    with pytest.raises(WriteError, match=rf"{path.name}: cannot write: No space left on device; is its disk full\? "
+                                         r"Free space and run again \(it was not written; what it held before stands\)"):
+        WHOLE[name](path)
+    assert path.read_bytes() == b"held before"
+    assert not (tmp_path / f"{path.name}.tmp").exists(), "the temporary file (here the link) is removed"
+    WHOLE[name](path)  # with room again, it is written whole
+    assert path.read_bytes() != b"held before"
