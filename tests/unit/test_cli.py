@@ -148,3 +148,13 @@ def test_the_log_level_is_handed_to_child_processes_through_the_environment(monk
     assert cli.build_parser().parse_args(["rounds", "x"]).log_level == "INFO"
     assert cli.main(["--log-level", "Debug", "rounds", str(tmp_path / "missing")]) == 2
     assert os.environ[cli.LOG_LEVEL_ENV] == "DEBUG"
+
+
+def test_the_ablation_rows_the_cli_offers_are_the_ablations():
+    """`flowfl ablate --row` lists its choices itself (the parser imports no numpy); they must be
+    `information.ROWS`, in its order."""
+    from flowfl.analysis import information
+
+    ablate = next(p for p in cli._subparsers(cli.build_parser()) if p.prog.endswith(" ablate"))
+    (row,) = [a for a in ablate._actions if "--row" in a.option_strings]
+    assert tuple(row.choices) == information.ROWS
