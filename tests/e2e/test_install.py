@@ -60,6 +60,7 @@ def test_the_wheel_ships_the_code_and_the_configs(installed: Path):
     shipped = {p.name for p in (installed / "flowfl" / "compose").glob("*.toml")}
     assert shipped == {p.name for p in (ROOT / "compose").glob("*.toml")}
     assert not (installed / "compose").exists()  # inside the package, not a top-level folder
+    assert not (installed / "tools").exists()  # run from the source tree, never installed
 
 
 def test_an_installed_flowfl_runs_the_smoke_run_from_anywhere(installed: Path, tmp_path: Path):
