@@ -1,12 +1,12 @@
-"""Print the cost per control step of `viz.log_world_step` + `viz.log_robot_step`, in us.
+"""Print the cost per control step of `arena.log_world_step` + `panels.log_robot_step`, in us.
 
     python -m tools.bench_viz [--steps N] [--batch B]
 
 The sink is a running server (`viewer.start_server(tmp, "save")`, the `rerun` CLI on
 loopback). One process logs the world step of K robots (all robots, radio links of a random
-geometric graph, trails every `viz.TRAIL_EVERY` steps) and the barrier panel of all K robots
+geometric graph, trails every `arena.TRAIL_EVERY` steps) and the barrier panel of all K robots
 (so the robot figure is K times one robot's cost). Modes: `direct` (one log call per entity per
-step) and `batch` (`viz.Batch`, one send_columns per entity every B steps; one Batch for the
+step) and `batch` (`stream.Batch`, one send_columns per entity every B steps; one Batch for the
 world and one per robot, as each process would hold). Robot stats change
 at ~1 step in 3 (samples), as in a run; `log_robot_step` sends only what changed.
 """
@@ -20,8 +20,8 @@ import time
 import numpy as np
 
 from flowfl.learning.scheduling import LearningStats
+from flowfl.viewer import arena, panels, stream
 from flowfl.viewer import serve as viewer
-from flowfl.viewer import viz
 
 STATES = ["IDLE", "BARRIER", "LEARNING", "SHARING"]
 
@@ -30,12 +30,12 @@ def bench(url: str, k: int, steps: int, batch: int | None) -> tuple[float, float
     """Return (world us/step, all robots us/step)."""
     rec = viewer.open_recording("flowfl_bench", viewer.new_recording_id(), url)
     # A world process and K robot processes each batch their own rows: one Batch each here.
-    world = viz.Batch(rec, batch) if batch else rec
-    robots = {r: viz.Batch(rec, batch) if batch else rec for r in range(k)}
+    world = stream.Batch(rec, batch) if batch else rec
+    robots = {r: stream.Batch(rec, batch) if batch else rec for r in range(k)}
     rng = np.random.default_rng(0)
     half = 2.0 if k <= 15 else 4.0
     poses = rng.uniform(-half, half, (k, 3))
-    trails = viz.Trails(k)
+    trails = arena.Trails(k)
     prev: dict[int, LearningStats] = {}
     t_world = t_robot = 0.0
     for step in range(steps):
@@ -46,14 +46,14 @@ def bench(url: str, k: int, steps: int, batch: int | None) -> tuple[float, float
         live = set(range(k))
         states = {r: STATES[(r + step // 50) % 4] for r in range(k)}
         t0 = time.perf_counter()
-        viz.log_world_step(world, step, poses, pairs, live, states, trails)
+        arena.log_world_step(world, step, poses, pairs, live, states, trails)
         t1 = time.perf_counter()
         for r in range(k):
             s = LearningStats(state=states[r], round=1 + step // 200, completed=step // 200,
                               samples=(step + r) // 3 % 20, quota=20, quorum=max(1, k // 2),
                               ready_seen=(step // 25) % (k // 2 + 1), rejected_updates=0, bytes_sent=0,
                               bytes_received=0)
-            prev[r] = viz.log_robot_step(robots[r], r, step, s, prev.get(r))
+            prev[r] = panels.log_robot_step(robots[r], r, step, s, prev.get(r))
         t2 = time.perf_counter()
         t_world += t1 - t0
         t_robot += t2 - t1
@@ -72,7 +72,7 @@ def bench(url: str, k: int, steps: int, batch: int | None) -> tuple[float, float
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=500)
-    ap.add_argument("--batch", type=int, default=viz.BATCH_STEPS)
+    ap.add_argument("--batch", type=int, default=stream.BATCH_STEPS)
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp, viewer.start_server(tmp, "save") as srv:
         print(f"sink: {srv.grpc_url} (rerun --serve-grpc --save), {args.steps} steps")

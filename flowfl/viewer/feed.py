@@ -3,7 +3,7 @@
 The world publishes one small `Frame` per step on `flowfl/<run>/world/frame` (DROP congestion
 control: a slow viewer never holds the world back) and does no Rerun work itself; this process
 logs the arena, the swarm, the radio links, each robot's learning-tier state, killed robots
-and the federated loss per round, through `flowfl.viewer.viz`. `flowfl up --viewer ...` starts it.
+and the federated loss per round, through `flowfl.viewer.arena` and `flowfl.viewer.panels`. `flowfl up --viewer ...` starts it.
 """
 
 from __future__ import annotations
@@ -18,8 +18,8 @@ from flowfl.config import Config
 from flowfl.errors import ExitCode, MessageError, TransportError
 from flowfl.learning.fedavg import federated_loss
 from flowfl.log import Drops
+from flowfl.viewer import arena, layout, panels, stream
 from flowfl.viewer import serve as viewer
-from flowfl.viewer import viz
 from flowfl.wire import codec, keys
 from flowfl.wire.messages import LEARNER, Frame, RoundRecord
 
@@ -32,8 +32,8 @@ class WorldFeed:
     def __init__(self, cfg: Config, rec) -> None:
         self.cfg = cfg
         self.k = cfg.run.robots
-        self.out = viz.Batch(rec, viz.BATCH_STEPS)
-        self.trails = viz.Trails(self.k)
+        self.out = stream.Batch(rec, stream.BATCH_STEPS)
+        self.trails = arena.Trails(self.k)
         self._arena_logged = False
         self._losses: dict[int, list[tuple[float, int]]] = defaultdict(list)
         self._reported: dict[int, set[int]] = defaultdict(set)
@@ -44,13 +44,13 @@ class WorldFeed:
         self.frames += 1
         if f.geometry is not None:
             if not self._arena_logged:
-                viz.log_arena(self.out, f.geometry, f.step)
+                arena.log_arena(self.out, f.geometry, f.step)
                 self._arena_logged = True
             else:
-                viz.log_items(self.out, f.step, f.geometry)
+                arena.log_items(self.out, f.step, f.geometry)
         if len(f.poses) == self.k:
             states = {r: s for r, s in enumerate(f.states) if s}
-            viz.log_world_step(self.out, f.step, f.poses, f.pairs, set(f.live), states or None, self.trails)
+            arena.log_world_step(self.out, f.step, f.poses, f.pairs, set(f.live), states or None, self.trails)
         for r in f.rounds:
             self._round(r, frozenset(f.live))
 
@@ -61,7 +61,7 @@ class WorldFeed:
         self._reported[r.round].add(r.robot)
         if r.round not in self._logged and live <= self._reported[r.round] and self._losses[r.round]:
             self._logged.add(r.round)
-            viz.log_federated_loss(self.out, r.round, federated_loss(self._losses[r.round]), step=r.step_done)
+            panels.log_federated_loss(self.out, r.round, federated_loss(self._losses[r.round]), step=r.step_done)
 
     def flush(self) -> None:
         self.out.flush()
@@ -78,7 +78,7 @@ def main(cfg: Config, connect: str, arena_size: float, credentials=None) -> int:
     size = arena_size
     forecasters = min(v.forecasters, cfg.run.robots) if cfg.learning.mode != "none" else 0
     rec = viewer.open_recording(v.app_id, v.recording_id, v.grpc_url,
-                                blueprint=viz.blueprint(size, cfg.run.robots, forecasters or None))
+                                blueprint=layout.blueprint(size, cfg.run.robots, forecasters or None))
     feed = WorldFeed(cfg, rec)
     drops = Drops(log)
     frames: queue.Queue = queue.Queue(maxsize=10_000)

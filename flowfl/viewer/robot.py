@@ -1,12 +1,12 @@
 """What a robot process shows in the Rerun viewer: its barrier panel, its rounds, forecasts, faults.
 
-Faults: a counter series per robot (`viz.log_robot_faults`): the updates and stigmergy entries
+Faults: a counter series per robot (`panels.log_robot_faults`): the updates and stigmergy entries
 its replica refused (forged or absurd), the learners it dropped after the member timeout, and its
 rejoins; logged at the first step and whenever one of them moves. Suspects
 (`flowfl.learning.reputation`): when the robots this robot suspects change, a line in its events
 and `robots/J/suspected_by/THIS` (1 or 0) under every robot J it starts or stops suspecting.
 
-A thin shell over `flowfl.viewer.viz`: it owns the robot's recording stream and decides what to log;
+A thin shell over `flowfl.viewer.panels` and `flowfl.viewer.forecasts`: it owns the robot's recording stream and decides what to log;
 the learning tier never sees Rerun.
 
 Forecasts: the selected robots are the forecasters, robots 0..N-1 of `[viewer] forecasters`
@@ -25,8 +25,8 @@ import logging
 import numpy as np
 
 from flowfl.config import Config
+from flowfl.viewer import forecasts, panels, stream
 from flowfl.viewer import serve as viewer
-from flowfl.viewer import viz
 from flowfl.wire.messages import LEARNER, SAMPLE_LENGTH, RoundRecord, Sample
 
 log = logging.getLogger("flowfl.viewer.robot")
@@ -45,7 +45,7 @@ class RobotView:
         self.cfg = cfg
         self.url = v.grpc_url
         self.rec = viewer.open_recording(v.app_id, v.recording_id, v.grpc_url)
-        self.out = viz.Batch(self.rec, 50)
+        self.out = stream.Batch(self.rec, 50)
         self._prev = None
         self._samples_seen = 0
         self._predictor = None
@@ -60,14 +60,14 @@ class RobotView:
         stats = learning.stats()
         faults = (stats.rejected_updates, stats.dropped, getattr(learning, "rejoins", 0))
         if faults != self._faults:  # refused entries, dropped learners, rejoins: logged when one moves
-            viz.log_robot_faults(self.out, self.rid, step, *faults)
+            panels.log_robot_faults(self.out, self.rid, step, *faults)
             self._faults = faults
         if stats.suspects != self._suspects:  # reputation: the robots it suspects, when that changes
-            viz.log_suspects(self.out, self.rid, step, stats.suspects, self._suspects)
+            panels.log_suspects(self.out, self.rid, step, stats.suspects, self._suspects)
             self._suspects = stats.suspects
-        self._prev = viz.log_robot_step(self.out, self.rid, step, stats, self._prev)
+        self._prev = panels.log_robot_step(self.out, self.rid, step, stats, self._prev)
         for r in records:
-            viz.log_round(self.out, self.rid, r.round, r.val_loss, r.role == LEARNER, step=r.step_done)
+            panels.log_round(self.out, self.rid, r.round, r.val_loss, r.role == LEARNER, step=r.step_done)
         if not self.forecasting:
             return
         every = self.cfg.viewer.forecast_every
@@ -77,7 +77,7 @@ class RobotView:
                 self._forecast(step, s, learning.global_weights)
         # After the new forecasts: one replaced at this very step is not cleared at the same step.
         for nb in [nb for nb, t in self._in_arena.items() if step - t >= FORECAST_TTL]:
-            viz.clear_arena_forecast(self.out, self.rid, nb, step)
+            forecasts.clear_arena_forecast(self.out, self.rid, nb, step)
             del self._in_arena[nb]
 
     def _forecast(self, step: int, s: Sample, weights: np.ndarray) -> None:
@@ -93,9 +93,9 @@ class RobotView:
             return  # the context model forecasts from the sample's context: none, no forecast
         x = observed[None] if width == 2 else model.windows([s], width=width)[0]
         pred = self._predictor.predict(weights, x)[0]
-        viz.log_prediction(self.out, self.rid, s.neighbour, step, observed, pred, truth)
+        forecasts.log_prediction(self.out, self.rid, s.neighbour, step, observed, pred, truth)
         if s.origin is not None:
-            viz.log_arena_forecast(self.out, self.rid, s.neighbour, step, s.origin, observed, pred, truth,
+            forecasts.log_arena_forecast(self.out, self.rid, s.neighbour, step, s.origin, observed, pred, truth,
                                    since=xy[model.OBSERVED + model.PREDICTED :])
             self._in_arena[s.neighbour] = step
 

@@ -19,9 +19,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from flowfl.viewer import arena, palette, stream
 from flowfl.viewer import serve as viewer
-from flowfl.viewer import viz
-from flowfl.viewer.viz import entities
+from flowfl.viewer.entities import entities
 
 ROOT = Path(__file__).resolve().parents[2]
 APP = "flowfl_test_viz"
@@ -29,16 +29,16 @@ APP = "flowfl_test_viz"
 WORLD = textwrap.dedent("""
     import sys
     import numpy as np
-    from flowfl.viewer import serve as viewer, viz
+    from flowfl.viewer import arena, layout, serve as viewer, stream
     from world.sim import Sim
 
     url, rid = sys.argv[1], sys.argv[2]
     sim = Sim("avoidance", 4, seed=0)
     geometry = sim.geometry()
-    rec = viewer.open_recording("{app}", rid, url, blueprint=viz.blueprint(geometry["size"], 4))
-    batch = viz.Batch(rec, steps=7)
-    viz.log_arena(batch, geometry)
-    trails = viz.Trails(4, length=50, every=5)
+    rec = viewer.open_recording("{app}", rid, url, blueprint=layout.blueprint(geometry["size"], 4))
+    batch = stream.Batch(rec, steps=7)
+    arena.log_arena(batch, geometry)
+    trails = arena.Trails(4, length=50, every=5)
     rng = np.random.default_rng(0)
     poses = rng.uniform(-1.5, 1.5, (4, 3))
     names = ["IDLE", "BARRIER", "LEARNING", "SHARING"]
@@ -47,7 +47,7 @@ WORLD = textwrap.dedent("""
         live = {{0, 1, 2}} if step >= 10 else {{0, 1, 2, 3}}
         states = {{r: names[(r + step // 5) % 4] for r in range(4)}}
         pairs = [(0, 1), (1, 0), (1, 2), (2, 1), (0, 2)]
-        viz.log_world_step(batch, step, poses, pairs, live, states, trails)
+        arena.log_world_step(batch, step, poses, pairs, live, states, trails)
     batch.flush()
     viewer.close_recording(rec, url)
 """).format(app=APP)
@@ -55,12 +55,12 @@ WORLD = textwrap.dedent("""
 ROBOT = textwrap.dedent("""
     import sys
     import numpy as np
-    from flowfl.viewer import serve as viewer, viz
+    from flowfl.viewer import forecasts, panels, serve as viewer, stream
     from flowfl.learning.scheduling import LearningStats
 
     url, rid = sys.argv[1], sys.argv[2]
     rec = viewer.open_recording("{app}", rid, url)
-    batch = viz.Batch(rec, steps=10)
+    batch = stream.Batch(rec, steps=10)
     names = ["IDLE", "BARRIER", "LEARNING", "SHARING"]
     prev = {{}}
     for step in range(20):
@@ -68,18 +68,18 @@ ROBOT = textwrap.dedent("""
             s = LearningStats(state=names[(r + step // 5) % 4], round=1 + step // 10, completed=step // 10,
                               samples=step % 10 + r, quota=8, quorum=3, ready_seen=min(3, step // 4),
                               rejected_updates=0, bytes_sent=0, bytes_received=0)
-            prev[r] = viz.log_robot_step(batch, r, step, s, prev.get(r))
+            prev[r] = panels.log_robot_step(batch, r, step, s, prev.get(r))
     for rnd in (1, 2):
         for r in range(4):
-            viz.log_round(batch, r, rnd, 1.0 / (rnd + r), learner=r != 3, step=10 * rnd)
-        viz.log_federated_loss(batch, rnd, 0.5 / rnd, step=10 * rnd)
+            panels.log_round(batch, r, rnd, 1.0 / (rnd + r), learner=r != 3, step=10 * rnd)
+        panels.log_federated_loss(batch, rnd, 0.5 / rnd, step=10 * rnd)
     t = np.linspace(0, 1, 80)[:, None]
     xy = np.hstack([t, 0.3 * np.sin(3 * t)])
-    viz.log_prediction(batch, 0, 1, 19, xy[:32], xy[32:] + 0.02, xy[32:])
-    viz.log_arena_forecast(batch, 0, 1, 19, (0.5, -0.5, np.pi / 2), xy[:32], xy[32:] + 0.02, xy[32:],
+    forecasts.log_prediction(batch, 0, 1, 19, xy[:32], xy[32:] + 0.02, xy[32:])
+    forecasts.log_arena_forecast(batch, 0, 1, 19, (0.5, -0.5, np.pi / 2), xy[:32], xy[32:] + 0.02, xy[32:],
                            since=np.array([[1.1, 0.0], [1.2, 0.1]]))
-    viz.log_arena_forecast(batch, 0, 2, 5, (0.0, 0.0, 0.0), xy[:32], xy[32:], xy[32:])
-    viz.clear_arena_forecast(batch, 0, 2, 15)
+    forecasts.log_arena_forecast(batch, 0, 2, 5, (0.0, 0.0, 0.0), xy[:32], xy[32:], xy[32:])
+    forecasts.clear_arena_forecast(batch, 0, 2, 15)
     batch.flush()
     viewer.close_recording(rec, url)
 """).format(app=APP)
@@ -146,11 +146,11 @@ def test_timelines_and_rows(saved: tuple[Path, str]) -> None:
         timelines.setdefault(p, set()).update(c.timeline_names)
     assert rows[entities.ROBOTS] == 20 and rows[entities.LINKS] == 20 and rows[entities.KILLED] == 20
     assert rows[entities.TRAILS] == 4  # steps 0, 5, 10, 15
-    assert viz.STEP in timelines[entities.ROBOTS]
-    assert viz.STEP in timelines[entities.barrier(0)]
-    assert {viz.STEP, viz.ROUND} <= timelines[entities.val_loss(0)]
+    assert stream.STEP in timelines[entities.ROBOTS]
+    assert stream.STEP in timelines[entities.barrier(0)]
+    assert {stream.STEP, stream.ROUND} <= timelines[entities.val_loss(0)]
     assert rows[entities.val_loss(0)] == 2
-    assert viz.ROUND in timelines[entities.FEDERATED_LOSS]
+    assert stream.ROUND in timelines[entities.FEDERATED_LOSS]
     assert {entities.WALLS, entities.ARENA, entities.barrier(0)} <= static  # walls, flip, series names
     # Only changes are logged: robot 0's state changes at steps 0, 5, 10, 15.
     assert rows[entities.state(0)] == 4 and rows[entities.events(0)] == 4
@@ -179,7 +179,7 @@ def _column(store, path: str, suffix: str) -> list[tuple[int, object]]:
         names = [n for n in batch.schema.names if n.endswith(suffix)]
         if not names:
             continue
-        steps = batch.column(viz.STEP).to_pylist()
+        steps = batch.column(stream.STEP).to_pylist()
         out += list(zip(steps, batch.column(names[0]).to_pylist(), strict=True))
     return sorted(out, key=lambda r: r[0])
 
@@ -201,7 +201,7 @@ def test_the_arena_forecast_is_in_arena_coordinates(saved: tuple[Path, str]) -> 
     np.testing.assert_allclose(tru, arena[31:], atol=1e-6)
     np.testing.assert_allclose(since, [arena[-1], [0.5, 0.6], [0.4, 0.7]], atol=1e-6)
     (_, colors), = _column(store, entities.arena_forecast(0, 1, "paths"), "colors")
-    assert colors == [viz.OBSERVED_COLOR, viz.TRUTH_COLOR, viz.SINCE_COLOR, viz.PREDICTED_COLOR]
+    assert colors == [palette.OBSERVED_COLOR, palette.TRUTH_COLOR, palette.SINCE_COLOR, palette.PREDICTED_COLOR]
     (_, points), = _column(store, entities.arena_forecast(0, 1, "points"), "positions")
     np.testing.assert_allclose(np.array(points), [arena[0], pred[-1], arena[-1]], atol=1e-6)
     (_, labels), = _column(store, entities.arena_forecast(0, 1, "points"), "labels")
@@ -226,7 +226,7 @@ def test_a_dead_server_costs_no_seconds(tmp_path: Path) -> None:
     url = viewer.grpc_url_for(port)
     t0 = time.monotonic()
     rec = viewer.open_recording(APP, viewer.new_recording_id(), url)
-    viz.log_world_step(rec, 0, np.zeros((3, 3)), [(0, 1)], {0, 1, 2})
+    arena.log_world_step(rec, 0, np.zeros((3, 3)), [(0, 1)], {0, 1, 2})
     viewer.close_recording(rec, url)
     assert not rec.is_enabled()
     assert time.monotonic() - t0 < 3.0  # connect_grpc + disconnect to a dead server: ~10 s
@@ -237,11 +237,11 @@ def test_the_server_gone_mid_run_costs_no_seconds(tmp_path: Path) -> None:
         warnings.simplefilter("ignore")
         srv = viewer.start_server(tmp_path, "web")
     rec = viewer.open_recording(APP, viewer.new_recording_id(), srv.grpc_url)
-    viz.log_world_step(rec, 0, np.zeros((3, 3)), [(0, 1)], {0, 1, 2})
+    arena.log_world_step(rec, 0, np.zeros((3, 3)), [(0, 1)], {0, 1, 2})
     rec.flush(timeout_sec=2)
     srv.close()
     t0 = time.monotonic()
     for step in range(1, 50):
-        viz.log_world_step(rec, step, np.zeros((3, 3)), [(0, 1)], {0, 1, 2})
+        arena.log_world_step(rec, step, np.zeros((3, 3)), [(0, 1)], {0, 1, 2})
     viewer.close_recording(rec, srv.grpc_url)
     assert time.monotonic() - t0 < 3.0

@@ -1,7 +1,7 @@
 """What a forecasting robot draws in the arena (flowfl/viewer/robot.py): which samples it forecasts,
 where (the sample's origin), and when a forecast leaves the arena.
 
-Rerun is not involved: the stream is a disabled one and viz's log calls are recorded.
+Rerun is not involved: the stream is a disabled one and the drawing modules' log calls are recorded.
 """
 
 from __future__ import annotations
@@ -33,12 +33,12 @@ class FakeLearning:
 def calls(monkeypatch):
     seen: list[tuple] = []
     monkeypatch.setattr(viewing.viewer, "open_recording", lambda *a, **k: rr.RecordingStream("t", default_enabled=False))
-    monkeypatch.setattr(viewing.viz, "log_arena_forecast",
+    monkeypatch.setattr(viewing.forecasts, "log_arena_forecast",
                         lambda _rec, robot, nb, step, origin, *paths, since: seen.append(
                             ("arena", robot, nb, step, origin, len(since))))
-    monkeypatch.setattr(viewing.viz, "clear_arena_forecast",
+    monkeypatch.setattr(viewing.forecasts, "clear_arena_forecast",
                         lambda _rec, robot, nb, step: seen.append(("clear", robot, nb, step)))
-    monkeypatch.setattr(viewing.viz, "log_prediction",
+    monkeypatch.setattr(viewing.forecasts, "log_prediction",
                         lambda _rec, robot, nb, step, *paths: seen.append(("frame", robot, nb, step)))
     return seen
 
@@ -105,7 +105,7 @@ class CountingLearning:
 
 def test_fault_counters_are_logged_at_the_first_step_and_when_one_moves(calls, monkeypatch):
     logged: list[tuple] = []
-    monkeypatch.setattr(viewing.viz, "log_robot_faults", lambda _rec, robot, step, *c: logged.append((robot, step, *c)))
+    monkeypatch.setattr(viewing.panels, "log_robot_faults", lambda _rec, robot, step, *c: logged.append((robot, step, *c)))
     v = view(rid=5)
     learning = CountingLearning(model.initial_weights(0))
     for step in range(6):
@@ -127,7 +127,7 @@ class SuspectingLearning(CountingLearning):
 
 def test_suspects_are_logged_when_they_change(calls, monkeypatch):
     logged: list[tuple] = []
-    monkeypatch.setattr(viewing.viz, "log_suspects",
+    monkeypatch.setattr(viewing.panels, "log_suspects",
                         lambda _rec, robot, step, now, before: logged.append((robot, step, now, before)))
     v = view(rid=1)
     learning = SuspectingLearning(model.initial_weights(0))
@@ -142,8 +142,8 @@ def test_suspects_are_logged_when_they_change(calls, monkeypatch):
 
 def test_log_suspects_marks_each_robot_it_starts_or_stops_suspecting(monkeypatch):
     put: list[tuple] = []
-    monkeypatch.setattr(viewing.viz, "_put", lambda _rec, entity, kind, times, **kw: put.append((entity, kw)))
-    viewing.viz.log_suspects(None, 1, 7, (3, 4), (4, 5))
+    monkeypatch.setattr(viewing.panels, "put", lambda _rec, entity, kind, times, **kw: put.append((entity, kw)))
+    viewing.panels.log_suspects(None, 1, 7, (3, 4), (4, 5))
     marks = {e: float(kw["scalars"][0]) for e, kw in put if "suspected_by" in e}
     assert marks == {"robots/3/suspected_by/1": 1.0, "robots/5/suspected_by/1": 0.0}
     text = [kw["text"][0] for e, kw in put if e == "robots/1/events"]
@@ -156,7 +156,7 @@ def test_a_context_model_forecasts_from_the_samples_context(calls, monkeypatch) 
     from flowfl.wire.context import CONTEXT_DTYPE, CONTEXT_FEATURES, CONTEXT_STEPS
 
     predicted = []
-    monkeypatch.setattr(viewing.viz, "log_prediction",
+    monkeypatch.setattr(viewing.forecasts, "log_prediction",
                         lambda _rec, robot, nb, step, observed, pred, truth: predicted.append(pred))
     cfg = Config().replace("learning", mode="flowfl", model="context").replace(
         "viewer", mode="save", forecasters=1, forecast_every=1).replace("run", record_context=True)
