@@ -17,8 +17,9 @@ flowfl.procs.credentials). Every process opens its session with its own role's c
 Faults: the launcher applies the `[faults]` schedule (world.faults) as the world's status
 reaches each step, executes the requests `flowfl kill` leaves in RUN_DIR/control/ (restart a
 robot after it exited, wake a frozen one), reports every robot that exited with its code, and
-writes what it did to RUN_DIR/faults.json. A restarted robot is forked from the template like
-the others (same id, a new process).
+writes what it did to RUN_DIR/faults.json (flowfl.procs.fault_control). A restarted robot is
+forked from the template like the others (same id, a new process). The live line is
+flowfl.procs.progress's, the viewer flowfl.procs.viewer_child's.
 
 Exit codes of `flowfl up`: 0 the run finished; 1 the world failed; 2 bad configuration or the
 run could not start; 3 the Zenoh router died mid-run; 130 stopped by Ctrl-C (or SIGTERM).
@@ -39,8 +40,7 @@ import time
 from datetime import datetime
 from pathlib import Path
 
-from flowfl import jsonio, rundir
-from flowfl import log as flog
+from flowfl import rundir
 from flowfl.analysis import vote
 from flowfl.config import Config
 from flowfl.errors import (
@@ -51,16 +51,17 @@ from flowfl.errors import (
     TransportError,
     WriteError,
 )
+from flowfl.procs import fault_control, viewer_child
+from flowfl.procs.pids import pid_alive, signal_pid
+from flowfl.procs.progress import Progress
 from flowfl.wire import codec, keys
 from flowfl.wire.transport import free_port
-from world import faults
 
 log = logging.getLogger("flowfl.launch")
 
 STOP_GRACE_S = 15.0
-#: Where `flowfl kill` leaves requests for the launcher (one JSON file each).
-CONTROL_DIR = "control"
-FAULTS_JSON = "faults.json"
+#: `flowfl kill`, where flowfl/cli.py looks for it (it lives in flowfl.procs.fault_control).
+cmd_kill = fault_control.cmd_kill
 
 
 def resolve_endpoint(listen: str) -> str:
@@ -98,52 +99,6 @@ def _cli(*args: str, log_level: str = "INFO") -> list[str]:
     return [sys.executable, "-m", "flowfl.cli", "--log-level", log_level, *args]
 
 
-class Progress:
-    """The live line: step, simulated time, speed, live robots, samples, rounds, ETA.
-
-    On a terminal it is rewritten in place and fitted to the terminal's width (`format`); elsewhere
-    a whole line is written every 10 s.
-    """
-
-    def __init__(self, stream=None) -> None:
-        self.stream = stream or sys.stderr
-        self.tty = self.stream.isatty()
-        self.last: dict = {}
-        self._last_plain = 0.0
-
-    def update(self, st: dict) -> None:
-        self.last = st
-        if self.tty:
-            flog.show_status(self.stream, self.format(st, flog.status_width(self.stream)))
-        elif time.monotonic() - self._last_plain > 10 or st.get("final"):
-            self._last_plain = time.monotonic()
-            self.stream.write(self.format(st) + "\n")
-            self.stream.flush()
-
-    @staticmethod
-    def fields(st: dict) -> list[flog.Field]:
-        """The line's fields in their order, ranked: a narrow terminal drops the sim time first,
-        then the speed, the samples, the rounds, the robots and the ETA; the step stays."""
-        step, steps, rate = st.get("step", 0), st.get("steps", 0), st.get("steps_per_s", 0.0)
-        eta = (steps - step) / rate if rate > 0 else float("nan")
-        eta_s = time.strftime("%H:%M:%S", time.gmtime(eta)) if eta == eta else "--:--:--"
-        robots = f"robots {st.get('live', 0)}/{st.get('k', 0)}" + (
-            f" ({st['suspended']} suspended)" if st.get("suspended") else "")
-        return [(f"step {step}/{steps}", 0), (f"sim {st.get('sim_time', 0.0):.1f} s", 7),
-                (f"{rate / 10:.1f}x real time", 5), (f"({rate:.0f} steps/s)", 6), (robots, 2),
-                (f"samples {st.get('samples', 0)}", 4),
-                (f"rounds {st['rounds']}" if "rounds" in st else "", 3), (f"ETA {eta_s}", 1)]
-
-    @staticmethod
-    def format(st: dict, width: int | None = None) -> str:
-        """The line of status `st`, at most `width` columns (None: all of it)."""
-        return flog.fit_fields(Progress.fields(st), width)
-
-    def close(self) -> None:
-        if self.tty:
-            flog.end_status(self.stream)
-
-
 class Launch:
     """The processes of one run and their orderly stop. Each process logs at `log_level` (robots
     at the level of the template they are forked from)."""
@@ -166,17 +121,12 @@ class Launch:
         self.viewer = None
         self.tpl: subprocess.Popen | None = None
         self._tpl_lock = threading.Lock()
-        self._faults_lock = threading.Lock()
         self.step = 0
         self.router_died = False
         self.template_died = False
         """The robot template exited before forking every local robot (`_read_template`)."""
         self._stopping = False
-        self.plan = faults.schedule(cfg.faults, cfg.run.robots, cfg.run.steps, cfg.run.seed)
-        self.plan = [e for e in self.plan if e.robot in self.agents]  # only robots started here
-        self._timers: list[tuple[float, str, int]] = []  # (wall time due, "restart" | "cont", robot)
-        self._wake_at: list[tuple[int, int]] = []  # (world step due, robot): freezes of freeze_for_steps
-        self._restart_on_exit: dict[int, float] = {}  # robot -> seconds after its exit
+        self.injector = fault_control.Injector.of_run(cfg, self.agents, out, self._signal_robot, self.restart)
         self._exited_at: dict[int, float] = {}
         self.done: list[dict] = []  # every fault action taken and every robot exit, in order
         self._t0 = time.monotonic()
@@ -248,50 +198,12 @@ class Launch:
         return load_credentials(self.access.file(role))
 
     def _start_viewer(self) -> None:
-        """Start the run's Rerun server (or, mode connect, find the user's viewer); every process
-        logs into one recording on it. A connect URL where nothing answers: one warning, no viewer
-        (`[viewer] grpc_url` stays empty, so no process logs)."""
-        from flowfl.viewer import serve as viewer
-
-        v = self.cfg.viewer
-        if v.mode == "connect":
-            self.viewer = viewer.connect(self.out, v.connect_url)
-            if self.viewer is None:
-                return
-        else:
-            save = Path(v.save_path).resolve() if v.mode == "save" and v.save_path else None
-            self.viewer = viewer.start_server(self.out, v.mode, grpc_port=v.grpc_port or None,
-                                              web_port=v.web_port or None, bind=v.bind, save_path=save)
-            if save is not None:  # run.toml names the file wherever `flowfl up` ran
-                self.cfg = self.cfg.replace("viewer", save_path=str(save))
-        self.env = dict(self.viewer.env)
-        self.cfg = self.cfg.replace("viewer", grpc_url=self.viewer.grpc_url,
-                                    recording_id=viewer.new_recording_id())
-        if self.viewer.url:
-            log.info("viewer: open %s", self.viewer.url)
-        elif self.viewer.rrd_path is not None:
-            log.info("viewer: recording to %s (open it later with: flowfl view %s)",
-                     self.viewer.rrd_path, self._view_target())
-
-    def close_viewer(self, stop: threading.Event, keep: bool) -> None:
-        """Stop the viewer; with `keep` (web mode, a terminal) serve on until Ctrl-C first."""
-        if self.viewer is None:
-            return
-        if keep and self.viewer.url and not stop.is_set():
-            log.info("run over; the viewer stays up at %s until Ctrl-C", self.viewer.url)
-            while not stop.wait(0.5) and self.viewer.alive():
-                pass
-        self.viewer.close()
-        if self.viewer.rrd_path is not None and self.viewer.mode == "save":
-            log.info("recording saved: %s (open it with: flowfl view %s)", self.viewer.rrd_path,
-                     self._view_target())
-
-    def _view_target(self) -> Path:
-        """What `flowfl view` opens this run's recording from: the run directory, or the .rrd saved elsewhere."""
-        from flowfl.viewer import serve as viewer
-
-        rrd = self.viewer.rrd_path if self.viewer is not None else None
-        return self.out if rrd is None or rrd == self.out / viewer.RRD else rrd
+        """Start the run's viewer (`viewer_child.start`): its environment goes to every process, and
+        run.toml names its recording."""
+        self.viewer = viewer_child.start(self.cfg, self.out)
+        if self.viewer is not None:
+            self.env = dict(self.viewer.env)
+            self.cfg = viewer_child.recording_config(self.cfg, self.viewer)
 
     def _read_template(self, tpl: subprocess.Popen) -> None:
         for line in tpl.stdout:
@@ -349,75 +261,18 @@ class Launch:
         if pid is None or rid in self.robot_exits:
             log.warning("fault %s: robot %d is not running here", why, rid)
             return False
-        _kill(pid, sig)
+        signal_pid(pid, sig)
         log.warning("fault: %s robot %d (pid %d, %s) at step ~%d", why, rid, pid, sig.name, self.step)
         self._record(why, rid, pid=pid, signal=sig.name)
         return True
 
     def apply_faults(self) -> None:
         """Apply the planned faults due at the world's current step, the due timers and the requests."""
-        with self._faults_lock:  # called by the watch loop and by the status handler
-            self._apply_faults()
-
-    def _apply_faults(self) -> None:
-        now = time.monotonic()
-        while self.plan and self.plan[0].step <= self.step:
-            e = self.plan.pop(0)
-            if e.action == faults.KILL:
-                if self._signal_robot(e.robot, signal.SIGKILL, "kill") and e.seconds >= 0:
-                    self._restart_on_exit[e.robot] = e.seconds
-            elif self._signal_robot(e.robot, signal.SIGSTOP, "freeze"):
-                if e.wake_step >= 0:
-                    self._wake_at.append((e.wake_step, e.robot))
-                else:
-                    self._timers.append((now + e.seconds, "cont", e.robot))
-        for step, rid in [w for w in self._wake_at if w[0] <= self.step]:
-            self._wake_at.remove((step, rid))
-            self._signal_robot(rid, signal.SIGCONT, "wake")
-        self._read_requests()
-        for rid, after in list(self._restart_on_exit.items()):
-            if rid in self._exited_at and rid in self.robot_exits:
-                del self._restart_on_exit[rid]
-                self._timers.append((self._exited_at[rid] + after, "restart", rid))
-        due = [t for t in self._timers if t[0] <= now]
-        self._timers = [t for t in self._timers if t[0] > now]
-        for _t, what, rid in due:
-            if what == "cont":
-                self._signal_robot(rid, signal.SIGCONT, "wake")
-            else:
-                self.restart(rid)
-
-    def _read_requests(self) -> None:
-        """Take the requests `flowfl kill` wrote into RUN_DIR/control/ (bad ones are logged and removed)."""
-        folder = self.out / CONTROL_DIR
-        if not folder.is_dir():
-            return
-        for path in sorted(folder.glob("*.json")):
-            try:
-                req = json.loads(path.read_text())
-                what, rid, after = req["action"], int(req["robot"]), float(req.get("after_s", 0.0))
-                if what not in ("restart", "cont") or not 0 <= rid < self.cfg.run.robots:
-                    raise ValueError(f"unknown action {what!r} or robot {rid}")
-            except (OSError, ValueError, KeyError, TypeError) as exc:
-                log.error("control request %s is malformed (%s): ignored", path, exc)
-                path.unlink(missing_ok=True)
-                continue
-            path.unlink(missing_ok=True)
-            log.info("request: %s robot %d after %.1f s", what, rid, after)
-            if what == "restart":
-                self._restart_on_exit[rid] = after
-            else:
-                self._timers.append((time.monotonic() + after, "cont", rid))
+        self.injector.apply(self.step, self.robot_exits, self._exited_at)
 
     def write_faults(self) -> None:
         """Write RUN_DIR/faults.json: the planned faults and what was done (kills, freezes, exits, restarts)."""
-        planned = faults.schedule(self.cfg.faults, self.cfg.run.robots, self.cfg.run.steps, self.cfg.run.seed)
-        data = {"planned": [{"step": e.step, "action": e.action, "robot": e.robot, "seconds": e.seconds}
-                            for e in planned],
-                "partition": {"at": self.cfg.faults.partition_at, "steps": self.cfg.faults.partition_steps},
-                "events": self.done, "exits": {str(r): c for r, c in sorted(self.robot_exits.items())}}
-        with rundir.whole_file(self.out / FAULTS_JSON) as tmp:
-            tmp.write_text(jsonio.dumps(data, 1) + "\n", encoding="utf-8")
+        fault_control.write_faults(self.out, self.cfg, self.done, self.robot_exits)
 
     def write_processes(self) -> None:
         with self._tpl_lock:  # the template reader rewrites it on a restart
@@ -449,7 +304,7 @@ class Launch:
                 return
             if isinstance(st.get("step"), int):
                 self.step = st["step"]
-                if self.plan and self.plan[0].step <= self.step:
+                if self.injector.due(self.step):
                     self.apply_faults()  # at once: the world steps on meanwhile
             if progress:
                 progress.update(st)
@@ -496,13 +351,13 @@ class Launch:
         code = _wait(world) if world else 0
         t_end = time.monotonic() + STOP_GRACE_S
         while time.monotonic() < t_end and any(
-            _pid_alive(pid) for rid, pid in self.robot_pids.items() if rid not in self.robot_exits
+            pid_alive(pid) for rid, pid in self.robot_pids.items() if rid not in self.robot_exits
         ):
             time.sleep(0.1)
         for rid, pid in self.robot_pids.items():
-            if rid not in self.robot_exits and _pid_alive(pid):
+            if rid not in self.robot_exits and pid_alive(pid):
                 log.warning("robot %d (pid %d) did not stop: killing it", rid, pid)
-                _kill(pid, signal.SIGTERM)
+                signal_pid(pid, signal.SIGTERM)
         tpl = self.procs.get("template")
         if tpl:
             try:
@@ -525,28 +380,6 @@ class Launch:
         return code if code is not None else -1
 
 
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    # A zombie child of the template counts as gone.
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
-    except OSError:
-        return False
-
-
-def _kill(pid: int, sig: int) -> None:
-    try:
-        os.kill(pid, sig)
-    except ProcessLookupError:
-        pass
-
-
 def _wait(proc: subprocess.Popen, timeout_s: float = STOP_GRACE_S, quiet: bool = False) -> int | None:
     try:
         return proc.wait(timeout_s)
@@ -556,45 +389,6 @@ def _wait(proc: subprocess.Popen, timeout_s: float = STOP_GRACE_S, quiet: bool =
         log.warning("pid %d did not stop within %.0f s: killing it", proc.pid, timeout_s)
         proc.kill()
         return proc.wait()
-
-
-def kill(out: Path, rid: int, sig: str = "KILL", restart_after_s: float | None = None,
-         for_s: float | None = None) -> int:
-    """`flowfl kill`: signal robot `rid` of the run in `out`; ask its launcher to restart or wake it."""
-    path = out / rundir.PROCESSES_JSON
-    procs = rundir.read_processes(path)
-    pid = procs.robots.get(rid)
-    if pid is None:
-        raise FlowflError(f"{path}: run has no robot {rid} started by its launcher (robots: "
-                          f"{', '.join(map(str, sorted(procs.robots))) or 'none'})")
-    if not _pid_alive(procs.launcher):
-        raise FlowflError(f"{path}: the run's launcher (pid {procs.launcher}) is not running: the run is over")
-    signum = {"KILL": signal.SIGKILL, "STOP": signal.SIGSTOP, "CONT": signal.SIGCONT, "TERM": signal.SIGTERM}[sig]
-    if restart_after_s is not None and signum in (signal.SIGSTOP, signal.SIGCONT):
-        raise FlowflError(f"--restart-after goes with --signal KILL or TERM, not {sig} (a frozen robot wakes with --for)")
-    if for_s is not None and signum != signal.SIGSTOP:
-        raise FlowflError(f"--for goes with --signal STOP, not {sig}")
-    if not _pid_alive(pid):
-        if restart_after_s is None:
-            raise FlowflError(f"robot {rid} (pid {pid}) is not running: restart it with --restart-after 0")
-    else:
-        os.kill(pid, signum)
-        log.info("robot %d (pid %d): sent SIG%s", rid, pid, sig)
-    request = None
-    if restart_after_s is not None:
-        request = {"action": "restart", "robot": rid, "after_s": restart_after_s}
-    elif for_s is not None:
-        request = {"action": "cont", "robot": rid, "after_s": for_s}
-    if request is not None:
-        folder = out / CONTROL_DIR
-        folder.mkdir(exist_ok=True)
-        name = f"{time.time_ns()}-{rid}"
-        tmp = folder / f"{name}.tmp"
-        tmp.write_text(jsonio.dumps(request, indent=None))
-        tmp.replace(folder / f"{name}.json")  # the launcher reads only complete requests
-        log.info("asked the launcher (pid %d) to %s robot %d in %.1f s", procs.launcher,
-                 "restart" if request["action"] == "restart" else "wake", rid, request["after_s"])
-    return ExitCode.OK
 
 
 def up(
@@ -636,7 +430,7 @@ def up(
         try:
             for rid, pid in list(launch.robot_pids.items()):  # a robot left frozen would never stop
                 if rid not in launch.robot_exits:
-                    _kill(pid, signal.SIGCONT)
+                    signal_pid(pid, signal.SIGCONT)
             world_code = launch.stop_all()
             try:
                 launch.write_faults()
@@ -646,7 +440,7 @@ def up(
                 log.error("%s", exc)
                 unwritten = True
         finally:  # whatever failed above, the viewer's rerun child is stopped
-            launch.close_viewer(stop, keep=sys.stdin.isatty())
+            viewer_child.close(launch.viewer, launch.out, stop, keep=sys.stdin.isatty())
             for s, h in old.items():
                 signal.signal(s, h)
     if launch.template_died:
@@ -721,7 +515,3 @@ def viewer_overrides(values: list[str]) -> list[tuple[str, str]]:
         out.append((label, f"viewer.{field}={json.dumps(value)}"))
     return out
 
-
-def cmd_kill(args: argparse.Namespace) -> int:
-    """Run `flowfl kill`: signal one robot of a running run."""
-    return kill(args.run_dir, args.robot, args.signal, args.restart_after, args.for_s)

@@ -12,7 +12,7 @@ import pytest
 from flowfl import log as flog
 from flowfl.bench import cli as bench_cli
 from flowfl.experiments import centralized, replay
-from flowfl.procs.launch import Progress
+from flowfl.procs.progress import Progress
 
 #: A launcher status late in a long K = 60 run: every field present, numbers at their widest.
 STATUS = {"step": 41234, "steps": 50000, "sim_time": 4123.4, "steps_per_s": 27.3, "live": 58, "k": 60,
