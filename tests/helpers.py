@@ -148,3 +148,19 @@ def finished_run(config: Path, out: Path, *args: str, timeout: float = 300) -> R
     return run
 
 
+
+
+def replay_into(run_dir: Path, out: Path, *sets: str) -> Path:
+    """`flowfl replay RUN_DIR --out OUT [--set SECTION.FIELD=VALUE ...]` as a user runs it; OUT."""
+    args = [a for s in sets for a in ("--set", s)]
+    p = subprocess.run(flowfl("replay", str(run_dir), "--out", str(out), "--no-progress", *args),
+                       capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert p.returncode == 0, p.stderr
+    return out
+
+
+def model_of(run_dir: Path):
+    """The run's (or replay's) final_model.npz."""
+    from flowfl import rundir
+
+    return rundir.read_model(run_dir / rundir.FINAL_MODEL)

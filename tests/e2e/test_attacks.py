@@ -11,8 +11,9 @@ import json
 import numpy as np
 
 from flowfl import rundir
-from tests.e2e.test_plugins import _model, _replay
 from tests.helpers import ROOT, finished_run
+from tests.helpers import model_of as _model
+from tests.helpers import replay_into as _replay
 
 
 def test_a_live_attacker_is_replayed_bit_for_bit_and_named_suspect(tmp_path):

@@ -15,27 +15,16 @@ from flowfl.analysis import metrics, rounds, table2
 from flowfl.learning import timesplit
 from flowfl.learning.barrier import quorum_for
 from flowfl.learning.model import OBSERVED, PREDICTED, initial_weights
-from tests.helpers import ROOT, dump_logs, flowfl, start_run
+from tests.e2e.conftest import FLOWFL_STEPS as STEPS
+from tests.helpers import ROOT, dump_logs, flowfl
 
-STEPS = 1500
 PNGS = ("loss.png", "round_timing.png", "barrier.png", "trajectories.png")
 
 
 @pytest.fixture(scope="module")
-def runs(tmp_path_factory):
-    """Two real runs of the smoke config: one that learns, one that only records (another seed)."""
-    base = tmp_path_factory.mktemp("runs")
-    learn = start_run(ROOT / "compose" / "smoke.toml", base / "learn", "--steps", str(STEPS))
-    plain = start_run(ROOT / "compose" / "smoke.toml", base / "plain", "--steps", str(STEPS), "--seed", "2",
-                      "--set", 'learning.mode="none"')
-    try:
-        for r in (learn, plain):
-            r.check(180)
-    finally:
-        for r in (learn, plain):
-            if r.proc.poll() is None:
-                r.kill()
-    return learn.out, plain.out
+def runs(flowfl_run, plain_run):
+    """Two real runs (tests/e2e/conftest.py): one that learns, one that only records (another seed)."""
+    return flowfl_run, plain_run
 
 
 def _evaluate(*args: str) -> subprocess.CompletedProcess:
@@ -207,7 +196,7 @@ def test_json_outputs_of_rounds_dataset_stats_and_evaluate(runs, tmp_path) -> No
     st = table2.dataset_stats(rundir.read_trajectories(learn / rundir.TRAJECTORIES), robots=6, total_steps=STEPS)
     assert doc["dataset"] == "avoidance" and doc["robots"] == 6 and doc["samples"] == st.samples > 0
     assert doc["per_robot"] == list(st.per_robot) and doc["per_robot_mean"] == pytest.approx(st.per_robot_mean)
-    # 1,500 steps hold no complete 10-minute window: the per-window figures are NaN, written as null.
+    # 2,500 steps hold no complete 10-minute window: the per-window figures are NaN, written as null.
     assert doc["windows"] == 0 and doc["per_window_mean"] is None and doc["per_window_stdev"] is None
 
     out = tmp_path / "eval"

@@ -17,9 +17,7 @@ from flowfl import rundir
 from flowfl.analysis.evaluate import period_of, split_samples
 from flowfl.learning import timesplit
 from flowfl.learning.model import OBSERVED, PREDICTED, Predictor, windows
-from tests.helpers import ROOT, dump_logs, flowfl, start_run
-
-STEPS = 2500
+from tests.helpers import ROOT, dump_logs, flowfl
 
 #: Run by a fresh interpreter: flowfl (and the repository's other packages) cannot be imported,
 #: so the model file alone, with torch, must give the forecast.
@@ -59,20 +57,14 @@ def _flowfl(*args: str) -> subprocess.CompletedProcess:
 
 
 @pytest.fixture(scope="module")
-def runs(tmp_path_factory):
-    """One real smoke run (paper model) and a replay of it with the delta model."""
-    base = tmp_path_factory.mktemp("export")
-    run = start_run(ROOT / "compose" / "smoke.toml", base / "paper", "--steps", str(STEPS))
-    try:
-        run.check(240)
-    finally:
-        if run.proc.poll() is None:
-            run.kill()
-    delta = base / "delta"
-    done = subprocess.run(flowfl("replay", str(run.out), "--model", "delta", "--out", str(delta), "--no-progress"),
+def runs(flowfl_run, tmp_path_factory):
+    """The shared Flow-FL recording (paper model; tests/e2e/conftest.py) and a replay of it with
+    the delta model."""
+    delta = tmp_path_factory.mktemp("export") / "delta"
+    done = subprocess.run(flowfl("replay", str(flowfl_run), "--model", "delta", "--out", str(delta), "--no-progress"),
                           capture_output=True, text=True, cwd=ROOT, timeout=300)
-    assert done.returncode == 0, done.stderr + dump_logs(run.out)
-    return {"paper": run.out, "delta": delta}
+    assert done.returncode == 0, done.stderr + dump_logs(flowfl_run)
+    return {"paper": flowfl_run, "delta": delta}
 
 
 @pytest.mark.parametrize("kind", ["paper", "delta"])

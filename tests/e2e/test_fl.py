@@ -2,27 +2,19 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 
 from flowfl import rundir
 from flowfl.wire.messages import LEARNER
+from tests.e2e.conftest import FL_LATENCY as LATENCY
 
-ROOT = Path(__file__).resolve().parents[2]
-
-K, LATENCY = 6, 2
-ARGS = ("--set", 'learning.mode="fl"', "--set", f"learning.server_latency_steps={LATENCY}",
-        "--set", "learning.quota=6", "--set", "learning.q_f=0.4", "--steps", "1800")
+K = 6
 
 
-def test_fl_server_rounds_take_the_first_ready_robots_and_repeat(run_factory):
-    config = (ROOT / "compose" / "smoke.toml").read_text()
-    a = run_factory(config, "a", *ARGS)
-    b = run_factory(config, "b", *ARGS)
-    a.check(300)
-    b.check(300)
-    out = a.out
+def test_fl_server_rounds_take_the_first_ready_robots(fl_run):
+    """The shared FL recording (tests/e2e/conftest.py). That a seeded run repeats exactly is
+    test_replay's replay-equals-live check."""
+    out = fl_run
     server = rundir.read_server(out / rundir.SERVER_JSON)
     assert server["quorum"] == 3  # ceil(0.4 * 6); Flow-FL's barrier would take round(2.4) = 2
     done = [r for r in server["rounds"] if r["step_done"] >= 0]
@@ -77,7 +69,3 @@ def test_fl_server_rounds_take_the_first_ready_robots_and_repeat(run_factory):
     assert link["latency_steps"] == LATENCY and link["up_packets"] > 0 and link["down_packets"] > 0
     assert link["dropped_up"] == 0 and link["dropped_down"] == 0 and link["server_missed_answers"] == 0
     assert world.missed_answers == 0
-
-    # A seeded lockstep run repeats exactly: same rounds, learners, steps, losses and model.
-    assert (a.out / rundir.ROUNDS).read_bytes() == (b.out / rundir.ROUNDS).read_bytes()
-    assert np.array_equal(m.weights, rundir.read_model(b.out / rundir.FINAL_MODEL).weights)

@@ -12,28 +12,11 @@ from flowfl.learning.barrier import quorum_for
 from flowfl.learning.scheduling import digest
 from flowfl.wire.messages import LEARNER
 
-CONFIG = """
-[run]
-name = "flowfl"
-behavior = "avoidance"
-robots = 6
-steps = 3000
-seed = 5
-record_context = true
 
-[learning]
-mode = "flowfl"
-quota = 8
-q_f = 0.5
-"""
-
-
-def test_flowfl_learns_and_every_replica_agrees(run_factory):
-    a = run_factory(CONFIG, "a")
-    b = run_factory(CONFIG, "b")
-    a.check(400)
-    b.check(400)
-    out = a.out
+def test_flowfl_learns_and_every_replica_agrees(flowfl_run):
+    """The shared Flow-FL recording (tests/e2e/conftest.py). That a seeded run repeats exactly is
+    test_replay's replay-equals-live check (and test_backbone's for the physics)."""
+    out = flowfl_run
     records = rundir.read_rounds(out / rundir.ROUNDS)
     summaries = rounds.summarize(records, quorum_for(0.5, 6))
     agents = [json.loads((out / "agents" / f"robot-{i}.json").read_text())["learning"] for i in range(6)]
@@ -70,18 +53,12 @@ def test_flowfl_learns_and_every_replica_agrees(run_factory):
         assert digest(z["weights"]) in {s["final_digest"] for s in agents}
         assert z["weights"].shape == (2912,) and np.isfinite(z["weights"]).all()
 
-    # A seeded lockstep run repeats exactly: same rounds, learners, steps and losses.
-    assert (a.out / rundir.ROUNDS).read_bytes() == (b.out / rundir.ROUNDS).read_bytes()
-    assert (a.out / rundir.FINAL_MODEL).exists() and (b.out / rundir.FINAL_MODEL).exists()
-    with np.load(a.out / rundir.FINAL_MODEL) as za, np.load(b.out / rundir.FINAL_MODEL) as zb:
-        assert np.array_equal(za["weights"], zb["weights"])
-
-    # Every sample the robots recorded came with its context, in context.bin, and a seeded run
-    # records the same bytes; the context's first row is the observer at the sample's origin.
+    # Every sample the robots recorded came with its context, in context.bin, one record each;
+    # the context's first row is the observer at the sample's origin.
     from flowfl.wire.context import OWN_HEADING, OWN_XY
 
-    samples = rundir.RunDir(a.out).samples(context=True)
+    samples = rundir.RunDir(out).samples(context=True)
     assert samples and all(s.context is not None for s in samples)
+    assert len(rundir.RunDir(out).contexts()) == len(samples)
     assert all(s.context[0, OWN_XY].tolist() == [0.0, 0.0] and s.context[0, OWN_HEADING].tolist() == [1.0, 0.0]
                for s in samples)
-    assert (a.out / rundir.CONTEXT).read_bytes() == (b.out / rundir.CONTEXT).read_bytes()

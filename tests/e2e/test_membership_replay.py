@@ -2,7 +2,10 @@
 deaths, radio loss, restarts, freezes and forged updates, each against the same run without them.
 
 The pure tests of the same rules, on K tiers over a simulated radio, are in
-tests/unit/test_membership.py.
+tests/unit/test_membership.py (a dead learner dropped after the member timeout, a restarted robot
+syncing to the newest round, a frozen one rejoining); the live runs with real processes killed,
+restarted and frozen are tests/e2e/test_faults_learning.py. Here: what the replay's fault
+injection does on a real recording, each kind of fault once.
 """
 
 from __future__ import annotations
@@ -14,7 +17,6 @@ from flowfl.analysis.vote import final_agreement
 from flowfl.experiments import replay
 from flowfl.learning.barrier import READY, barrier_key, weights_key
 from flowfl.learning.fedavg import fedavg
-from flowfl.learning.scheduling import member_timeout
 from flowfl.learning.stigmergy import Put
 from flowfl.wire import codec
 from flowfl.wire.messages import LEARNER
@@ -66,38 +68,11 @@ def victims(clean: replay.ReplayResult) -> tuple[int, int, int, int]:
     return a.robot, a.step_quorum_seen + 1, b.robot, b.step_ready + 2
 
 
-def rounds_after(res: replay.ReplayResult, robot: int, step: int) -> int:
-    return len({r.round for r in res.records if r.robot == robot and r.step_done >= step})
-
-
 def finals(res: replay.ReplayResult) -> dict[int, tuple[int, str]]:
     return {i: (res.summaries[i]["final_round"], res.summaries[i]["final_digest"]) for i in res.alive}
-def test_two_deaths_one_a_learner_cost_each_round_at_most_a_member_timeout(recording, clean):
+def test_under_radio_loss_every_live_robot_ends_on_the_same_final_model(recording, clean):
     rec, cfg = recording
-    learner, t1, ready, t2 = victims(clean)
-    res = replay.run(rec, cfg, faults=replay.ReplayFaults(kill={learner: t1, ready: t2}))
-    assert set(res.alive) == set(range(8)) - {learner, ready}
-    timeout = member_timeout(cfg.learning, 8)
-    # The dead learner and the dead ready robot are dropped from their rounds everywhere.
-    for i in res.alive:
-        rounds = res.summaries[i]["rounds"]
-        assert any(learner in v["dropped"] for v in rounds.values())
-    # No live robot waited for a round much longer than the member timeout (was: 600 steps).
-    waits = [r.step_done - r.step_quorum_seen for r in res.records if r.robot in res.alive and r.step_done >= t1]
-    assert max(waits) <= timeout + 20, max(waits)
-    # Rounds keep completing, per live robot, at a rate within 25% of the run without deaths.
-    clean_rate = np.median([rounds_after(clean, i, t1) for i in range(8)]) / 8
-    rate = np.median([rounds_after(res, i, t1) for i in res.alive]) / len(res.alive)
-    assert rate >= 0.75 * clean_rate, (rate, clean_rate)
-    # Every live robot ends on the majority's model, or the run says which did not and why.
-    agree = final_agreement(res.summaries, res.alive)
-    assert len(agree["robots"]) >= len(res.alive) - 1
-    assert set(agree["robots"]) | {int(i) for i in agree["others"]} == set(res.alive)
-    assert all("round" in why for why in agree["others"].values())
-@pytest.mark.parametrize("loss", [0.2, 0.5])
-def test_under_radio_loss_every_live_robot_ends_on_the_same_final_model(recording, clean, loss):
-    rec, cfg = recording
-    res = replay.run(rec, cfg, faults=replay.ReplayFaults(loss=loss, seed=4))
+    res = replay.run(rec, cfg, faults=replay.ReplayFaults(loss=0.5, seed=4))
     agree = final_agreement(res.summaries, res.alive)
     assert agree["agreed"], agree
     assert len(set(finals(res).values())) == 1
@@ -110,20 +85,6 @@ def test_under_radio_loss_every_live_robot_ends_on_the_same_final_model(recordin
 
 def _board(res, i):
     return res.tiers[res.alive[i]].board
-def test_a_restarted_robot_reaches_the_newest_round_within_100_steps_and_learns_again(recording, clean):
-    rec, cfg = recording
-    learner, t1, _, _ = victims(clean)
-    back = t1 + 400
-    res = replay.run(rec, cfg, faults=replay.ReplayFaults(kill={learner: t1}, restart={learner: back}))
-    s = res.summaries[learner]
-    assert s["rejoins"] == 1 and s["caught_up"], s
-    step, adopted = s["caught_up"][0]
-    newest = max(r.round for r in res.records if r.robot != learner and r.step_done <= step)
-    assert step - back <= 100 and adopted >= newest - 1, (step - back, adopted, newest)
-    mine = [r for r in res.records if r.robot == learner and r.step_done >= back]
-    assert all(r.round > adopted for r in mine)
-    assert any(r.role == LEARNER and r.step_ready >= step for r in mine), "it never learned again"
-    assert learner in res.alive and final_agreement(res.summaries, res.alive)["agreed"]
 def test_a_frozen_robot_rejoins_after_it_wakes(recording, clean):
     rec, cfg = recording
     learner, t1, _, _ = victims(clean)
@@ -132,11 +93,20 @@ def test_a_frozen_robot_rejoins_after_it_wakes(recording, clean):
     assert s["rejoins"] == 1 and s["caught_up"] and s["caught_up"][0][0] - (t1 + 200) <= 100
     assert final_agreement(res.summaries, res.alive)["agreed"]
 def test_loss_deaths_and_a_restart_together(recording, clean, capsys):
+    """Robot deaths (one a learner mid-epoch, one ready), a restart and 20% loss, at once."""
     rec, cfg = recording
     learner, t1, ready, t2 = victims(clean)
     faults = replay.ReplayFaults(loss=0.2, seed=4, kill={learner: t1, ready: t2}, restart={ready: t2 + 400})
     res = replay.run(rec, cfg, faults=faults)
     agree = final_agreement(res.summaries, res.alive)
+    # The dead learner is dropped from its round everywhere; the restarted robot syncs and learns again.
+    assert all(any(learner in v["dropped"] for v in res.summaries[i]["rounds"].values()) for i in res.alive)
+    s = res.summaries[ready]
+    assert s["rejoins"] == 1 and s["caught_up"], s
+    step, adopted = s["caught_up"][0]
+    mine = [r for r in res.records if r.robot == ready and r.step_done >= t2 + 400]
+    assert all(r.round > adopted for r in mine)
+    assert any(r.role == LEARNER and r.step_ready >= step for r in mine), "it never learned again"
     with capsys.disabled():
         print(f"\n8 robots, 20% loss, robots {learner} (learner, step {t1}) and {ready} (ready, step {t2}) killed, "
               f"{ready} restarted at step {t2 + 400}: rounds {[s['completed'] for s in res.summaries]} "

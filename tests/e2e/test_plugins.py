@@ -3,9 +3,10 @@
 One live Flow-FL run uses both examples (`flowfl_examples.clipped:clipped_fedavg` to aggregate,
 `flowfl_examples.mlp:mlp` to forecast); `flowfl replay` of it gives the same rounds.csv and
 final model bit for bit, and a replay with FedAvg instead gives another model: the rule is
-what made the run's result. A live FL run with another plug-in rule checks that the server process
-uses it too (and its replay the same). A plug-in that breaks its contract is refused by
-`flowfl replay` before any round.
+what made the run's result. A plug-in that breaks its contract is refused by `flowfl replay`
+before any round. The FL server takes its rule through the same `plugins.aggregation_rule` as
+the robots (a plug-in rule in the server: tests/unit/test_plugins.py; the server process using a
+rule other than FedAvg live: test_robust_aggregation's median).
 """
 
 from __future__ import annotations
@@ -13,11 +14,12 @@ from __future__ import annotations
 import subprocess
 import textwrap
 
-import numpy as np
 import pytest
 
 from flowfl import rundir
 from tests.helpers import ROOT, flowfl, small_learning_config
+from tests.helpers import model_of as _model
+from tests.helpers import replay_into as _replay
 
 EXAMPLES = ROOT / "docs" / "examples"
 CLIPPED = "flowfl_examples.clipped:clipped_fedavg"
@@ -31,17 +33,6 @@ def on_path(monkeypatch, tmp_path):
     """docs/examples and tmp_path (for other plug-ins) on the PYTHONPATH every process inherits, and here."""
     monkeypatch.setenv("PYTHONPATH", f"{EXAMPLES}:{tmp_path}")
     monkeypatch.syspath_prepend(str(EXAMPLES))
-
-
-def _replay(run_dir, out, *sets: str) -> None:
-    args = [a for s in sets for a in ("--set", s)]
-    p = subprocess.run(flowfl("replay", str(run_dir), "--out", str(out), "--no-progress", *args),
-                       capture_output=True, text=True, timeout=300, cwd=ROOT)
-    assert p.returncode == 0, p.stderr
-
-
-def _model(run_dir):
-    return rundir.read_model(run_dir / rundir.FINAL_MODEL)
 
 
 def test_both_examples_live_replay_the_same_and_the_rule_changes_the_result(run_factory, tmp_path, on_path):
@@ -74,34 +65,3 @@ def test_both_examples_live_replay_the_same_and_the_rule_changes_the_result(run_
     assert p.returncode == 2, p.stderr
     assert "[learning] aggregate = 'arrival:last_wins': the result depends on the order" in p.stderr
     assert "Traceback" not in p.stderr and not (tmp_path / "refused").exists()
-
-
-#: An unweighted mean (every learner counts the same, whatever its sample count), summed in
-#: robot-id order: far from FedAvg whenever the learners' counts differ.
-MEAN = """
-import numpy as np
-
-def unweighted_mean(updates, base):
-    acc = np.zeros(updates[0].weights.shape)
-    for u in sorted(updates, key=lambda u: u.robot):
-        acc += u.weights
-    return (acc / len(updates)).astype(np.float32)
-"""
-
-FL_CONFIG = CONFIG.replace('mode = "flowfl"', 'mode = "fl"\nserver_latency_steps = 2').replace(
-    "quota = 8", "quota = 6").replace("q_f = 0.5", "q_f = 0.4").replace("steps = 2500", "steps = 1800").replace(
-    f'model = "{MLP}"\n', "").replace(CLIPPED, "flmean:unweighted_mean")
-
-
-def test_the_fl_server_aggregates_with_the_plugin_rule_live_and_in_replay(run_factory, tmp_path, on_path):
-    (tmp_path / "flmean.py").write_text(MEAN)
-    live = run_factory(FL_CONFIG, "live-fl")
-    live.check(300)
-    final = _model(live.out)
-    assert final.model == "paper" and final.round >= 2
-    _replay(live.out, tmp_path / "same")
-    assert (tmp_path / "same" / rundir.ROUNDS).read_bytes() == (live.out / rundir.ROUNDS).read_bytes()
-    assert _model(tmp_path / "same").weights.tobytes() == final.weights.tobytes()
-    _replay(live.out, tmp_path / "fedavg", "learning.aggregate=fedavg")
-    other = _model(tmp_path / "fedavg")
-    assert other.round == final.round and not np.array_equal(other.weights, final.weights)

@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import json
 
-import pytest
-
 from flowfl import rundir
 from flowfl.experiments import replay
 
@@ -27,10 +25,10 @@ q_f = 0.5
 """
 
 
-@pytest.mark.parametrize("signed", [False, True], ids=["unsigned", "signed"])
-def test_flowfl_rounds_complete_over_a_narrow_radio_and_replay_alike(run_factory, tmp_path, signed):
-    # signed: every stigmergy payload carries 66 more bytes (`[learning] sign_entries`)
-    live = run_factory(CONFIG + ("sign_entries = true\n" if signed else ""), "live")
+def test_signed_flowfl_rounds_complete_over_a_narrow_radio_and_replay_alike(run_factory, tmp_path):
+    # Signed, the larger case: every stigmergy payload carries 66 more bytes (`[learning]
+    # sign_entries`). The queue's rule is the same for any payload size (tests/unit/test_radio_bandwidth.py).
+    live = run_factory(CONFIG + "sign_entries = true\n", "live")
     live.check(400)
     world = json.loads((live.out / rundir.WORLD_JSON).read_text())
     vs = world["radio"]["by_kind"]["vs"]

@@ -8,28 +8,28 @@ import numpy as np
 
 from flowfl import rundir
 from flowfl.experiments import replay
-from tests.helpers import flowfl, small_learning_config
+from tests.e2e.conftest import FLOWFL_STEPS
+from tests.helpers import flowfl
 
-CONFIG = small_learning_config("replay")
-def test_replay_of_a_lossless_live_run_gives_the_same_rounds_and_final_weights(run_factory, tmp_path):
-    live = run_factory(CONFIG, "live")
-    live.check(300)
-    rec = replay.load_recording(live.out)
+
+def test_replay_of_a_lossless_live_run_gives_the_same_rounds_and_final_weights(flowfl_run, tmp_path):
+    """The shared Flow-FL recording (tests/e2e/conftest.py)."""
+    rec = replay.load_recording(flowfl_run)
     cfg = replay.replay_config(rec.cfg)
     res = replay.run(rec, cfg)
     out = tmp_path / "replayed"
     replay.write_outputs(out, rec, cfg, res)
 
-    live_rows = (live.out / rundir.ROUNDS).read_bytes()
+    live_rows = (flowfl_run / rundir.ROUNDS).read_bytes()
     assert live_rows.count(b"\n") > 12, "the live run completed too few rounds to compare"
     assert (out / rundir.ROUNDS).read_bytes() == live_rows
-    with np.load(live.out / rundir.FINAL_MODEL) as a, np.load(out / rundir.FINAL_MODEL) as b:
+    with np.load(flowfl_run / rundir.FINAL_MODEL) as a, np.load(out / rundir.FINAL_MODEL) as b:
         assert int(a["round"]) == int(b["round"]) >= 3
         assert a["weights"].tobytes() == b["weights"].tobytes()
     # Test-period samples were recorded, never trained on (the split is in time, 80/20).
     assert sum(s["withheld_test_samples"] for s in res.summaries) > 0
     records = rundir.read_rounds(out / rundir.ROUNDS)
-    assert all(r.step_ready < 2000 for r in records if r.role == "learner")
+    assert all(r.step_ready < 0.8 * FLOWFL_STEPS for r in records if r.role == "learner")
     _same_with_epoch_workers(rec, cfg, res, tmp_path / "pooled", live_rows)
 
     # Other settings replay too (the sweep's use): q_F 1.0 needs every robot, so fewer rounds.
@@ -38,21 +38,18 @@ def test_replay_of_a_lossless_live_run_gives_the_same_rounds_and_final_weights(r
     assert 0 < res2.final_round < res.final_round
 
 
-FL_CONFIG = CONFIG.replace('mode = "flowfl"', 'mode = "fl"\nserver_latency_steps = 2').replace(
-    "quota = 8", "quota = 6").replace("q_f = 0.5", "q_f = 0.4").replace("steps = 2500", "steps = 1800")
-def test_replay_of_a_live_fl_run_gives_the_same_rounds_and_server_model(run_factory, tmp_path):
-    live = run_factory(FL_CONFIG, "live-fl")
-    live.check(300)
-    rec = replay.load_recording(live.out)
+def test_replay_of_a_live_fl_run_gives_the_same_rounds_and_server_model(fl_run, tmp_path):
+    """The shared FL recording (tests/e2e/conftest.py)."""
+    rec = replay.load_recording(fl_run)
     cfg = replay.replay_config(rec.cfg)
     assert cfg.learning.mode == "fl"
     res = replay.run(rec, cfg)
     out = tmp_path / "replayed"
     replay.write_outputs(out, rec, cfg, res)
-    live_rows = (live.out / rundir.ROUNDS).read_bytes()
+    live_rows = (fl_run / rundir.ROUNDS).read_bytes()
     assert live_rows.count(b"\n") > 12
     assert (out / rundir.ROUNDS).read_bytes() == live_rows
-    with np.load(live.out / rundir.FINAL_MODEL) as a, np.load(out / rundir.FINAL_MODEL) as b:
+    with np.load(fl_run / rundir.FINAL_MODEL) as a, np.load(out / rundir.FINAL_MODEL) as b:
         assert int(a["round"]) == int(b["round"]) >= 2
         assert a["weights"].tobytes() == b["weights"].tobytes()
     _same_with_epoch_workers(rec, cfg, res, tmp_path / "pooled", live_rows)

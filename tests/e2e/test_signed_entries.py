@@ -3,6 +3,9 @@ keys, live robots sign and verify (and, in FL, the server verifies the robots' u
 equals the live run bit for bit, forgeries injected
 into a replay change nothing, and a robot whose key is not the run's is heard by no replica.
 
+The live runs are the shared feature recordings (tests/e2e/conftest.py: signed, with the context
+model, compressed updates and a robust rule on; their replays read the context back).
+
 The pure tests are in tests/unit/test_signed_entries.py.
 """
 
@@ -10,6 +13,7 @@ from __future__ import annotations
 
 import json
 import subprocess
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -24,81 +28,76 @@ from flowfl.learning.stigmergy import Put
 from flowfl.procs.credentials import credentials_file
 from flowfl.wire import codec, signing
 from flowfl.wire.access import load_credentials
-from tests.helpers import ROOT, flowfl, small_learning_config, start_run, write_config
+from tests.helpers import ROOT, flowfl, small_learning_config
 
 CONFIG = small_learning_config("signed", "sign_entries = true")
 
 
 @pytest.fixture(scope="module")
-def live(tmp_path_factory):
-    tmp = tmp_path_factory.mktemp("signed")
-    run = start_run(write_config(tmp / "signed.toml", CONFIG), tmp / "live")
-    run.check(300)
-    return run
+def live(flowfl_features_run) -> Path:
+    """The signed Flow-FL recording."""
+    return flowfl_features_run
 
 
-def test_a_signed_live_run_learns_and_its_replay_is_the_same_bit_for_bit(live, tmp_path):
-    rings = [load_credentials(credentials_file(live.out, f"robot-{i}")).signing for i in range(6)]
+def _recording(run_dir):
+    """The recording and its replay config (the context model's input read back from context.bin)."""
+    rec = replay.with_context(replay.load_recording(run_dir))
+    return rec, replay.replay_config(rec.cfg)
+
+
+def test_a_signed_live_run_learns_and_its_replay_is_the_same_bit_for_bit(live, flowfl_features_replay):
+    rings = [load_credentials(credentials_file(live, f"robot-{i}")).signing for i in range(6)]
     assert all(r is not None and r.robot == i for i, r in enumerate(rings))
     assert len({r.public for r in rings}) == 1 and len({r.run_id for r in rings}) == 1
-    assert load_credentials(credentials_file(live.out, "world")).signing is None
+    assert load_credentials(credentials_file(live, "world")).signing is None
     for i in range(6):
-        learning = json.loads((live.out / rundir.agent_json(i)).read_text())["learning"]
+        learning = json.loads((live / rundir.agent_json(i)).read_text())["learning"]
         assert learning["signed"] is True and learning["refused"] == {}, (i, learning["refused"])
-    rec = replay.load_recording(live.out)
-    cfg = replay.replay_config(rec.cfg)
-    assert cfg.learning.sign_entries
-    res = replay.run(rec, cfg)
-    out = tmp_path / "replayed"
-    replay.write_outputs(out, rec, cfg, res)
-    live_rows = (live.out / rundir.ROUNDS).read_bytes()
+    assert rundir.RunDir(live).config().learning.sign_entries
+    out = flowfl_features_replay
+    assert all(r["signed"] for r in json.loads((out / "replay.json").read_text())["robots"])
+    live_rows = (live / rundir.ROUNDS).read_bytes()
     assert live_rows.count(b"\n") > 12, "the live run completed too few rounds to compare"
     assert (out / rundir.ROUNDS).read_bytes() == live_rows, "byte counts included: signed payloads have one size"
-    with np.load(live.out / rundir.FINAL_MODEL) as a, np.load(out / rundir.FINAL_MODEL) as b:
+    with np.load(live / rundir.FINAL_MODEL) as a, np.load(out / rundir.FINAL_MODEL) as b:
         assert int(a["round"]) == int(b["round"]) >= 3
         assert a["weights"].tobytes() == b["weights"].tobytes()
 
 
-def test_a_signed_fl_run_verifies_every_update_and_its_replay_is_the_same_bit_for_bit(tmp_path):
+def test_a_signed_fl_run_verifies_every_update_and_its_replay_is_the_same_bit_for_bit(fl_features_run,
+                                                                                     fl_features_replay):
     """FL with a server: robots sign their updates, the server (public keys only) verifies them.
 
     2000 steps: two rounds close before the test split (training stops at train_fraction of the run)."""
-    live = start_run(ROOT / "compose" / "smoke.toml", tmp_path / "live", "--steps", "2000",
-                     "--set", "learning.mode=fl", "--set", "learning.sign_entries=true")
-    try:
-        live.check(300)
-    finally:
-        if live.proc.poll() is None:
-            live.kill()
-    server = load_credentials(credentials_file(live.out, "server")).signing
-    robot = load_credentials(credentials_file(live.out, "robot-0")).signing
+    live = fl_features_run
+    server = load_credentials(credentials_file(live, "server")).signing
+    robot = load_credentials(credentials_file(live, "robot-0")).signing
     assert server is not None and server.private is None and server.robot is None
     assert robot is not None and (server.run_id, server.public) == (robot.run_id, robot.public)
     assert "signed updates: an update is accepted only with its robot's signature (6 public keys)" in (
-        live.out / "logs" / "server.log").read_text()
-    summary = json.loads((live.out / rundir.SERVER_JSON).read_text())
+        live / "logs" / "server.log").read_text()
+    summary = json.loads((live / rundir.SERVER_JSON).read_text())
     assert summary["rejected"] == {}, summary["rejected"]
     assert summary["completed"] >= 2 and all(r["aggregated"] for r in summary["rounds"] if r["step_done"] >= 0)
-    rec = replay.load_recording(live.out)
-    cfg = replay.replay_config(rec.cfg)
-    assert cfg.learning.sign_entries and cfg.learning.mode == "fl"
-    res = replay.run(rec, cfg)
-    out = tmp_path / "replayed"
-    replay.write_outputs(out, rec, cfg, res)
-    live_rows = (live.out / rundir.ROUNDS).read_bytes()
+    learning = rundir.RunDir(live).config().learning
+    assert learning.sign_entries and learning.mode == "fl"
+    out = fl_features_replay
+    live_rows = (live / rundir.ROUNDS).read_bytes()
     assert (out / rundir.ROUNDS).read_bytes() == live_rows, "byte counts included: signed updates have one size"
-    with np.load(live.out / rundir.FINAL_MODEL) as a, np.load(out / rundir.FINAL_MODEL) as b:
+    with np.load(live / rundir.FINAL_MODEL) as a, np.load(out / rundir.FINAL_MODEL) as b:
         assert int(a["round"]) == int(b["round"]) >= 2
         assert a["weights"].tobytes() == b["weights"].tobytes()
 
 
 def test_forgeries_injected_into_a_signed_replay_are_refused_everywhere_and_change_nothing(live):
-    rec = replay.load_recording(live.out)
-    cfg = replay.replay_config(rec.cfg)
-    clean = replay.run(rec, cfg)
+    """Against the live run itself, which a replay without forgeries equals (the test above)."""
+    rec, cfg = _recording(live)
+    records = rundir.read_rounds(live / rundir.ROUNDS)
+    final = rundir.read_model(live / rundir.FINAL_MODEL)
+    digests = [json.loads((live / rundir.agent_json(i)).read_text())["learning"]["final_digest"] for i in range(6)]
     keys = signing.RunKeys.derived(cfg.run.name, cfg.run.seed, 6)  # the replay's keys
     other = signing.RunKeys.derived(cfg.run.name, cfg.run.seed + 1, 6)
-    size = clean.final_weights.size
+    size = final.weights.size
 
     def forge(private: bytes, run_id: str, key: str, value: bytes, ts: int, writer: int) -> Put:
         msg = signing.signed_message(run_id, key, writer, ts, value)
@@ -106,7 +105,7 @@ def test_forgeries_injected_into_a_signed_replay_are_refused_everywhere_and_chan
 
     forged, n = {}, 0
     for step in (700, 1200, 1700):
-        r = max(rr.round for rr in clean.records if rr.step_done <= step) + 1  # the round open then
+        r = max(rr.round for rr in records if rr.step_done <= step) + 1  # the round open then
         half = codec.encode_update(5, 0.0, np.full(size, 0.5, np.float32))
         good = forge(keys.private[1], keys.run_id, weights_key(r, 1), half, 100, 1)
         msgs = [
@@ -124,12 +123,12 @@ def test_forgeries_injected_into_a_signed_replay_are_refused_everywhere_and_chan
         refused = res.summaries[i]["refused"]
         assert set(refused) == {BAD_SIGNATURE} and refused[BAD_SIGNATURE] % per_step == 0, (i, refused)
         assert per_step <= refused[BAD_SIGNATURE] <= n, (i, refused)
-        assert res.summaries[i]["final_digest"] == clean.summaries[i]["final_digest"]
+        assert res.summaries[i]["final_digest"] == digests[i]
     strip = [(r.round, r.robot, r.role, r.step_ready, r.step_quorum_seen, r.step_shared, r.step_done, r.n_samples,
               r.bytes_sent) for r in res.records]
     assert strip == [(r.round, r.robot, r.role, r.step_ready, r.step_quorum_seen, r.step_shared, r.step_done,
-                      r.n_samples, r.bytes_sent) for r in clean.records]
-    assert res.final_weights.tobytes() == clean.final_weights.tobytes()
+                      r.n_samples, r.bytes_sent) for r in records]
+    assert res.final_weights.tobytes() == final.weights.tobytes()
 
 
 def test_a_robot_signing_with_a_key_that_is_not_the_runs_is_heard_by_no_replica(run_factory, tmp_path):

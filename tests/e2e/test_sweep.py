@@ -7,16 +7,8 @@ import json
 import subprocess
 
 from flowfl.experiments import results
+from tests.e2e.conftest import PLAIN_STEPS
 from tests.helpers import flowfl
-
-CONFIG = """
-[run]
-name = "sweepdata"
-behavior = "avoidance"
-robots = 6
-steps = 1800
-seed = 4
-"""
 
 
 def strict_json(text: str):
@@ -27,30 +19,11 @@ def strict_json(text: str):
     return json.loads(text, parse_constant=refuse)
 
 
-def tiny_dataset(run_factory, tmp_path):
-    """Record CONFIG live and return a datasets directory holding it as avoidance-6."""
-    live = run_factory(CONFIG, "rec")
-    live.check(300)
-    datasets = tmp_path / "datasets"
-    datasets.mkdir()
-    (datasets / "avoidance-6").symlink_to(live.out)
-    return datasets
-
-
-def tiny_sweep(datasets, cells, reports, *extra: str) -> list[str]:
-    """The command of the one-setting, one-model sweep of the tiny dataset (`extra` appended)."""
-    return flowfl("sweep", "--name", "tiny", "--robots", "6", "--settings", "0.5:6", "--models", "paper",
-                  "--datasets", str(datasets), "--out", str(cells), "--report-dir", str(reports), "--no-record",
-                  "--set", "learning.lr_decay_rounds=3", *extra)
-
-
-def test_sweep_runs_every_mode_resumes_and_reports(run_factory, tmp_path):
-    datasets = tiny_dataset(run_factory, tmp_path)
-    args = tiny_sweep(datasets, tmp_path / "cells", tmp_path / "reports")
-    p = subprocess.run(args, capture_output=True, text=True, timeout=600)
-    assert p.returncode == 0, p.stderr[-3000:]
-    assert "5 steps run, 0 already done, 0 failed" in p.stderr
-    cells = tmp_path / "cells" / "avoidance-6"
+def test_sweep_runs_every_mode_resumes_and_reports(tiny_sweep):
+    """The shared sweep of the plain recording (tests/e2e/conftest.py)."""
+    stderr, args = tiny_sweep.stderr, tiny_sweep.args
+    assert "5 steps run, 0 already done, 0 failed" in stderr
+    cells = tiny_sweep.cells / "avoidance-6"
     flowfl_eval = json.loads((cells / "flowfl-q0.5-quota6-paper" / "eval" / "eval.json").read_text())
     fl_eval = json.loads((cells / "fl-q0.5-quota6-paper" / "eval" / "eval.json").read_text())
     cen = json.loads((cells / "flowfl-q0.5-quota6-paper" / "centralized.json").read_text())
@@ -63,18 +36,18 @@ def test_sweep_runs_every_mode_resumes_and_reports(run_factory, tmp_path):
     assert any("centralized" in name for name in flowfl_eval["predictors"])
     assert fl_eval["learning_mode"] == "fl" and fl_eval["predictors"]["final_model"]["n"] > 0
 
-    report = (tmp_path / "reports" / "tiny" / "report.md").read_text()
+    report = (tiny_sweep.reports / "tiny" / "report.md").read_text()
     for heading in ("Table II", "Table III", "Table IV", "flowfl sweep --name tiny"):
         assert heading in report
     assert "| ADE (m) | Flow-FL |" in report and "| ADE (m) | constant velocity |" in report
 
     # Each running step's own progress reached the sweep: its last step (or epoch) and rounds.
-    assert "flowfl-q0.5-quota6-paper replay: done in" in p.stderr and "(step 1800/1800, " in p.stderr
-    assert "centralized-paper (1 cells): done in" in p.stderr and f"(epoch {cen['epochs']}/{cen['epochs']})" in p.stderr
-    assert not list((tmp_path / "cells" / "logs").glob("*.status.json"))
+    assert "flowfl-q0.5-quota6-paper replay: done in" in stderr and f"(step {PLAIN_STEPS}/{PLAIN_STEPS}, " in stderr
+    assert "centralized-paper (1 cells): done in" in stderr and f"(epoch {cen['epochs']}/{cen['epochs']})" in stderr
+    assert not list((tiny_sweep.cells / "logs").glob("*.status.json"))
 
     # results.csv and results.json beside report.md: the same figures as the report and the cells' files.
-    reports = tmp_path / "reports" / "tiny"
+    reports = tiny_sweep.reports / "tiny"
     rows = results.read_csv(reports / results.CSV)
     doc = strict_json((reports / results.JSON).read_text())
     assert len(doc["rows"]) == len(rows) and list(rows[0]) == list(results.COLUMNS) == doc["columns"]
@@ -107,7 +80,7 @@ def test_sweep_runs_every_mode_resumes_and_reports(run_factory, tmp_path):
     chart = "table4-avoidance-6-paper.png"
     assert f"]({chart})" in report and (reports / chart).read_bytes()[:4] == b"\x89PNG"
     # Every JSON the sweep's steps wrote is strict (NaN as null).
-    written = [*(tmp_path / "cells").rglob("*.json")]
+    written = [*tiny_sweep.cells.rglob("*.json")]
     assert {p.name for p in written} >= {"eval.json", "replay.json", "centralized.json"}
     for path in written:
         strict_json(path.read_text())

@@ -1,7 +1,7 @@
 """flowfl sweep --cluster on a real Dask cluster the test starts (`dask scheduler`, two `dask worker`
-processes, each with its nanny): the same cells as the one-at-a-time sweep, byte for byte, even
-though a worker is killed while it runs a replay (the scheduler runs the step again elsewhere);
-a scheduler that is not there is a clear error."""
+processes, each with its nanny): the same cells as the sweep on this machine (the shared one,
+tests/e2e/conftest.py), byte for byte, even though a worker is killed while it runs a replay (the
+scheduler runs the step again elsewhere); a scheduler that is not there is a clear error."""
 
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ import time
 import pytest
 
 from flowfl.wire.transport import free_port
-from tests.e2e.test_sweep import tiny_dataset, tiny_sweep
+from tests.e2e.conftest import tiny_sweep_args
 from tests.helpers import flowfl
 from tools.bench_sweep import digests
 
@@ -40,16 +40,10 @@ def cmdline(pid: int) -> str:
         return ""
 
 
-def test_a_sweep_on_a_dask_cluster_equals_one_at_a_time_despite_a_killed_worker(run_factory, tmp_path):
-    datasets = tiny_dataset(run_factory, tmp_path)
-
+def test_a_sweep_on_a_dask_cluster_equals_the_local_sweep_despite_a_killed_worker(tiny_sweep, tmp_path):
     def sweep(cells: str, *extra: str) -> subprocess.Popen:
-        return subprocess.Popen(tiny_sweep(datasets, tmp_path / cells, tmp_path / "reports", *extra),
+        return subprocess.Popen(tiny_sweep_args(tiny_sweep.datasets, tmp_path / cells, tmp_path / "reports", *extra),
                                 stderr=subprocess.PIPE, text=True)
-
-    one = sweep("one", "-j", "1")
-    _, err = one.communicate(timeout=600)
-    assert one.returncode == 0, err[-3000:]
 
     port = free_port()
     address = f"tcp://127.0.0.1:{port}"
@@ -94,10 +88,10 @@ def test_a_sweep_on_a_dask_cluster_equals_one_at_a_time_despite_a_killed_worker(
                 proc.wait(timeout=20)
             except subprocess.TimeoutExpired:
                 proc.kill()
-    a, b = digests(tmp_path / "one"), digests(tmp_path / "cluster")  # the benchmark's comparison
+    a, b = digests(tiny_sweep.cells), digests(tmp_path / "cluster")  # the benchmark's comparison
     assert len(a) == 9 and a == b, (a, b)
     print(f"\ncluster sweep: worker pid {killed[0]} killed while it ran replay pid {killed[1]}; "
-          f"{len(a)} cell files identical to the one-at-a-time sweep")
+          f"{len(a)} cell files identical to the local sweep")
 
 
 def test_an_unreachable_cluster_is_a_clear_error(tmp_path):

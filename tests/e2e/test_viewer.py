@@ -1,6 +1,9 @@
-"""`flowfl up --viewer save`: the world and every robot process log into one recording (.rrd)."""
+"""`flowfl up --viewer save`: the world and every robot process log into one recording (.rrd),
+which `flowfl view` serves."""
 
 from __future__ import annotations
+
+import pytest
 
 from flowfl.viewer import serve as viewer
 from flowfl.viewer.viz import ROUND, STEP, entities
@@ -23,12 +26,19 @@ forecast_every = 2
 """
 
 
-def test_a_saved_run_holds_the_swarm_the_barrier_panel_and_the_losses(run_factory):
+@pytest.fixture(scope="module")
+def saved(tmp_path_factory):
+    """One run with `--viewer save`: its run directory."""
+    from tests.helpers import finished_run, write_config
+
+    base = tmp_path_factory.mktemp("saved")
+    return finished_run(write_config(base / "saved.toml", CONFIG), base / "saved", "--viewer", "save").out
+
+
+def test_a_saved_run_holds_the_swarm_the_barrier_panel_and_the_losses(saved):
     from rerun.chunk import RrdReader
 
-    run = run_factory(CONFIG, "saved", "--viewer", "save")
-    run.check(300)
-    path = run.out / viewer.RRD
+    path = saved / viewer.RRD
     reader = RrdReader(path)
     recordings = reader.recordings()
     assert len(recordings) == 1 and recordings[0].application_id == "flowfl"
@@ -54,7 +64,7 @@ def test_a_saved_run_holds_the_swarm_the_barrier_panel_and_the_losses(run_factor
     assert any(p.endswith("/predicted") for p in forecasts) and any(p.endswith("/truth") for p in forecasts)
 
 
-def test_flowfl_view_serves_a_saved_run(run_factory):
+def test_flowfl_view_serves_a_saved_run(saved):
     import re
     import signal
     import subprocess
@@ -63,9 +73,7 @@ def test_flowfl_view_serves_a_saved_run(run_factory):
 
     from tests.helpers import ROOT, flowfl
 
-    run = run_factory(CONFIG.replace("steps = 1500", "steps = 200"), "viewme", "--viewer", "save")
-    run.check(300)
-    proc = subprocess.Popen(flowfl("view", str(run.out)), cwd=ROOT, stderr=subprocess.PIPE, text=True,
+    proc = subprocess.Popen(flowfl("view", str(saved)), cwd=ROOT, stderr=subprocess.PIPE, text=True,
                             start_new_session=True)
     try:
         url = None

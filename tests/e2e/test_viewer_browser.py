@@ -6,23 +6,26 @@ downloads a browser):
     apt-get install -y chromium
     pip install playwright
 
-The page is loaded in a fresh profile, given ~15 s (WebGL on SwiftShader), screenshotted, and
-checked for what only a loaded recording shows: the robots' state colours in the arena view,
-the forecasts drawn in the arena (observed and predicted paths, in their colours, inside the
-arena view's part of the page), the page title, and no page errors.
+The page is loaded in a fresh profile and screenshotted every couple of seconds (WebGL on
+SwiftShader) until it shows what only a loaded recording shows, or up to WAIT_S: the robots'
+state colours in the arena view, the forecasts drawn in the arena (observed and predicted paths,
+in their colours, inside the arena view's part of the page); then the page title and no page
+errors are checked too. The screenshot's pixels are counted here, with Pillow and numpy.
 FLOWFL_VIEWER_SCREENSHOT=path keeps the screenshot (docs/viewer.png is one, see docs/viewer.md).
 """
 
 from __future__ import annotations
 
-import base64
+import io
 import os
 import shutil
 import signal
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
+from PIL import Image
 
 from flowfl.viewer import viz
 
@@ -30,12 +33,14 @@ from flowfl.viewer import viz
 CHROMIUM = os.environ.get("FLOWFL_CHROMIUM") or shutil.which("chromium") or "/usr/bin/chromium"
 CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
                  "--disable-background-networking", "--disable-component-update", "--disable-sync"]
-SETTLE_S = float(os.environ.get("FLOWFL_VIEWER_SETTLE", "15"))
-#: How much longer the test looks for the first forecasts after SETTLE_S.
-RETRY_S = 60.0
-K = 8
-STEPS = 120
-VIEWPORT = (1600, 1000)
+#: How long the test looks for the robots and the first forecasts, at most, and how often.
+WAIT_S = float(os.environ.get("FLOWFL_VIEWER_WAIT", "90"))
+POLL_S = 2.0
+#: The least time the page is given before a screenshot counts (0: the first that shows it all).
+SETTLE_S = float(os.environ.get("FLOWFL_VIEWER_SETTLE", "0"))
+#: Pixels of a colour that count as drawn.
+SEEN = 30
+VIEWPORT = tuple(int(v) for v in os.environ.get("FLOWFL_VIEWER_VIEWPORT", "1280x800").split("x"))
 STATES = ["IDLE", "BARRIER", "LEARNING", "SHARING"]
 FORECAST_COLOURS = [viz.OBSERVED_COLOR, viz.PREDICTED_COLOR]
 
@@ -54,36 +59,6 @@ pytestmark = [
 ]
 
 
-PIXEL_STATS_JS = """
-async ([b64, colours, tol, region]) => {
-  const img = new Image();
-  img.src = "data:image/png;base64," + b64;
-  await img.decode();
-  const c = document.createElement("canvas");
-  c.width = img.width; c.height = img.height;
-  const g = c.getContext("2d");
-  g.drawImage(img, 0, 0);
-  const d = g.getImageData(0, 0, c.width, c.height).data;
-  const counts = colours.map(() => 0);
-  let sum = 0, sum2 = 0;
-  const n = d.length / 4;
-  const [x0, y0, x1, y1] = region;
-  for (let i = 0; i < d.length; i += 4) {
-    const v = (d[i] + d[i + 1] + d[i + 2]) / 3;
-    sum += v; sum2 += v * v;
-    const x = (i / 4) % c.width, y = Math.floor(i / 4 / c.width);
-    if (x < x0 * c.width || x >= x1 * c.width || y < y0 * c.height || y >= y1 * c.height) continue;
-    for (let k = 0; k < colours.length; k++) {
-      const [r, gg, b] = colours[k];
-      if (Math.abs(d[i] - r) <= tol && Math.abs(d[i + 1] - gg) <= tol && Math.abs(d[i + 2] - b) <= tol) counts[k]++;
-    }
-  }
-  const mean = sum / n;
-  return {counts, std: Math.sqrt(Math.max(0, sum2 / n - mean * mean)), width: c.width, height: c.height};
-}
-"""
-
-
 def rgb(rgba: int) -> list[int]:
     return [(rgba >> 24) & 255, (rgba >> 16) & 255, (rgba >> 8) & 255]
 
@@ -92,16 +67,16 @@ def rgb(rgba: int) -> list[int]:
 ARENA_REGION = (0.0, 0.0, 0.44, 1.0)
 
 
-def pixel_stats(ctx, png: bytes, colours: list[int], tol: int = 30,
+def pixel_stats(png: bytes, colours: list[int], tol: int = 30,
                 region: tuple[float, float, float, float] = (0.0, 0.0, 1.0, 1.0)) -> dict:
-    """Decode the screenshot in the browser itself; count pixels near each colour inside `region`
-    (x0, y0, x1, y1 as fractions of the page), and the grey std of the whole page."""
-    page = ctx.new_page()
-    try:
-        return page.evaluate(PIXEL_STATS_JS, [base64.b64encode(png).decode(), [rgb(c) for c in colours], tol,
-                                              list(region)])
-    finally:
-        page.close()
+    """Count the screenshot's pixels near each colour inside `region` (x0, y0, x1, y1 as fractions
+    of the page), and the grey std of the whole page."""
+    img = np.asarray(Image.open(io.BytesIO(png)).convert("RGB"), dtype=np.int16)
+    h, w, _ = img.shape
+    x0, y0, x1, y1 = region
+    part = img[round(y0 * h):round(y1 * h), round(x0 * w):round(x1 * w)]
+    counts = [int((np.abs(part - np.array(rgb(c), np.int16)).max(axis=2) <= tol).sum()) for c in colours]
+    return {"counts": counts, "std": float(img.mean(axis=2).std()), "width": w, "height": h}
 
 
 @pytest.fixture
@@ -162,19 +137,22 @@ def test_the_web_viewer_shows_a_live_run(run_factory, browser_profile: Path) -> 
             page.on("pageerror", lambda e: errors.append(str(e)))
             page.on("console", lambda m: console.append(f"{m.type}: {m.text}"))
             page.goto(url, wait_until="load", timeout=60_000)
-            time.sleep(SETTLE_S)
-            # The first forecasts come once the first samples are complete, later on a slow or
-            # loaded machine: look again every few seconds, up to RETRY_S more.
-            give_up = time.monotonic() + RETRY_S
+            # The robots show once the viewer has loaded the recording; the first forecasts once the
+            # first samples are complete, later on a slow or loaded machine.
+            settled = time.monotonic() + SETTLE_S
+            give_up = settled + WAIT_S
             while True:
-                title = page.title()
-                n_canvas = page.evaluate("document.querySelectorAll('canvas').length")
-                png = page.screenshot(path=str(shot), timeout=120_000, animations="disabled", caret="hide")
-                stats = pixel_stats(ctx, png, [viz.STATE_COLORS[s] for s in STATES])
-                forecast = pixel_stats(ctx, png, FORECAST_COLOURS, region=ARENA_REGION)
-                if min(forecast["counts"]) > 30 or time.monotonic() > give_up:
+                png = page.screenshot(timeout=120_000, animations="disabled", caret="hide")
+                stats = pixel_stats(png, [viz.STATE_COLORS[s] for s in STATES])
+                forecast = pixel_stats(png, FORECAST_COLOURS, region=ARENA_REGION)
+                shows = max(stats["counts"]) > SEEN and min(forecast["counts"]) > SEEN
+                if (shows and time.monotonic() >= settled) or time.monotonic() > give_up:
                     break
-                time.sleep(5.0)
+                time.sleep(POLL_S)
+            shot.parent.mkdir(parents=True, exist_ok=True)
+            shot.write_bytes(png)
+            title = page.title()
+            n_canvas = page.evaluate("document.querySelectorAll('canvas').length")
         finally:
             ctx.close()
     assert run.proc.poll() is None, "the run was still going while the page was looked at"
@@ -190,6 +168,6 @@ def test_the_web_viewer_shows_a_live_run(run_factory, browser_profile: Path) -> 
     assert n_canvas >= 1, detail
     assert stats["std"] > 10, "blank page: " + detail
     # Robots drawn in a learning-tier state colour: only a loaded recording shows these.
-    assert max(found.values()) > 30, "robots not seen: " + detail
+    assert max(found.values()) > SEEN, "robots not seen: " + detail
     # Forecasts drawn in the arena view itself: observed and predicted paths.
-    assert min(drawn.values()) > 30, "no forecasts in the arena: " + detail
+    assert min(drawn.values()) > SEEN, "no forecasts in the arena: " + detail
