@@ -9,7 +9,6 @@ timers they set; `write_faults` writes what it did to RUN_DIR/faults.json.
 
 from __future__ import annotations
 
-import argparse
 import json
 import logging
 import os
@@ -72,11 +71,6 @@ def kill(out: Path, rid: int, sig: str = "KILL", restart_after_s: float | None =
         log.info("asked the launcher (pid %d) to %s robot %d in %.1f s", procs.launcher,
                  "restart" if request["action"] == "restart" else "wake", rid, request["after_s"])
     return ExitCode.OK
-
-
-def cmd_kill(args: argparse.Namespace) -> int:
-    """Run `flowfl kill`: signal one robot of a running run."""
-    return kill(args.run_dir, args.robot, args.signal, args.restart_after, args.for_s)
 
 
 def read_requests(folder: Path, robots: int) -> Iterator[tuple[str, int, float]]:

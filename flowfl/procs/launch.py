@@ -60,8 +60,6 @@ from flowfl.wire.transport import free_port
 log = logging.getLogger("flowfl.launch")
 
 STOP_GRACE_S = 15.0
-#: `flowfl kill`, where flowfl/cli.py looks for it (it lives in flowfl.procs.fault_control).
-cmd_kill = fault_control.cmd_kill
 
 
 def resolve_endpoint(listen: str) -> str:
@@ -515,3 +513,7 @@ def viewer_overrides(values: list[str]) -> list[tuple[str, str]]:
         out.append((label, f"viewer.{field}={json.dumps(value)}"))
     return out
 
+
+def cmd_kill(args: argparse.Namespace) -> int:
+    """Run `flowfl kill`: signal one robot of a running run (`fault_control.kill`)."""
+    return fault_control.kill(args.run_dir, args.robot, args.signal, args.restart_after, args.for_s)
