@@ -143,21 +143,16 @@ def meets(s: dict, total: int) -> bool:
     return s["n"] == total and s["worst"] is not None and s["worst"][0] <= rb.WITHIN and s["below_cv"] == s["n"]
 
 
-def write(out: Path, report_dir: Path, cells: list, kept: dict[tuple, dict] | None = None,
-          digests: dict[str, str] | None = None) -> Path:
-    rows = collect(out, cells, kept, digests)
-    datasets = [d for d in rb.DATASETS if any(c.dataset == d for c in rows)]
-    best, stats = recommend(rows, datasets)
-    per_defence = {k: sum(1 for c in cells if (c.setting, c.rule) == k and c.attack != "none") for k in stats}
+def _rules_at(cells: list, setting: tuple, m: int | None = None) -> list[str]:
+    """The rules the grid `cells` runs at that setting (and with m attackers, if given)."""
+    return [r for r in rb.RULES if any(c.setting == setting and c.rule == r and m in (None, c.attackers)
+                                       for c in cells)]
 
-    def rules_at(setting, m: int | None = None) -> list[str]:
-        """The rules the grid runs at that setting (and with m attackers, if given)."""
-        return [r for r in rb.RULES if any(c.setting == setting and c.rule == r and m in (None, c.attackers)
-                                           for c in cells)]
-    L: list[str] = []
+
+def _intro(rows: dict, cells: list) -> list[str]:
+    """The title, how the report is made, what a cell is, and the honest majorities a setting gives."""
+    L = ["# Insiders: attacks against aggregation rules", ""]
     add = L.append
-    add("# Insiders: attacks against aggregation rules")
-    add("")
     add("Made by (from the repository root; the cells stay in `runs/robustness/`, gitignored; the two "
         "datasets are recorded first, 50,000 steps each, as for the paper sweep):")
     add("")
@@ -177,24 +172,35 @@ def write(out: Path, report_dir: Path, cells: list, kept: dict[tuple, dict] | No
         "no honest majority and no rule of the round's updates alone can outvote them; at (0.6, 60) a "
         "round has 9 learners and 3 attackers are always a minority.")
     add("")
-    add("| (q_F, quota) | learners a round | attackers | rounds without an honest majority, learners drawn "
-        "at random | measured (FedAvg, every attack at that count, both datasets) |")
-    add("|---|---|---|---|---|")
+    L += _majorities(rows)
+    add("")
+    done, total = len(rows), len(cells)
+    if done < total:
+        add(f"**{done} of {total} cells done so far**; `-` marks a cell not run yet (the command resumes).")
+        add("")
+    return L
+
+
+def _majorities(rows: dict) -> list[str]:
+    """Per setting and attacker count: the rounds without an honest majority, expected and measured."""
+    L = ["| (q_F, quota) | learners a round | attackers | rounds without an honest majority, learners drawn "
+         "at random | measured (FedAvg, every attack at that count, both datasets) |",
+         "|---|---|---|---|---|"]
     for setting in rb.SETTINGS:
         for m in sorted(rb.ATTACKERS):
             got = [(r["no_majority_rounds"], r["rounds"]) for c, r in rows.items() if c.setting == setting
                    and c.rule == "fedavg" and c.attackers == m and r.get("no_majority_rounds") is not None]
             measured = (f"{sum(a for a, _ in got)} of {sum(b for _, b in got)} rounds "
                         f"({100 * sum(a for a, _ in got) / max(1, sum(b for _, b in got)):.1f}%)") if got else "-"
-            add(f"| {setting} | {quorum_for(setting[0], 15)} | {m} of 15 | "
-                f"{100 * rb.no_majority_share(15, setting[0], m):.1f}% | {measured} |")
-    add("")
-    done, total = len(rows), len(cells)
-    if done < total:
-        add(f"**{done} of {total} cells done so far**; `-` marks a cell not run yet (the command resumes).")
-        add("")
-    add("## Headline")
-    add("")
+            L.append(f"| {setting} | {quorum_for(setting[0], 15)} | {m} of 15 | "
+                     f"{100 * rb.no_majority_share(15, setting[0], m):.1f}% | {measured} |")
+    return L
+
+
+def _headline(stats: dict, best: tuple | None, per_defence: dict, cells: list) -> list[str]:
+    """Per defence its clean cost and worst attacked cell, and the recommended (or least bad) one."""
+    L = ["## Headline", ""]
+    add = L.append
     add(f"Per defence, over its attack cells: the clean-run cost (its clean ADE over FedAvg's at the paper's "
         f"setting {rb.PAPER_SETTING}, the worse of the datasets), the worst attacked ADE over its own clean "
         f"ADE, and how many cells stay within {rb.WITHIN:.2f}x of its clean ADE and below constant velocity.")
@@ -202,7 +208,7 @@ def write(out: Path, report_dir: Path, cells: list, kept: dict[tuple, dict] | No
     add("| defence | clean cost | worst attacked / clean | worst cell | within 10% | below CV |")
     add("|---|---|---|---|---|---|")
     for k, s in stats.items():
-        if k[1] not in rules_at(k[0]):
+        if k[1] not in _rules_at(cells, k[0]):
             continue
         w = s["worst"]
         mark = " **(recommended)**" if k == best and meets(s, per_defence[k]) else (
@@ -221,75 +227,93 @@ def write(out: Path, report_dir: Path, cells: list, kept: dict[tuple, dict] | No
                 f"{per_defence[best]} attack cells run). Least bad so far: **{defence_name(*best)}** (clean cost "
                 f"under {100 * rb.CLEAN_COST:.0f}%, smallest worst cell: {s['worst'][0]:.2f}x, {s['worst'][1]}).")
     add("")
-    for d in datasets:
-        drows = {c: r for c, r in rows.items() if c.dataset == d}
-        any_row = next(iter(drows.values()))
-        add(f"## {d}")
-        add("")
-        add(f"Constant velocity ADE {_fmt(any_row['cv_ade'])} m; least-squares line {_fmt(any_row['line_ade'])} m.")
-        add("")
-        add("### Clean runs")
-        add("")
-        add("| setting | rule | ADE | FDE | cost vs FedAvg at the paper's setting | rounds | replicas agree |")
-        add("|---|---|---|---|---|---|---|")
-        base = _pick(drows, rb.PAPER_SETTING, "fedavg", "none", 0)
-        for setting in rb.SETTINGS:
-            for rule in rules_at(setting):
-                r = _pick(drows, setting, rule, "none", 0)
-                if r is None:
-                    add(f"| {setting} | {rule} | - | - | - | - | - |")
-                    continue
-                cost = r["ade"] / base["ade"] - 1 if base else None
-                add(f"| {setting} | {rule} | {_fmt(r['ade'])} | {_fmt(r['fde'])} | {_pct(cost)} | {r['rounds']} "
-                    f"| {r['agreed']} |")
-        add("")
-        for setting in rb.SETTINGS:
-            for m in sorted(rb.ATTACKERS):
-                add(f"### {m} of 15 attackers at (q_F, quota) = {setting}: final ADE (m)")
-                add("")
-                add("`*`: more than 10% above the rule's clean ADE at this setting; `!`: not below constant velocity.")
-                add("")
-                here = rules_at(setting, m)
-                add("| attack | " + " | ".join(here) + " |")
-                add("|---|" + "---|" * len(here))
-                for a in rb.ATTACKS:
-                    cells_txt = []
-                    for rule in here:
-                        r, clean = _pick(drows, setting, rule, a, m), _pick(drows, setting, rule, "none", 0)
-                        if r is None:
-                            cells_txt.append("-")
-                            continue
-                        mark = (("*" if clean and r["ade"] > rb.WITHIN * clean["ade"] else "")
-                                + ("!" if r["ade"] >= r["cv_ade"] else ""))
-                        cells_txt.append(f"{_fmt(r['ade'])}{mark}")
-                    add(f"| {a} | " + " | ".join(cells_txt) + " |")
-                add("")
-        for setting in rb.SETTINGS:
-            add(f"### Rounds, honest majorities, and who the honest replicas suspect (FedAvg at {setting}, "
-                "3 attackers)")
-            add("")
-            add("Rounds: the rounds complete in every replica; no majority: rounds whose learners were at least "
-                "half attackers. Caught: the share of (honest replica, attacker) pairs in which the replica names "
-                "the attacker suspect (`flowfl/learning/reputation.py`); false: honest robots named suspect, per "
-                "honest replica.")
-            add("")
-            base_s = _pick(drows, setting, "fedavg", "none", 0)
-            add("| attack | rounds (clean: {}) | no majority | agree | caught | false |".format(
-                base_s["rounds"] if base_s else "-"))
-            add("|---|---|---|---|---|---|")
-            for a in rb.ATTACKS:
-                r = _pick(drows, setting, "fedavg", a, 3)
-                if r is None:
-                    add(f"| {a} | - | - | - | - | - |")
-                    continue
-                caught = "-" if r["caught"] is None else f"{100 * r['caught']:.0f}%"
-                nm = r.get("no_majority_rounds")
-                add(f"| {a} | {r['rounds']} | {'-' if nm is None else nm} | {r['agreed']} | {caught} "
-                    f"| {r['false_suspects']:.2f} |")
-            add("")
-    forge = sorted((out / "forge").glob("*.json")) if (out / "forge").exists() else []
-    add("## Forged entries (signed run)")
-    add("")
+    return L
+
+
+def _dataset(d: str, rows: dict, cells: list) -> list[str]:
+    """The section of dataset `d`: its baselines, clean runs, attacked ADEs, and rounds and suspects."""
+    drows = {c: r for c, r in rows.items() if c.dataset == d}
+    any_row = next(iter(drows.values()))
+    L = [f"## {d}", "",
+         f"Constant velocity ADE {_fmt(any_row['cv_ade'])} m; least-squares line {_fmt(any_row['line_ade'])} m.", ""]
+    L += _clean_runs(drows, cells)
+    for setting in rb.SETTINGS:
+        for m in sorted(rb.ATTACKERS):
+            L += _attacked(drows, cells, setting, m)
+    for setting in rb.SETTINGS:
+        L += _rounds_and_suspects(drows, setting)
+    return L
+
+
+def _clean_runs(drows: dict, cells: list) -> list[str]:
+    """One dataset's clean runs (`drows`: its rows), each rule at each setting."""
+    L = ["### Clean runs", "",
+         "| setting | rule | ADE | FDE | cost vs FedAvg at the paper's setting | rounds | replicas agree |",
+         "|---|---|---|---|---|---|---|"]
+    base = _pick(drows, rb.PAPER_SETTING, "fedavg", "none", 0)
+    for setting in rb.SETTINGS:
+        for rule in _rules_at(cells, setting):
+            r = _pick(drows, setting, rule, "none", 0)
+            if r is None:
+                L.append(f"| {setting} | {rule} | - | - | - | - | - |")
+                continue
+            cost = r["ade"] / base["ade"] - 1 if base else None
+            L.append(f"| {setting} | {rule} | {_fmt(r['ade'])} | {_fmt(r['fde'])} | {_pct(cost)} | {r['rounds']} "
+                     f"| {r['agreed']} |")
+    L.append("")
+    return L
+
+
+def _attacked(drows: dict, cells: list, setting: tuple, m: int) -> list[str]:
+    """One dataset's final ADE under each attack by `m` attackers at `setting`, one column per rule."""
+    here = _rules_at(cells, setting, m)
+    L = [f"### {m} of 15 attackers at (q_F, quota) = {setting}: final ADE (m)", "",
+         "`*`: more than 10% above the rule's clean ADE at this setting; `!`: not below constant velocity.", "",
+         "| attack | " + " | ".join(here) + " |", "|---|" + "---|" * len(here)]
+    for a in rb.ATTACKS:
+        cells_txt = []
+        for rule in here:
+            r, clean = _pick(drows, setting, rule, a, m), _pick(drows, setting, rule, "none", 0)
+            if r is None:
+                cells_txt.append("-")
+                continue
+            mark = (("*" if clean and r["ade"] > rb.WITHIN * clean["ade"] else "")
+                    + ("!" if r["ade"] >= r["cv_ade"] else ""))
+            cells_txt.append(f"{_fmt(r['ade'])}{mark}")
+        L.append(f"| {a} | " + " | ".join(cells_txt) + " |")
+    L.append("")
+    return L
+
+
+def _rounds_and_suspects(drows: dict, setting: tuple) -> list[str]:
+    """One dataset's rounds, honest majorities and suspects under FedAvg with 3 attackers at `setting`."""
+    base_s = _pick(drows, setting, "fedavg", "none", 0)
+    L = [f"### Rounds, honest majorities, and who the honest replicas suspect (FedAvg at {setting}, "
+         "3 attackers)", "",
+         "Rounds: the rounds complete in every replica; no majority: rounds whose learners were at least "
+         "half attackers. Caught: the share of (honest replica, attacker) pairs in which the replica names "
+         "the attacker suspect (`flowfl/learning/reputation.py`); false: honest robots named suspect, per "
+         "honest replica.", "",
+         "| attack | rounds (clean: {}) | no majority | agree | caught | false |".format(
+             base_s["rounds"] if base_s else "-"),
+         "|---|---|---|---|---|---|"]
+    for a in rb.ATTACKS:
+        r = _pick(drows, setting, "fedavg", a, 3)
+        if r is None:
+            L.append(f"| {a} | - | - | - | - | - |")
+            continue
+        caught = "-" if r["caught"] is None else f"{100 * r['caught']:.0f}%"
+        nm = r.get("no_majority_rounds")
+        L.append(f"| {a} | {r['rounds']} | {'-' if nm is None else nm} | {r['agreed']} | {caught} "
+                 f"| {r['false_suspects']:.2f} |")
+    L.append("")
+    return L
+
+
+def _forgeries(forge: list[Path]) -> list[str]:
+    """The forged-entries check, from its result files (one per dataset)."""
+    L = ["## Forged entries (signed run)", ""]
+    add = L.append
     if forge:
         add(f"A replay with `[learning] sign_entries = true` and, every {rb.FORGE_EVERY} steps, five entries forged by "
             "robot 0 put on its radio (robot 1's update signed by robot 0, an update with a made-up signature, "
@@ -307,9 +331,13 @@ def write(out: Path, report_dir: Path, cells: list, kept: dict[tuple, dict] | No
     else:
         add("Not run yet.")
     add("")
-    live = sorted(p for p in (out / "live").glob("*.json")) if (out / "live").exists() else []
-    add("## Each attack live")
-    add("")
+    return L
+
+
+def _live(live: list[Path]) -> list[str]:
+    """Each attack in a live run and its replay, from their result files (one per attack)."""
+    L = ["## Each attack live", ""]
+    add = L.append
     if live:
         add(f"`flowfl up {rb.LIVE_CONFIG} --steps {rb.LIVE_STEPS} --set learning.model=delta --set attack.kind=KIND "
             f"--set attack.robots=[{rb.LIVE_ATTACKER}]` (6 robot processes over Zenoh, robot {rb.LIVE_ATTACKER} "
@@ -324,6 +352,22 @@ def write(out: Path, report_dir: Path, cells: list, kept: dict[tuple, dict] | No
     else:
         add("Not run yet.")
     add("")
+    return L
+
+
+def write(out: Path, report_dir: Path, cells: list, kept: dict[tuple, dict] | None = None,
+          digests: dict[str, str] | None = None) -> Path:
+    """Write REPORT_DIR/report.md and results.json from the cells done under `out` or `kept`."""
+    rows = collect(out, cells, kept, digests)
+    datasets = [d for d in rb.DATASETS if any(c.dataset == d for c in rows)]
+    best, stats = recommend(rows, datasets)
+    per_defence = {k: sum(1 for c in cells if (c.setting, c.rule) == k and c.attack != "none") for k in stats}
+    forge = sorted((out / "forge").glob("*.json")) if (out / "forge").exists() else []
+    live = sorted(p for p in (out / "live").glob("*.json")) if (out / "live").exists() else []
+    L = _intro(rows, cells) + _headline(stats, best, per_defence, cells)
+    for d in datasets:
+        L += _dataset(d, rows, cells)
+    L += _forgeries(forge) + _live(live)
     report_dir.mkdir(parents=True, exist_ok=True)
     path = report_dir / "report.md"
     tmp = path.with_suffix(".md.tmp")  # written aside, then renamed: the grid rewrites it as it goes
