@@ -293,19 +293,78 @@ def run(rec: Recording, cfg: Config, train_factory: TrainFactory | None = None,
     return _run(rec, cfg, train_factory or _default_train, progress, faults, None)
 
 
+#: What a tier reads of its view besides the step, its neighbours' ids and its packets: the same
+#: pose and sensors for every robot at every step (a replay has no world).
+_POSE = (0.0, 0.0, 0.0)
+_SENSORS = Sensors()
+
+
 def _run(rec: Recording, cfg: Config, train_factory: TrainFactory | None, progress: Progress | None,
          faults: ReplayFaults | None, pool) -> ReplayResult:
-    from agent.tiers import make_tier
-
     t0 = time.monotonic()
     k = cfg.run.robots
     faults = faults or ReplayFaults()
     initial = _initial(cfg)
+    new_tier = _tier_maker(cfg, train_factory, pool, initial)
+    tiers: list[RoundScheduler] = [new_tier(i) for i in range(k)]
+    faulty = bool(faults.kill or faults.freeze)
+    rng = np.random.default_rng(faults.seed) if 0.0 < faults.loss < 1.0 else None
+    # A packet reaches all its receivers as one shared payload object: classify it once for all.
+    tag_of = functools.lru_cache(maxsize=DECODE_CACHE)(codec.payload_tag)
+    radio = Radio(cfg.radio.range, faults.loss, cfg.radio.delay_steps, rng, classify=tag_of,
+                  bandwidth=cfg.radio.bandwidth, queue_bytes=cfg.radio.queue_bytes)
+    fl = None
+    if cfg.learning.mode == "fl":
+        fl = _FLSide(cfg, initial)
+    records: list[RoundRecord] = []
+    graph = _Graph(k)
+    for step in range(rec.steps):
+        down = [faults.down(i, step) for i in range(k)] if faulty else None
+        pairs = graph.at(rec.graph.get(step, _NO_PAIRS), down)
+        for i, at in faults.restart.items():
+            if at == step:
+                tiers[i] = new_tier(i)  # a fresh process: empty replica, no memory of its rounds
+        packets = radio.deliver_heard(step, codec.TAG_VS)
+        downlink = fl.take_down(step) if fl is not None else {}
+        if fl is not None:
+            fl.server_step(step)
+        by_robot = rec.samples.get(step, {})
+        for i in range(k):
+            if down is not None and down[i]:
+                continue
+            # A tier reads its stigmergy packets grouped by payload (`Heard`); it does not read the
+            # view's inbox, which a replay does not build.
+            view = View(step, i, _POSE, graph.neighbours[i], _SENSORS, downlink=downlink.get(i, ()))
+            out = tiers[i].on_step(view, packets.get(i, []), by_robot.get(i, []))
+            if out.radio:
+                radio.send(step, i, list(out.radio), pairs)
+            if fl is not None and out.uplink:
+                fl.send_up(step, i, out.uplink)
+            records.extend(tiers[i].take_records())
+        for sender, payload in faults.inject.get(step, ()):
+            radio.send(step, sender, [payload], pairs)
+        radio.tick(step, pairs)
+        if fl is not None:
+            fl.after_robots(step)
+        if pool is not None and pool.lost:
+            raise RuntimeError(f"replay stopped at step {step}: {pool.lost}: run it again")
+        if progress is not None:
+            progress.update(step + 1, min(t.completed for t in tiers))
+    if progress is not None:
+        progress.close()
+    return _result(rec, tiers, faults, fl, records, initial, t0)
+
+
+def _tier_maker(cfg: Config, train_factory: TrainFactory | None, pool,
+                initial: np.ndarray) -> Callable[[int], RoundScheduler]:
+    """What makes robot i's learning tier, as the live robot process makes it (its local epoch in
+    this process with `train_factory`, else in the epoch workers of `pool`)."""
+    from agent.tiers import make_tier
+
+    k = cfg.run.robots
     # A packet reaches all its receivers as one shared payload object: decode it once for all.
     # Safe because decoding is a pure function of the bytes into frozen messages.
     decode = functools.lru_cache(maxsize=DECODE_CACHE)(codec.decode_vs)
-    tag_of = functools.lru_cache(maxsize=DECODE_CACHE)(codec.payload_tag)
-
     # Signed entries: keys derived from the run's name and seed. A signature is 64 bytes whatever
     # the key, so every payload has the live run's size and the replay's outputs are the live ones.
     rings = (signing.RunKeys.derived(cfg.run.name, cfg.run.seed, k).keyrings()
@@ -323,76 +382,51 @@ def _run(rec: Recording, cfg: Config, train_factory: TrainFactory | None, progre
             t.board.decode = decode
         return t
 
-    tiers: list[RoundScheduler] = [new_tier(i) for i in range(k)]
-    faulty = bool(faults.kill or faults.freeze)
-    rng = np.random.default_rng(faults.seed) if 0.0 < faults.loss < 1.0 else None
-    radio = Radio(cfg.radio.range, faults.loss, cfg.radio.delay_steps, rng, classify=tag_of,
-                  bandwidth=cfg.radio.bandwidth, queue_bytes=cfg.radio.queue_bytes)
-    fl = None
-    if cfg.learning.mode == "fl":
-        fl = _FLSide(cfg, initial)
-    records: list[RoundRecord] = []
-    completed = 0
-    # What a tier reads of its view is the step, its neighbours' ids and its packets. The
-    # neighbour tuples (ids, positions 0) are rebuilt only when the recorded graph changes, and a
-    # robot whose neighbours did not change gets the same tuple object again.
-    neighbours: list[tuple[Neighbour, ...]] = [()] * k
-    neighbour_ids: list[list[int]] = [[] for _ in range(k)]
-    last_pairs = None
-    pose = (0.0, 0.0, 0.0)
-    sensors = Sensors()
-    for step in range(rec.steps):
-        pairs = rec.graph.get(step, _NO_PAIRS)
-        down = [faults.down(i, step) for i in range(k)] if faulty else None
+    return new_tier
+
+
+class _Graph:
+    """The recorded radio graph as the tiers read it, step by step.
+
+    What a tier reads of its view is the step, its neighbours' ids and its packets. The neighbour
+    tuples (ids, positions 0) are rebuilt only when the graph changes, a robot whose neighbours
+    did not change gets the same tuple object again, and an unchanged graph is the same pairs
+    array (the radio reuses its split of the same array object).
+    """
+
+    def __init__(self, k: int) -> None:
+        self.k = k
+        self.neighbours: list[tuple[Neighbour, ...]] = [()] * k
+        self._ids: list[list[int]] = [[] for _ in range(k)]
+        self._last: np.ndarray | None = None
+
+    def at(self, pairs: np.ndarray, down: list[bool] | None) -> np.ndarray:
+        """The ordered pairs in range at this step: the recorded `pairs` without the links of the
+        robots `down` (None: no robot down); `neighbours` follow them."""
+        last = self._last
         if down is not None and any(down) and pairs.size:
             live = ~np.asarray(down, dtype=bool)
             cut = pairs[live[pairs[:, 0]] & live[pairs[:, 1]]]
-            pairs = last_pairs if last_pairs is not None and np.array_equal(cut, last_pairs) else cut
-        for i, at in faults.restart.items():
-            if at == step:
-                tiers[i] = new_tier(i)  # a fresh process: empty replica, no memory of its rounds
-        packets = radio.deliver_heard(step, codec.TAG_VS)
-        downlink = fl.take_down(step) if fl is not None else {}
-        if fl is not None:
-            fl.server_step(step)
-        by_robot = rec.samples.get(step, {})
-        if last_pairs is not None and np.array_equal(pairs, last_pairs):
-            pairs = last_pairs  # the radio reuses its split of the same array object
-        else:
-            heard: dict[int, list[int]] = defaultdict(list)
-            for a, b in pairs.tolist():
-                heard[a].append(b)
-            for i in range(k):
-                ids = heard.get(i, [])
-                if ids != neighbour_ids[i]:
-                    neighbours[i] = tuple(Neighbour(j, 0.0, 0.0) for j in ids)
-                    neighbour_ids[i] = ids
-            last_pairs = pairs
-        for i in range(k):
-            if down is not None and down[i]:
-                continue
-            # A tier reads its stigmergy packets grouped by payload (`Heard`); it does not read the
-            # view's inbox, which a replay does not build.
-            view = View(step, i, pose, neighbours[i], sensors, downlink=downlink.get(i, ()))
-            out = tiers[i].on_step(view, packets.get(i, []), by_robot.get(i, []))
-            if out.radio:
-                radio.send(step, i, list(out.radio), pairs)
-            if fl is not None and out.uplink:
-                fl.send_up(step, i, out.uplink)
-            records.extend(tiers[i].take_records())
-        for sender, payload in faults.inject.get(step, ()):
-            radio.send(step, sender, [payload], pairs)
-        radio.tick(step, pairs)
-        if fl is not None:
-            fl.after_robots(step)
-        completed = min(t.completed for t in tiers)
-        if pool is not None and pool.lost:
-            raise RuntimeError(f"replay stopped at step {step}: {pool.lost}: run it again")
-        if progress is not None:
-            progress.update(step + 1, completed)
-    if progress is not None:
-        progress.close()
-    alive = tuple(i for i in range(k) if not faults.down(i, rec.steps - 1))
+            pairs = last if last is not None and np.array_equal(cut, last) else cut
+        if last is not None and np.array_equal(pairs, last):
+            return last
+        heard: dict[int, list[int]] = defaultdict(list)
+        for a, b in pairs.tolist():
+            heard[a].append(b)
+        for i in range(self.k):
+            ids = heard.get(i, [])
+            if ids != self._ids[i]:
+                self.neighbours[i] = tuple(Neighbour(j, 0.0, 0.0) for j in ids)
+                self._ids[i] = ids
+        self._last = pairs
+        return pairs
+
+
+def _result(rec: Recording, tiers: list[RoundScheduler], faults: ReplayFaults, fl: _FLSide | None,
+            records: list[RoundRecord], initial: np.ndarray, t0: float) -> ReplayResult:
+    """The replay's outcome: the robots alive at the end, their summaries, and the final model
+    (the server's in mode fl, else the vote of the robots alive); it started at `t0` (monotonic)."""
+    alive = tuple(i for i in range(len(tiers)) if not faults.down(i, rec.steps - 1))
     finals = [tiers[i].final_model() for i in alive]
     summaries = [t.summary() for t in tiers]
     for i, s in enumerate(summaries):
