@@ -104,8 +104,9 @@ def test_forgeries_injected_into_a_signed_replay_are_refused_everywhere_and_chan
         return Put(key, value, ts, writer, Ed25519PrivateKey.from_private_bytes(private).sign(msg))
 
     forged, n = {}, 0
-    for step in (700, 1200, 1700):
-        r = max(rr.round for rr in records if rr.step_done <= step) + 1  # the round open then
+    firsts = sorted(min(rr.step_done for rr in records if rr.round == k and rr.step_done >= 0) for k in (1, 2, 3))
+    for step in (t + 20 for t in firsts):  # just after each of the first three rounds completed somewhere
+        r = max(rr.round for rr in records if 0 <= rr.step_done <= step) + 1  # the round open then
         half = codec.encode_update(5, 0.0, np.full(size, 0.5, np.float32))
         good = forge(keys.private[1], keys.run_id, weights_key(r, 1), half, 100, 1)
         msgs = [
