@@ -85,14 +85,32 @@ RUN_DIR_ARGS = {"rounds": ("run_dir",), "vote": ("run_dir",), "replay": ("run_di
 #: epoch that takes 0.1 s alone took over a minute.
 ONE_THREAD = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
 
+Subparsers = argparse._SubParsersAction
+"""What `add_subparsers` returns (argparse has no public name for it): `add_parser` adds a subcommand."""
 
-def _add_zenoh(p: argparse.ArgumentParser, connect_required: bool = True) -> None:
-    p.add_argument(
-        "--connect",
-        required=connect_required,
-        metavar="ENDPOINT",
-        help="Zenoh router endpoint, e.g. tcp/127.0.0.1:7447",
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(
+        prog="flowfl", description="Emulated robot swarm with federated learning.",
+        epilog=_internal_listing(), formatter_class=argparse.RawDescriptionHelpFormatter,
     )
+    ap.add_argument("--version", action=_Version, help="print flowfl's version and exit")
+    _add_log_level(ap, _inherited_log_level())
+    sub = ap.add_subparsers(dest="cmd", required=True, help="`flowfl COMMAND --help` lists its options")
+    for configure in SUBCOMMANDS:
+        configure(sub)
+    # The usage's {...} names the commands of the list: not the internal ones (argparse's default names all).
+    sub.metavar = "{" + ",".join(name for name in sub.choices if name not in INTERNAL) + "}"
+    for parser in _subparsers(ap):  # `flowfl rounds X --log-level debug` as well as `flowfl --log-level debug ...`
+        _add_log_level(parser, argparse.SUPPRESS)
+    return ap
+
+
+# ------------------------------------------------------------------------------- options of several commands
+
+
+def _add_zenoh(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--connect", required=True, metavar="ENDPOINT", help="Zenoh router endpoint, e.g. tcp/127.0.0.1:7447")
 
 
 def _add_credentials(p: argparse.ArgumentParser, what: str = "this process's role") -> None:
@@ -106,6 +124,32 @@ def _add_exit_with(p: argparse.ArgumentParser) -> None:
 
 def _add_run_config(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", type=Path, required=True, metavar="RUN_TOML", help="the run's RUN_DIR/run.toml")
+
+
+def _add_run_out(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--out", type=Path, required=True, metavar="RUN_DIR", help="the run directory")
+
+
+def _add_no_progress(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--no-progress", action="store_true", help="no progress line on stderr")
+
+
+def _add_set(p: argparse.ArgumentParser, help: str, metavar: str = "SECTION.FIELD=VALUE") -> None:
+    """`--set`: config overrides, repeatable (`flowfl.config_overrides`)."""
+    p.add_argument("--set", action="append", default=[], metavar=metavar, help=help)
+
+
+def _add_json(p: argparse.ArgumentParser, what: str) -> None:
+    """`--json`: print `what` as JSON on stdout instead of the table."""
+    p.add_argument("--json", action="store_true", help=f"print {what} as JSON on stdout instead of the table")
+
+
+def _add_datasets(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--datasets", type=Path, metavar="DIR", help="recorded datasets, DIR/<behavior>-<K> (default runs/datasets)")
+
+
+def _add_report_only(p: argparse.ArgumentParser, what: str = "of what the cells hold now") -> None:
+    p.add_argument("--report-only", action="store_true", help=f"run nothing: write the report {what}")
 
 
 class _ViewerOption(argparse.Action):
@@ -147,15 +191,10 @@ def parse_ids(text: str) -> list[int]:
     return sorted(ids)
 
 
-def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(
-        prog="flowfl", description="Emulated robot swarm with federated learning.",
-        epilog=_internal_listing(), formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    ap.add_argument("--version", action=_Version, help="print flowfl's version and exit")
-    _add_log_level(ap, _inherited_log_level())
-    sub = ap.add_subparsers(dest="cmd", required=True, help="`flowfl COMMAND --help` lists its options")
+# ------------------------------------------------------------------------------- one function per subcommand
 
+
+def configure_up(sub: Subparsers) -> None:
     p = sub.add_parser("up", help="start a run: router, world and robot processes")
     p.add_argument("config", type=Path, help="the run's configuration, e.g. compose/smoke.toml; a shipped one "
                                               "(compose/NAME.toml, or NAME) is found from any folder")
@@ -165,29 +204,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, metavar="S", help="the run's seed: with the lockstep clock, the same seed "
                                                          "gives the same run (overrides [run] seed)")
     p.add_argument("--robots", type=int, metavar="K", help="swarm size K (overrides [run] robots)")
-    p.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="SECTION.FIELD=VALUE",
-        help="override a config field (repeatable)",
-    )
-    p.add_argument(
-        "--agents",
-        type=parse_ids,
-        metavar="IDS",
-        help="robot ids to start here (default all; others join with `flowfl agent`)",
-    )
-    p.add_argument(
-        "--listen", metavar="ENDPOINT", help="router endpoint (overrides [zenoh] listen)"
-    )
-    p.add_argument("--no-progress", action="store_true", help="no progress line on stderr")
+    _add_set(p, "override a config field (repeatable)")
+    p.add_argument("--agents", type=parse_ids, metavar="IDS",
+                   help="robot ids to start here (default all; others join with `flowfl agent`)")
+    p.add_argument("--listen", metavar="ENDPOINT", help="router endpoint (overrides [zenoh] listen)")
+    _add_no_progress(p)
     p.add_argument("--viewer", nargs="+", metavar=("MODE", "URL|PATH"), action=_ViewerOption,
                    help="none; web: live Rerun web viewer on 127.0.0.1 ([viewer] bind, web_port, grpc_port); "
                         "save [PATH]: the recording to PATH (default RUN_DIR/run.rrd); connect [URL]: send it to a "
                         "Rerun viewer already open (default rerun+http://127.0.0.1:9876/proxy, a native `rerun`); "
                         "overrides [viewer] mode, save_path, connect_url; goes after CONFIG")
 
+
+def configure_kill(sub: Subparsers) -> None:
     p = sub.add_parser("kill", help="fault injection: kill, freeze or restart one robot of a running run")
     p.add_argument("run_dir", type=Path, help="the run's directory (its processes.json)")
     p.add_argument("robot", type=int, metavar="ROBOT_ID", help="the robot's id")
@@ -197,9 +226,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the launcher restarts the robot S seconds after it exited")
     p.add_argument("--for", dest="for_s", type=float, metavar="S", help="with --signal STOP: wake it after S seconds")
 
+
+def configure_view(sub: Subparsers) -> None:
     p = sub.add_parser("view", help="open a saved run (RUN_DIR/run.rrd) in the Rerun web viewer")
     p.add_argument("run_dir", type=Path, help="a run directory recorded with --viewer save, or an .rrd file")
 
+
+def configure_agent(sub: Subparsers) -> None:
     p = sub.add_parser("agent", help="run one robot process")
     p.add_argument("--id", type=int, required=True, metavar="N", help="the robot's id, 0..K-1 (one not started by `flowfl up`)")
     _add_zenoh(p)
@@ -208,63 +241,74 @@ def build_parser() -> argparse.ArgumentParser:
                                                         "(DIR/agents/robot-N.json, robot-N-model.npz)")
     _add_credentials(p, "this robot: copy RUN_DIR/credentials/robot-N.json from the run's host")
 
-    p = _add_internal_parser(sub, "world")
-    _add_run_config(p)
-    _add_zenoh(p)
-    p.add_argument("--out", type=Path, required=True, metavar="RUN_DIR", help="the run directory")
-    _add_credentials(p)
-    _add_exit_with(p)
 
-    p = _add_internal_parser(sub, "server")
-    _add_run_config(p)
-    _add_zenoh(p)
-    p.add_argument("--out", type=Path, required=True, metavar="RUN_DIR", help="the run directory")
-    _add_credentials(p)
-    _add_exit_with(p)
+def _add_internal_parser(sub: Subparsers, name: str) -> argparse.ArgumentParser:
+    """An internal subcommand (`INTERNAL`): it parses, but `--help` lists it in the epilog, not the commands.
 
+    `help=argparse.SUPPRESS` does not hide a subparser (argparse prints the literal
+    "==SUPPRESS==" in its list); a subparser added without `help=` has no entry in the list, and
+    `build_parser` leaves it out of the usage's `{...}`.
+    """
+    return sub.add_parser(name, description=f"{INTERNAL[name]}. `flowfl up` starts it.")
+
+
+def configure_processes(sub: Subparsers) -> None:
+    """The internal subcommands, in `INTERNAL`'s order: the processes `flowfl up` starts."""
+    for name in ("world", "server"):
+        p = _add_internal_parser(sub, name)
+        _add_run_config(p)
+        _add_zenoh(p)
+        _add_run_out(p)
+        _add_credentials(p)
+        _add_exit_with(p)
     p = _add_internal_parser(sub, "router")
     p.add_argument("--listen", required=True, metavar="ENDPOINT", help="endpoint to listen on")
     p.add_argument("--lease-ms", type=int, default=1000, metavar="MS", help="Zenoh lease in ms (default 1000)")
     p.add_argument("--zenoh-config", type=Path, metavar="FILE",
                    help="JSON object of Zenoh config path -> JSON5 value (RUN_DIR/credentials/router.json)")
     _add_exit_with(p)
-
     p = _add_internal_parser(sub, "viewer-feed")
     _add_run_config(p)
     _add_zenoh(p)
     _add_credentials(p)
     _add_exit_with(p)
-
     p = _add_internal_parser(sub, "template")
     _add_run_config(p)
     _add_zenoh(p)
-    p.add_argument("--out", type=Path, required=True, metavar="RUN_DIR", help="the run directory")
+    _add_run_out(p)
     p.add_argument("--credentials-dir", type=Path, metavar="DIR", help="robot N uses DIR/robot-N.json")
     _add_exit_with(p)
 
+
+def configure_vote(sub: Subparsers) -> None:
     p = sub.add_parser("vote", help="vote a run's final model from the robot summaries in RUN_DIR/agents/ "
                                     "(after copying in those of robots that ran on other hosts)")
     p.add_argument("run_dir", type=Path, help="the run's directory (writes RUN_DIR/final_model.npz)")
 
+
+def configure_rounds(sub: Subparsers) -> None:
     p = sub.add_parser("rounds", help="per-round federated loss and barrier time of a learning run")
     p.add_argument("run_dir", type=Path, help="a run's directory (its rounds.csv and comm_graph.dat), or a replay's")
-    p.add_argument("--json", action="store_true", help="print the rounds as JSON on stdout instead of the table")
+    _add_json(p, "the rounds")
 
+
+def configure_replay(sub: Subparsers) -> None:
     p = sub.add_parser("replay", help="replay a recorded run's learning in one process (any mode, q_F, quota, model)")
     p.add_argument("run_dir", type=Path, help="the recorded run (its trajectories.dat and comm_graph.dat)")
     p.add_argument("--mode", choices=("flowfl", "fl"), help="learning mode (default: the run's)")
     p.add_argument("--q-f", type=float, metavar="Q", help="quorum fraction q_F (default: the run's)")
     p.add_argument("--quota", type=int, metavar="N", help="sample quota (default: the run's)")
     p.add_argument("--model", metavar="KIND", help="forecaster: paper or delta (default: the run's)")
-    p.add_argument("--set", action="append", default=[], metavar="SECTION.FIELD=VALUE",
-                   help="override another [learning] field, e.g. learning.lr=0.003, or replay an insider "
-                        "attack, e.g. attack.kind=noise --set attack.fraction=0.2 (repeatable)")
+    _add_set(p, "override another [learning] field, e.g. learning.lr=0.003, or replay an insider "
+                "attack, e.g. attack.kind=noise --set attack.fraction=0.2 (repeatable)")
     p.add_argument("--out", type=Path, metavar="DIR", help="output directory (default RUN_DIR/replays/<settings>)")
     p.add_argument("--workers", type=int, default=0, metavar="N",
                    help="run the learners' local epochs in N worker processes, the same bytes as in one "
                         "(default 0: in the replay's process)")
-    p.add_argument("--no-progress", action="store_true", help="no progress line on stderr")
+    _add_no_progress(p)
 
+
+def configure_evaluate(sub: Subparsers) -> None:
     p = sub.add_parser("evaluate", help="ADE/FDE of a run's models and baselines on its test period, "
                                         "round timing, plots")
     p.add_argument("run_dir", type=Path, help="the run (or replay) whose models are scored")
@@ -272,9 +316,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="score RUN_DIR's models on this run's test period instead (e.g. another seed)")
     p.add_argument("--out", type=Path, metavar="DIR",
                    help="where eval.json, predictions.npz and the PNGs go (default RUN_DIR/eval)")
-    p.add_argument("--json", action="store_true",
-                   help="print the report (eval.json's content and where it went) as JSON on stdout instead of the table")
+    _add_json(p, "the report (eval.json's content and where it went)")
 
+
+def configure_centralized(sub: Subparsers) -> None:
     p = sub.add_parser("centralized", help="train the centralized baseline on a run's training-period samples")
     p.add_argument("run_dir", type=Path, help="the run whose samples are pooled (and whose rounds give the epochs)")
     p.add_argument("more_run_dirs", type=Path, nargs="*", metavar="RUN_DIR",
@@ -289,8 +334,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="0: one pass over the pooled samples (default); -1: as many steps as samples; N: N steps")
     p.add_argument("--max-steps", type=int, metavar="N",
                    help="cap the round-matched epochs at N minibatch steps in all (default: no cap)")
-    p.add_argument("--no-progress", action="store_true", help="no progress line on stderr")
+    _add_no_progress(p)
 
+
+def configure_ablate(sub: Subparsers) -> None:
     p = sub.add_parser("ablate", help="one row of the context model's information ablation, trained centrally")
     p.add_argument("dataset", type=Path, help="a dataset recorded with [run] record_context = true")
     p.add_argument("--row", required=True, choices=("track", "neighbours", "sensors", "oracle"),
@@ -300,8 +347,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-steps", type=int, default=40_000, metavar="N",
                    help="minibatch-step budget: as many whole passes as fit (default 40000)")
     p.add_argument("--epochs", type=int, default=1000, metavar="N", help="at most this many passes (default 1000)")
-    p.add_argument("--no-progress", action="store_true", help="no progress line on stderr")
+    _add_no_progress(p)
 
+
+def configure_sweep(sub: Subparsers) -> None:
     p = sub.add_parser("sweep", help="the paper's Section V grid on recorded datasets (resumable) and its report")
     p.add_argument("--name", default="paper", help="sweep name: runs/sweeps/NAME and reports/NAME (default paper)")
     p.add_argument("--behaviors", default="avoidance", metavar="LIST",
@@ -311,16 +360,20 @@ def build_parser() -> argparse.ArgumentParser:
                    help="comma-separated q_F:quota pairs (default the paper's four: 0.2:20,0.2:60,0.6:20,0.6:60)")
     p.add_argument("--models", default="paper,delta", metavar="LIST",
                    help="comma-separated forecasters: paper, delta or plug-ins (package.module:name) (default paper,delta)")
-    p.add_argument("--datasets", type=Path, metavar="DIR", help="recorded datasets, DIR/<behavior>-<K> (default runs/datasets)")
+    _add_datasets(p)
     p.add_argument("--out", type=Path, metavar="DIR", help="cell directories (default runs/sweeps/NAME)")
     p.add_argument("--report-dir", type=Path, help="reports go to REPORT_DIR/NAME (default reports)")
     p.add_argument("--steps", type=int, metavar="N", help="steps of datasets recorded now (default the compose file's 50,000)")
     p.add_argument("--no-record", action="store_true", help="never record a missing dataset")
-    p.add_argument("--set", action="append", default=[], metavar="learning.FIELD=VALUE",
-                   help="replay every cell with this [learning] override, e.g. learning.lr_decay_rounds=20 "
-                        "(repeatable; give the sweep its own --name: cells of another name's settings are reused)")
-    p.add_argument("--report-only", action="store_true",
-                   help="run nothing: write the report of what the cells hold now")
+    _add_set(p, "replay every cell with this [learning] override, e.g. learning.lr_decay_rounds=20 "
+                "(repeatable; give the sweep its own --name: cells of another name's settings are reused)",
+             metavar="learning.FIELD=VALUE")
+    _add_report_only(p)
+    _add_sweep_cluster(p)
+
+
+def _add_sweep_cluster(p: argparse.ArgumentParser) -> None:
+    """`flowfl sweep`'s options of where and how its steps run."""
     p.add_argument("-j", "--jobs", type=int, metavar="N",
                    help="steps at once on this machine (default one per core); with --cluster: at most N at once "
                         "(default the cluster's worker threads)")
@@ -334,6 +387,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --cluster: how long to wait for the scheduler and a first worker (default 30)")
     stall_option(p)
 
+
+def configure_context(sub: Subparsers) -> None:
     p = sub.add_parser("context", help="the context model against delta and the baselines, and the information "
                        "ablation, on the four datasets (resumable) and reports/context/report.md")
     p.add_argument("--behaviors", default="avoidance,flocking", metavar="LIST",
@@ -341,12 +396,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--robots", default="15,60", metavar="LIST", help="comma-separated K values (default 15,60)")
     p.add_argument("--models", default="delta,context", metavar="LIST",
                    help="context, and delta beside it, in the order their steps run (default delta,context)")
-    p.add_argument("--datasets", type=Path, metavar="DIR", help="recorded datasets, DIR/<behavior>-<K> (default runs/datasets)")
+    _add_datasets(p)
     p.add_argument("--out", type=Path, metavar="DIR", help="where the cells go (default runs/context)")
     p.add_argument("--report-dir", type=Path, metavar="DIR", help="the report goes to DIR/context (default reports)")
     p.add_argument("-j", "--jobs", type=int, metavar="N", help="steps at once (default one per core)")
     p.add_argument("--no-record", action="store_true", help="do not record a missing dataset: skip its cells")
-    p.add_argument("--report-only", action="store_true", help="run nothing: write the report from what is there")
+    _add_report_only(p, "from what is there")
     p.add_argument("--fresh", action="store_true",
                    help="run every step, even those whose rows the report's results.json already holds")
     p.add_argument("--centralized-max-steps", type=int, default=400_000, metavar="N",
@@ -355,6 +410,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="minibatch-step budget of each ablation row (default 40000)")
     stall_option(p)
 
+
+def configure_robustness(sub: Subparsers) -> None:
     p = sub.add_parser("robustness", help="every insider attack against every aggregation rule on recorded "
                                           "datasets (resumable) and reports/robustness/report.md")
     p.add_argument("--datasets", type=Path, default=Path("runs/datasets"), metavar="DIR",
@@ -367,10 +424,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-live", action="store_true", help="skip the live run of each attack")
     p.add_argument("--fresh", action="store_true",
                    help="rerun every cell, even those the report dir's results.json holds for the same dataset")
-    p.add_argument("--report-only", action="store_true",
-                   help="run nothing: write the report of what the cells hold now")
+    _add_report_only(p)
     stall_option(p)
 
+
+def configure_bench(sub: Subparsers) -> None:
     p = sub.add_parser("bench", help="benchmark whole runs: speed, start-up, CPU and memory per process, "
                                      "Zenoh messages and bytes per step, local epochs, barrier times")
     p.add_argument("--robots", default="15,60", metavar="LIST", help="comma-separated K values (default 15,60)")
@@ -380,21 +438,25 @@ def build_parser() -> argparse.ArgumentParser:
                    help="learning mode (default flowfl; none: the backbone alone)")
     p.add_argument("--quota", type=int, default=20, metavar="N", help="sample quota (default 20)")
     p.add_argument("--q-f", type=float, default=0.2, metavar="Q", help="quorum fraction q_F (default 0.2)")
-    p.add_argument("--set", action="append", default=[], metavar="SECTION.FIELD=VALUE",
-                   help="more config overrides for `flowfl up` (repeatable)")
+    _add_set(p, "more config overrides for `flowfl up` (repeatable)")
     p.add_argument("--json", type=Path, metavar="FILE", help="also write the figures to FILE as JSON")
     p.add_argument("--keep", action="store_true", help="keep the run directories")
     p.add_argument("--scratch", type=Path, metavar="DIR", help="where run directories go (default a temp dir)")
     p.add_argument("--timeout", type=float, default=1800.0, metavar="S", help="seconds before a run is stopped (default 1800)")
     p.add_argument("--mem-samples", type=int, default=10, metavar="N",
                    help="memory rounds per run, evenly spaced over the steps (default 10)")
-    p.add_argument("--no-progress", action="store_true", help="no progress line on stderr")
+    _add_no_progress(p)
 
+
+def configure_dataset(sub: Subparsers) -> None:
     p = sub.add_parser("dataset", help="federated dataset tools")
     dsub = p.add_subparsers(dest="dataset_cmd", required=True, help="`flowfl dataset stats --help`")
     s = dsub.add_parser("stats", help="print the paper's Table II for a run directory")
     s.add_argument("run_dir", type=Path, help="a run's directory (its trajectories.dat and comm_graph.dat)")
-    s.add_argument("--json", action="store_true", help="print the figures as JSON on stdout instead of the table")
+    _add_json(s, "the figures")
+
+
+def configure_export(sub: Subparsers) -> None:
     p = sub.add_parser("export", help="write a run's final model (TorchScript) or dataset (Parquet) "
                                       "for use outside flowfl")
     esub = p.add_subparsers(dest="export_cmd", required=True, help="`flowfl export model --help`")
@@ -410,10 +472,14 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", type=Path, metavar="DIR",
                    help="where trajectories.parquet, poses.parquet and comm_graph.parquet go "
                         "(default RUN_DIR/export)")
-    sub.metavar = "{" + ",".join(a.dest for a in sub._choices_actions) + "}"
-    for parser in _subparsers(ap):  # `flowfl rounds X --log-level debug` as well as `flowfl --log-level debug ...`
-        _add_log_level(parser, argparse.SUPPRESS)
-    return ap
+
+
+#: The subcommands in the order `--help` lists them (and argparse's "invalid choice" message names them).
+SUBCOMMANDS: tuple[Callable[[Subparsers], None], ...] = (
+    configure_up, configure_kill, configure_view, configure_agent, configure_processes, configure_vote,
+    configure_rounds, configure_replay, configure_evaluate, configure_centralized, configure_ablate,
+    configure_sweep, configure_context, configure_robustness, configure_bench, configure_dataset, configure_export,
+)
 
 
 def _subparsers(parser: argparse.ArgumentParser) -> list[argparse.ArgumentParser]:
@@ -480,18 +546,6 @@ class _Version(argparse.Action):
     def __call__(self, parser, namespace, values, option_string=None):
         sys.stdout.write(f"{parser.prog} {version()}\n")
         parser.exit()
-
-
-def _add_internal_parser(sub: argparse._SubParsersAction, name: str) -> argparse.ArgumentParser:
-    """An internal subcommand (`INTERNAL`): it parses, but `--help` lists it in the epilog, not the commands.
-
-    `help=argparse.SUPPRESS` does not hide a subparser (argparse prints the literal
-    "==SUPPRESS==" in its list), so the parser is added without help, its entry is taken out of
-    the list `--help` prints, and `build_parser` writes the usage's `{...}` from what is left.
-    """
-    p = sub.add_parser(name, description=f"{INTERNAL[name]}. `flowfl up` starts it.")
-    sub._choices_actions[:] = [a for a in sub._choices_actions if a.dest != name]
-    return p
 
 
 def _internal_listing() -> str:

@@ -2,14 +2,15 @@
 
 A file has one table per section below (`[run]`, `[clock]`, ...); every field is optional and
 has the default shown. An unknown section or field, or a value of the wrong type or range, is a
-`ConfigError` whose one-line message names the file and the field.
+`ConfigError` whose one-line message names the file and the field. What a field accepts is
+declared in its metadata (`flowfl.config_checks`); the rules between fields are the `_check_*`
+functions after `Config`.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
-import re
 import tomllib
 import typing
 from collections.abc import Mapping
@@ -17,25 +18,43 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from flowfl.config_checks import above, at_least, must, one_of, refusal, within
+from flowfl.config_checks import is_plugin_path as is_plugin_path
+from flowfl.config_overrides import Origins, Override, apply_overrides
+from flowfl.config_overrides import apply_override as apply_override
 from flowfl.errors import ConfigError
 from flowfl.wire.compress import SCHEMES as COMPRESSION
 from flowfl.wire.keys import check_run_name
 
 BEHAVIORS = ("avoidance", "flocking", "foraging", "mixed")
 CLOCK_MODES = ("lockstep", "realtime")
+_FRACTION = within(0, 1, "expected a fraction in (0, 1]", lo_open=True)
+_CLOSED_FRACTION = within(0, 1, "expected a fraction in [0, 1]")
+_FINITE_POSITIVE = within(0, math.inf, "expected a finite value > 0", lo_open=True, hi_open=True)
+_COUNT_OR_DEFAULT = at_least(-1, "expected -1 (default) or a count >= 0")
+_PORT = within(0, 65535, "expected a TCP port, 0 to 65535 (0: a free one)")
+
+
+def _is_run_name(name: str) -> bool:
+    """Whether `name` can be a run's name (`flowfl.wire.keys.check_run_name`)."""
+    try:
+        check_run_name(name)
+    except ValueError:
+        return False
+    return True
 
 
 @dataclass(frozen=True)
 class RunSection:
-    name: str = "run"
+    name: str = field(default="run", metadata=must(_is_run_name, "use 1-64 letters, digits, '-' or '_'"))
     """Run name: the Zenoh key prefix flowfl/<name>/ and the default run-directory name."""
-    behavior: str = "avoidance"
+    behavior: str = field(default="avoidance", metadata=one_of(BEHAVIORS))
     """Swarm behaviour and arena: avoidance, flocking, foraging or mixed."""
-    robots: int = 15
+    robots: int = field(default=15, metadata=within(1, 1000, "expected 1..1000"))
     """Number of robots K."""
-    steps: int = 50_000
+    steps: int = field(default=50_000, metadata=at_least(1))
     """Control steps to simulate (10 per simulated second)."""
-    seed: int = 0
+    seed: int = field(default=0, metadata=at_least(0))
     """Seed of the arena, sensing noise, wheel biases, radio loss and every robot's generator."""
     record_context: bool = False
     """Each sample carries its context (what its observer sensed over the observed steps,
@@ -47,49 +66,49 @@ class RunSection:
 
 @dataclass(frozen=True)
 class ClockSection:
-    mode: str = "lockstep"
+    mode: str = field(default="lockstep", metadata=one_of(CLOCK_MODES))
     """lockstep: a step advances when every live robot answered (or at the deadline); realtime: fixed rate."""
-    speed: float = 1.0
+    speed: float = field(default=1.0, metadata=above(0))
     """realtime only: simulated seconds per wall second."""
-    deadline_s: float = 30.0
+    deadline_s: float = field(default=30.0, metadata=above(0))
     """lockstep, mode fl only: longest wait for the FL server's answer before the step advances
     without it (robots are bounded by suspend_after_s)."""
-    suspend_after_s: float = 2.0
+    suspend_after_s: float = field(default=2.0, metadata=above(0))
     """lockstep only: a live robot that has not answered its view within this many wall seconds is
     suspended from the step barrier (its body stops; it keeps getting views) until it answers a
     current view. Dead robots are noticed at once through liveliness; a suspension makes the run
     non-repeatable (the world logs and counts it)."""
-    router_lost_s: float = 5.0
+    router_lost_s: float = field(default=5.0, metadata=above(0))
     """A process whose Zenoh session has had no router for this many wall seconds exits (code 3)."""
-    startup_timeout_s: float = 60.0
+    startup_timeout_s: float = field(default=60.0, metadata=above(0))
     """How long the world waits for all K robots to come up before it starts with those that did."""
 
 
 @dataclass(frozen=True)
 class RadioSection:
-    range: float = 2.0
+    range: float = field(default=2.0, metadata=above(0))
     """Communication range, m: a broadcast reaches exactly the robots this close at that step."""
-    loss: float = 0.0
+    loss: float = field(default=0.0, metadata=within(0, 1, "expected a probability in [0, 1]"))
     """Probability that one packet on one link is lost."""
-    delay_steps: int = 0
+    delay_steps: int = field(default=0, metadata=at_least(0))
     """Extra steps a packet waits before delivery (the minimum is one hop per step)."""
-    max_payload: int = 1 << 20
+    max_payload: int = field(default=1 << 20, metadata=at_least(1))
     """Largest radio payload, bytes; larger ones are dropped and counted."""
-    beacon_period: int = 0
+    beacon_period: int = field(default=0, metadata=at_least(0, "expected >= 0 (0 = off)"))
     """Every robot broadcasts a small beacon every this many steps (a connectivity probe); 0 = off."""
-    bandwidth: int = 0
+    bandwidth: int = field(default=0, metadata=at_least(0, "expected >= 0 (0 = unlimited)"))
     """Bytes each robot's radio puts on the air per step (0 = unlimited): broadcasts wait in the
     sender's queue and a payload larger than this takes several steps to leave."""
-    queue_bytes: int = 1 << 20
+    queue_bytes: int = field(default=1 << 20, metadata=at_least(1))
     """With a bandwidth: largest backlog of one sender's queue, bytes; a broadcast that does not
     fit is dropped and counted."""
 
 
 @dataclass(frozen=True)
 class SensingSection:
-    range: float = 2.0
+    range: float = field(default=2.0, metadata=above(0))
     """Range-and-bearing sensing range, m."""
-    noise: float = 0.01
+    noise: float = field(default=0.01, metadata=at_least(0))
     """Standard deviation of the Gaussian noise on each neighbour coordinate, m."""
     line_of_sight: bool = False
     """Boxes and cylinders between two robots cut both sensing and radio (ARGoS's range-and-bearing)."""
@@ -99,13 +118,13 @@ class SensingSection:
 
 @dataclass(frozen=True)
 class ArenaSection:
-    size: float = 0.0
+    size: float = field(default=0.0, metadata=at_least(0))
     """Side of the square arena, m; 0 keeps the behaviour's default (4, 5, 4, 6)."""
-    boxes: int = -1
+    boxes: int = field(default=-1, metadata=_COUNT_OR_DEFAULT)
     """Number of 0.3 m boxes; -1 keeps the behaviour's default."""
-    cylinders: int = -1
+    cylinders: int = field(default=-1, metadata=_COUNT_OR_DEFAULT)
     """Number of 0.15 m-radius cylinders; -1 keeps the behaviour's default."""
-    food: int = -1
+    food: int = field(default=-1, metadata=_COUNT_OR_DEFAULT)
     """Number of food items (foraging, mixed); -1 keeps the default (30 foraging, 20 mixed)."""
     placement: tuple = ()
     """Explicit start poses [[x, y, theta], ...], one per robot; empty = the behaviour's placement."""
@@ -117,9 +136,9 @@ class ArenaSection:
 
 @dataclass(frozen=True)
 class RobotSection:
-    max_speed: float = 0.0
+    max_speed: float = field(default=0.0, metadata=at_least(0))
     """Wheel speed, m/s; 0 keeps the behaviour's default (0.05 avoidance, 0.10 otherwise)."""
-    sample_length: int = 100
+    sample_length: int = field(default=100, metadata=at_least(2))
     """Steps in one training sample (a neighbour trajectory)."""
 
 
@@ -139,73 +158,69 @@ AGGREGATE_RULES = {
     "clip": "flowfl.learning.robust:clip_rule",
     "balance": "flowfl.learning.robust:balance_rule",
 }
-_PLUGIN_PATH = re.compile(r"[A-Za-z_]\w*(\.[A-Za-z_]\w*)*:[A-Za-z_]\w*(\.[A-Za-z_]\w*)*")
-
-
-def is_plugin_path(value: str) -> bool:
-    """Whether `value` has the form of a plug-in's dotted path, `package.module:name`."""
-    return isinstance(value, str) and bool(_PLUGIN_PATH.fullmatch(value))
 
 
 @dataclass(frozen=True)
 class LearningSection:
-    mode: str = "none"
+    mode: str = field(default="none", metadata=one_of(LEARNING_MODES))
     """none: robots only move and record; flowfl: serverless Flow-FL through the virtual stigmergy;
     fl: FL with a server process, reached over an infrastructure link (no range filter)."""
-    quota: int = 20
+    quota: int = field(default=20, metadata=at_least(1))
     """Samples a robot collects before it marks itself ready for the next round."""
-    q_f: float = 0.2
+    q_f: float = field(default=0.2, metadata=_FRACTION)
     """Quorum fraction: a round starts when the quorum of the K robots are ready. flowfl: max(1, round(q_f * K)),
     halves up (`learning.barrier.quorum_for`); fl: the server's max(1, ceil(q_f * K))
     (`learning.fl_server.server_quorum`)."""
-    model: str = "paper"
+    model: str = field(default="paper", metadata=one_of(LEARNING_MODELS, plugins=True))
     """Forecaster: paper (absolute positions in, the paper's architecture); delta (displacements in,
     a correction on constant velocity out; same budget, 3,040 weights at hidden 16); context (the
     delta recipe in the neighbour's motion frame plus what the observer sensed, 5,424 weights at
     hidden 16; needs `[run] record_context`); or a plug-in's package.module:name (docs/plugins.md)."""
-    aggregate: str = "fedavg"
+    aggregate: str = field(default="fedavg", metadata=one_of(AGGREGATE_RULES, plugins=True))
     """Aggregation rule of a round's updates: fedavg (the paper's); the robust median, trimmed_mean,
     clip or balance (`flowfl.learning.robust`); or a plug-in's package.module:name (docs/plugins.md);
     the same in Flow-FL, FL and replay."""
-    trim: float = 0.2
+    trim: float = field(default=0.2, metadata=within(
+        0, 0.5, "expected a fraction in [0, 0.5) of the updates to drop at each end", hi_open=True))
     """aggregate trimmed_mean: the fraction of the updates dropped at each end, per coordinate
     (floor(trim * n) of n updates; none below 5 updates at 0.2)."""
-    clip_norm: float = 0.0
+    clip_norm: float = field(default=0.0, metadata=within(
+        0, math.inf, "expected a finite radius >= 0 (0: the median change norm)", hi_open=True))
     """aggregate clip: the L2 radius each learner's change to the base model is clipped to; 0: the
     median of the round's change norms."""
-    balance_gamma: float = 0.5
+    balance_gamma: float = field(default=0.5, metadata=_FINITE_POSITIVE)
     """aggregate balance: an update is accepted if ||w - base|| <= balance_gamma * ||base||. Honest
     learners of a smoke run (quota 8, 8-17 samples) move 0.06-0.15 of ||base|| (delta and paper
     models), about in proportion to their samples; 0.5 leaves room for quota 20 (the compose runs)
     and still refuses N(0, 0.5) noise per weight (about 4) or a 30x scaled update (about 3)."""
-    hidden: int = 16
+    hidden: int = field(default=16, metadata=at_least(1))
     """LSTM hidden size (the paper's text says 16, the authors' scripts 32)."""
-    dropout: float = 0.2
+    dropout: float = field(default=0.2, metadata=within(0, 1, "expected a probability in [0, 1)", hi_open=True))
     """Dropout after the LSTM."""
-    lr: float = 0.001
+    lr: float = field(default=0.001, metadata=above(0))
     """RMSProp learning rate."""
-    batch_size: int = 32
+    batch_size: int = field(default=32, metadata=at_least(1))
     """Minibatch size of local training."""
-    batches_per_epoch: int = -1
+    batches_per_epoch: int = field(default=-1, metadata=at_least(-1, "expected -1, 0 or a count"))
     """-1: as many minibatch steps as training samples (the authors' scripts); 0: one pass; N: N steps."""
-    keep_samples: int = 0
+    keep_samples: int = field(default=0, metadata=at_least(0, "expected 0 (forget after training) or a sample count"))
     """0: a learner forgets its samples once it trained on them (the paper); N > 0: it keeps its
     newest N trained-on samples and trains each round on them plus its new quota (a local replay
     memory: the data never leaves the robot, the model sees it in more than one round)."""
-    lr_decay_rounds: int = 0
+    lr_decay_rounds: int = field(default=0, metadata=at_least(0, "expected 0 (constant) or a number of rounds"))
     """0: a constant learning rate (the paper); tau > 0: round r trains at lr * tau / (tau + r - 1),
     so late rounds move the shared model less and the final model is less the noise of its last
     few learners (the centralized baseline decays per epoch the same way)."""
-    epoch_steps: int = 5
+    epoch_steps: int = field(default=5, metadata=at_least(1))
     """Control steps a local epoch is accounted for: a learner shares its weights this many steps
     after it saw the quorum (lockstep; in realtime mode it shares when training is done)."""
-    share_timeout_steps: int = 600
+    share_timeout_steps: int = field(default=600, metadata=at_least(1))
     """mode fl: a robot waiting for the server's DONE gives up after this many steps (a lost link)."""
-    member_timeout_steps: int = 0
+    member_timeout_steps: int = field(default=0, metadata=at_least(0, "expected >= 0 (0: auto)"))
     """Steps after the quorum after which a round drops the learners whose update has not arrived
     (Flow-FL: the robot writes a drop entry; FL: the server closes the round); 0: auto,
     4 * epoch_steps + 4 * (K - 1) + 20 (training, twice the hop diameter, two query periods)."""
-    max_weight: float = 1000.0
+    max_weight: float = field(default=1000.0, metadata=_FINITE_POSITIVE)
     """An update holding a weight of larger magnitude (or NaN, infinity) is rejected before averaging."""
     sign_entries: bool = False
     """flowfl: every stigmergy entry carries its writer's Ed25519 signature, checked by every replica
@@ -217,21 +232,21 @@ class LearningSection:
     re-broadcast of the recent ready lists, above all) go out in one radio payload; each is taken
     in as if it had come alone, so the rounds are the same as with false (one payload each, as
     before), with far fewer packets."""
-    relay: str = "flood"
+    relay: str = field(default="flood", metadata=one_of(("flood", "pruned")))
     """flowfl: how a robot passes on a learner's weights it has just taken in. flood (the paper's
     virtual stigmergy): it re-broadcasts every new entry. pruned: it sends its neighbour list
     beside its broadcasts, and does not re-broadcast weights when each of its neighbours was a
     neighbour of a robot it heard them from (they heard them too); what it skips, repair (the
     queries for missing weights) still brings to a robot that missed it."""
-    compress: str = "none"
+    compress: str = field(default="none", metadata=one_of(COMPRESSION))
     """How a learner's shared weights travel (`flowfl.wire.compress`): none (float32, 4 bytes a
     weight), float16 (2 bytes) or int8 (1 byte plus a float32 scale per 256 weights); every
     replica and the FL server decode them alike, the writer's own aggregate included."""
-    seed: int = 7
+    seed: int = field(default=7, metadata=at_least(0))
     """Seed of the common initial weights."""
-    server_latency_steps: int = 1
+    server_latency_steps: int = field(default=1, metadata=at_least(1))
     """mode fl: steps a payload takes on the infrastructure link, each way (robot -> server, server -> robot)."""
-    train_fraction: float = 0.8
+    train_fraction: float = field(default=0.8, metadata=_FRACTION)
     """Samples that start in the first this fraction of the run are trained on; the rest are the
     test set (paper Section V-A: the first 4,000 s of 5,000). 1.0 trains on everything."""
 
@@ -241,23 +256,26 @@ VIEWER_MODES = ("none", "web", "save", "connect")
 DEFAULT_CONNECT_URL = "rerun+http://127.0.0.1:9876/proxy"
 #: The schemes of a Rerun gRPC URL (its path is /proxy).
 RERUN_SCHEMES = ("rerun://", "rerun+http://", "rerun+https://")
+_CONNECT_URL = must(
+    lambda url: url.isdigit() or url.startswith(RERUN_SCHEMES) and url.rstrip("/").endswith("/proxy"),
+    f"expected rerun+http://HOST:PORT/proxy (a Rerun viewer's gRPC URL, default {DEFAULT_CONNECT_URL}) or a port number")
 
 
 @dataclass(frozen=True)
 class ViewerSection:
-    mode: str = "none"
+    mode: str = field(default="none", metadata=one_of(VIEWER_MODES))
     """none; web: live Rerun web viewer (on `bind`); save: one .rrd file (`save_path`);
     connect: send the run to a Rerun viewer that is already open (`connect_url`)."""
-    connect_url: str = DEFAULT_CONNECT_URL
+    connect_url: str = field(default=DEFAULT_CONNECT_URL, metadata=_CONNECT_URL)
     """connect: the viewer's gRPC URL (rerun+http://HOST:PORT/proxy), or just its port on 127.0.0.1.
     Default: where a native `rerun` listens. A viewer that does not answer: one warning, no viewer."""
     save_path: str = ""
     """save: the .rrd file to write (relative to where `flowfl up` runs); empty: RUN_DIR/run.rrd."""
-    bind: str = "127.0.0.1"
+    bind: str = field(default="127.0.0.1", metadata=must(str.strip, "expected an address such as 127.0.0.1 or 0.0.0.0"))
     """web: the address the viewer's two ports listen on (0.0.0.0: every interface)."""
-    web_port: int = 0
+    web_port: int = field(default=0, metadata=_PORT)
     """web: the port of the web viewer's page (HTTP); 0: a free port."""
-    grpc_port: int = 0
+    grpc_port: int = field(default=0, metadata=_PORT)
     """web, save: the port of the Rerun gRPC server the processes log into; 0: a free port."""
     grpc_url: str = ""
     """Filled in by the launcher: the Rerun server every process logs into (empty: none answers)."""
@@ -265,19 +283,20 @@ class ViewerSection:
     """Filled in by the launcher: the recording id shared by all processes of the run."""
     app_id: str = "flowfl"
     """Rerun application id."""
-    world_every: int = 1
+    world_every: int = field(default=1, metadata=at_least(1))
     """The world logs the swarm every this many steps."""
-    forecasters: int = 3
+    forecasters: int = field(default=3, metadata=at_least(0))
     """Robots 0..N-1 log the current model's forecasts of the neighbours they record."""
-    forecast_every: int = 5
+    forecast_every: int = field(default=5, metadata=at_least(1))
     """A forecasting robot logs one forecast for every this many samples it completes."""
 
 
 @dataclass(frozen=True)
 class ZenohSection:
-    listen: str = "tcp/127.0.0.1:0"
+    listen: str = field(default="tcp/127.0.0.1:0", metadata=must(
+        lambda s: s.startswith(("tcp/", "udp/")), "expected an endpoint like tcp/127.0.0.1:7447"))
     """Router endpoint; port 0 picks a free port. Use the host's address for robots on other hosts."""
-    lease_ms: int = 1000
+    lease_ms: int = field(default=1000, metadata=at_least(100))
     """Transport lease: a frozen process is declared dead after about this long."""
     auth: bool = True
     """Per-run credentials and an access-control list on the router (README "Access control");
@@ -298,7 +317,7 @@ class FaultsSection:
 
     kill: tuple = ()
     """Robot ids to SIGKILL."""
-    kill_fraction: float = 0.0
+    kill_fraction: float = field(default=0.0, metadata=_CLOSED_FRACTION)
     """Fraction of the robots (rounded) to SIGKILL, drawn from the seed among those not in `kill`."""
     kill_at: tuple = ()
     """Steps of the kills, one per killed robot in order (cycled); empty = drawn from the seed in `window`."""
@@ -310,16 +329,17 @@ class FaultsSection:
     """Robot ids to SIGSTOP (frozen), then SIGCONT after `freeze_for_s` (or `freeze_for_steps`)."""
     freeze_at: tuple = ()
     """Steps of the freezes (cycled); empty = drawn from the seed in `window`."""
-    freeze_for_s: float = 20.0
+    freeze_for_s: float = field(default=20.0, metadata=above(0))
     """Wall seconds a frozen robot stays frozen."""
-    freeze_for_steps: int = 0
+    freeze_for_steps: int = field(default=0, metadata=at_least(
+        0, "expected an integer >= 0 (0: wake after freeze_for_s)"))
     """If > 0: a frozen robot wakes when the world has gone this many steps past its freeze
     (instead of after `freeze_for_s`), whatever the machine's speed."""
     window: tuple = (0.2, 0.8)
     """Drawn steps fall in [window[0] * steps, window[1] * steps)."""
     partition_at: int = -1
     """Step from which the world's radio drops every link across the arena's vertical midline; < 0 = never."""
-    partition_steps: int = 0
+    partition_steps: int = field(default=0, metadata=at_least(0))
     """Steps the partition lasts."""
 
 
@@ -337,31 +357,31 @@ class AttackSection:
     The same in a live run and its replay (every draw is seeded), so a replay of a clean recording
     with an [attack] gives the bytes of the live attacked run."""
 
-    kind: str = "none"
+    kind: str = field(default="none", metadata=one_of(ATTACK_KINDS))
     """none; scale, sign_flip, noise, alie, ipm (the update a learner shares); poison_shift,
     poison_reverse (the samples it trains on); inflate (its sample count); drop_live, replay_old,
     flood (the protocol; drop_live and flood: Flow-FL only)."""
     robots: tuple = ()
     """Robot ids that attack."""
-    fraction: float = 0.0
+    fraction: float = field(default=0.0, metadata=_CLOSED_FRACTION)
     """Fraction of the K robots that attack, rounded half up: the ids in `robots` plus as many more as
     it takes, drawn from `seed` and run.seed among the others."""
-    start_step: int = 0
+    start_step: int = field(default=0, metadata=at_least(0))
     """The attackers behave from step 0 and attack from this step on."""
-    seed: int = 0
+    seed: int = field(default=0, metadata=at_least(0))
     """Seed of the attackers' draws (which robots, the noise)."""
     scale: float = 10.0
     """kind scale: the shared weights are base + scale * (trained - base) (model replacement)."""
-    noise_std: float = 0.5
+    noise_std: float = field(default=0.5, metadata=at_least(0))
     """kind noise: the shared weights are the base plus N(0, noise_std^2) per weight."""
-    alie_z: float = 0.0
+    alie_z: float = field(default=0.0, metadata=at_least(0, "expected >= 0 (0: Baruch et al.'s z_max)"))
     """kind alie: how many standard deviations the update sits from the honest mean; 0: Baruch et
     al.'s z_max for K robots and the number of attackers."""
-    ipm_epsilon: float = 0.5
+    ipm_epsilon: float = field(default=0.5, metadata=above(0))
     """kind ipm: the shared change is -ipm_epsilon times the honest mean change."""
     shift: float = 0.5
     """kind poison_shift: metres the predicted part of every training sample is moved sideways."""
-    replay_lag: int = 5
+    replay_lag: int = field(default=5, metadata=at_least(1))
     """kind replay_old: the shared update is the attacker's own update of this many rounds before."""
 
 
@@ -399,22 +419,6 @@ def _plain(v: Any) -> Any:
     return v
 
 
-class _Origins:
-    """Where each field's value came from: the file, or the override that set it.
-
-    An error about a field names its origin, so a typo in `--set run.robts=3` is reported as
-    `--set run.robts=3: [run] robts: unknown field`, not as a fault of the compose file.
-    """
-
-    def __init__(self, source: str, fields: Mapping[tuple[str, str | None], str] | None = None) -> None:
-        self.source = source
-        self.fields = dict(fields or {})
-        """(section, field) -> origin of the value; (section, None) -> origin of a whole section."""
-
-    def __call__(self, section: str, name: str | None = None) -> str:
-        return self.fields.get((section, name), self.source)
-
-
 def _check(source: str, section: str, name: str, typ: Any, value: Any) -> Any:
     where = f"{source}: [{section}] {name}"
     if typ is bool:
@@ -440,166 +444,100 @@ def _check(source: str, section: str, name: str, typ: Any, value: Any) -> Any:
     raise AssertionError(typ)
 
 
-def _validate(cfg: Config, origin: _Origins) -> None:
+Bad = typing.Callable[[str, str, str], ConfigError]
+"""`bad(section, field, what was expected)`: the error about that field, naming its origin and value."""
+
+
+def _validate(cfg: Config, origin: Origins) -> None:
+    """Check each field against what its metadata accepts, then the rules between fields."""
+
     def bad(section: str, name: str, why: str) -> ConfigError:
         return ConfigError(
             f"{origin(section, name)}: [{section}] {name}: {why}, got {getattr(getattr(cfg, section), name)!r}"
         )
 
-    r = cfg.run
-    try:
-        check_run_name(r.name)
-    except ValueError:
-        raise bad("run", "name", "use 1-64 letters, digits, '-' or '_'") from None
-    if r.behavior not in BEHAVIORS:
-        raise bad("run", "behavior", f"expected one of {', '.join(BEHAVIORS)}")
-    if not 1 <= r.robots <= 1000:
-        raise bad("run", "robots", "expected 1..1000")
-    if r.steps < 1:
-        raise bad("run", "steps", "expected >= 1")
-    if r.seed < 0:
-        raise bad("run", "seed", "expected >= 0")
-    c = cfg.clock
-    if c.mode not in CLOCK_MODES:
-        raise bad("clock", "mode", f"expected one of {', '.join(CLOCK_MODES)}")
-    if c.speed <= 0:
-        raise bad("clock", "speed", "expected > 0")
-    if c.deadline_s <= 0:
-        raise bad("clock", "deadline_s", "expected > 0")
-    if c.startup_timeout_s <= 0:
-        raise bad("clock", "startup_timeout_s", "expected > 0")
-    if c.suspend_after_s <= 0:
-        raise bad("clock", "suspend_after_s", "expected > 0")
-    if c.router_lost_s <= 0:
-        raise bad("clock", "router_lost_s", "expected > 0")
-    if cfg.radio.bandwidth < 0:
-        raise bad("radio", "bandwidth", "expected >= 0 (0 = unlimited)")
-    if cfg.radio.queue_bytes < 1:
-        raise bad("radio", "queue_bytes", "expected >= 1")
-    _validate_faults(cfg, bad)
-    _validate_attack(cfg, bad)
-    if cfg.radio.range <= 0:
-        raise bad("radio", "range", "expected > 0")
-    if not 0.0 <= cfg.radio.loss <= 1.0:
-        raise bad("radio", "loss", "expected a probability in [0, 1]")
-    if cfg.radio.delay_steps < 0:
-        raise bad("radio", "delay_steps", "expected >= 0")
-    if cfg.radio.beacon_period < 0:
-        raise bad("radio", "beacon_period", "expected >= 0 (0 = off)")
-    if cfg.radio.max_payload < 1:
-        raise bad("radio", "max_payload", "expected >= 1")
-    if cfg.sensing.range <= 0:
-        raise bad("sensing", "range", "expected > 0")
-    if cfg.sensing.noise < 0:
-        raise bad("sensing", "noise", "expected >= 0")
-    a = cfg.arena
-    if a.size < 0:
-        raise bad("arena", "size", "expected >= 0")
-    for n in ("boxes", "cylinders", "food"):
-        if getattr(a, n) < -1:
-            raise bad("arena", n, "expected -1 (default) or a count >= 0")
-    if a.placement:
-        if len(a.placement) != r.robots:
-            raise bad("arena", "placement", f"expected {r.robots} poses (one per robot)")
-        for p in a.placement:
-            if (
-                not isinstance(p, tuple)
-                or len(p) != 3
-                or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in p)
-            ):
-                raise bad("arena", "placement", "expected [x, y, theta] numbers for each robot")
+    for sec in dataclasses.fields(cfg):
+        refused = refusal(getattr(cfg, sec.name))
+        if refused:
+            raise bad(sec.name, *refused)
+    for rule in (_check_faults, _check_attack, _check_arena, _check_learning, _check_viewer, _check_auth):
+        rule(cfg, bad)
+
+
+def _numbers(row: Any, width: int) -> bool:
+    """Whether `row` is a tuple of `width` numbers (not booleans)."""
+    return (isinstance(row, tuple) and len(row) == width
+            and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in row))
+
+
+def _ids(values: tuple, end: int) -> bool:
+    """Whether every one of `values` is an integer in 0..end-1 (not a boolean)."""
+    return all(isinstance(x, int) and not isinstance(x, bool) and 0 <= x < end for x in values)
+
+
+def _check_faults(cfg: Config, bad: Bad) -> None:
+    """Robots and steps in range, no robot both killed and frozen, a window inside the run."""
+    f, k, steps = cfg.faults, cfg.run.robots, cfg.run.steps
+    for name, end in (("kill", k), ("freeze", k), ("restart", k), ("kill_at", steps), ("freeze_at", steps)):
+        if not _ids(getattr(f, name), end):
+            raise bad("faults", name, f"expected a list of integers in 0..{end - 1}")
+    if set(f.kill) & set(f.freeze):
+        raise bad("faults", "freeze", "expected robots not also in [faults] kill")
+    w = f.window
+    if not _numbers(w, 2) or not 0.0 <= w[0] < w[1] <= 1.0:
+        raise bad("faults", "window", "expected [start, end] fractions of the run, 0 <= start < end <= 1")
+
+
+def _check_attack(cfg: Config, bad: Bad) -> None:
+    """Attackers among the robots, and an attack only where it can be made."""
+    a, k = cfg.attack, cfg.run.robots
+    if not _ids(a.robots, k):
+        raise bad("attack", "robots", f"expected a list of robot ids in 0..{k - 1}")
+    if a.kind == "none":
+        return
+    if cfg.learning.mode == "none":
+        raise bad("attack", "kind", "an attack needs a learning mode: set [learning] mode = \"flowfl\" or \"fl\"")
+    if a.kind in STIGMERGY_ATTACKS and cfg.learning.mode != "flowfl":
+        raise bad("attack", "kind", "attacks the virtual stigmergy: needs [learning] mode = \"flowfl\"")
+    if not a.robots and round_half_up(a.fraction * k) == 0:
+        raise bad("attack", "kind", "no robot attacks: give [attack] robots or a fraction of at least one robot")
+
+
+def round_half_up(x: float) -> int:
+    """Round to the nearest integer, halves up (0.5 -> 1), the way fractions of robots are counted."""
+    return int(math.floor(x + 0.5))
+
+
+def _check_arena(cfg: Config, bad: Bad) -> None:
+    """One start pose per robot, and poses and obstacles made of numbers."""
+    a, k = cfg.arena, cfg.run.robots
+    if a.placement and len(a.placement) != k:
+        raise bad("arena", "placement", f"expected {k} poses (one per robot)")
+    if not all(_numbers(p, 3) for p in a.placement):
+        raise bad("arena", "placement", "expected [x, y, theta] numbers for each robot")
     for name, width, what in (("box_placement", 3, "[x, y, angle]"), ("cylinder_placement", 2, "[x, y]")):
-        for p in getattr(a, name):
-            if (
-                not isinstance(p, tuple)
-                or len(p) != width
-                or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in p)
-                or not all(math.isfinite(x) for x in p)
-            ):
-                raise bad("arena", name, f"expected {what} finite numbers for each obstacle")
-    if cfg.robot.max_speed < 0:
-        raise bad("robot", "max_speed", "expected >= 0")
-    if cfg.robot.sample_length < 2:
-        raise bad("robot", "sample_length", "expected >= 2")
+        if not all(_numbers(p, width) and all(math.isfinite(x) for x in p) for p in getattr(a, name)):
+            raise bad("arena", name, f"expected {what} finite numbers for each obstacle")
+
+
+def _check_learning(cfg: Config, bad: Bad) -> None:
+    """Learning needs samples long enough to forecast; the context model, recorded context."""
     lc = cfg.learning
-    if lc.mode not in LEARNING_MODES:
-        raise bad("learning", "mode", f"expected one of {', '.join(LEARNING_MODES)}")
-    if lc.quota < 1:
-        raise bad("learning", "quota", "expected >= 1")
-    if not 0.0 < lc.q_f <= 1.0:
-        raise bad("learning", "q_f", "expected a fraction in (0, 1]")
-    if lc.model not in LEARNING_MODELS and not is_plugin_path(lc.model):
-        raise bad("learning", "model", f"expected one of {', '.join(LEARNING_MODELS)} or a plug-in's package.module:name")
     if lc.model == "context" and lc.mode != "none" and not cfg.run.record_context:
         raise bad("learning", "model", "'context' trains on the samples' context: set [run] record_context = true "
                   "(a replay: of a run recorded with it)")
-    if lc.relay not in ("flood", "pruned"):
-        raise bad("learning", "relay", f"expected flood or pruned, got {lc.relay!r}")
-    if lc.compress not in COMPRESSION:
-        raise bad("learning", "compress", f"expected one of {', '.join(COMPRESSION)}, got {lc.compress!r}")
-    if lc.aggregate not in AGGREGATE_RULES and not is_plugin_path(lc.aggregate):
-        raise bad("learning", "aggregate",
-                  f"expected one of {', '.join(AGGREGATE_RULES)} or a plug-in's package.module:name")
-    if not 0.0 <= lc.trim < 0.5:
-        raise bad("learning", "trim", "expected a fraction in [0, 0.5) of the updates to drop at each end")
-    if not 0.0 <= lc.clip_norm < float("inf"):
-        raise bad("learning", "clip_norm", "expected a finite radius >= 0 (0: the median change norm)")
-    if not 0.0 < lc.balance_gamma < float("inf"):
-        raise bad("learning", "balance_gamma", "expected a finite value > 0")
-    if lc.hidden < 1:
-        raise bad("learning", "hidden", "expected >= 1")
-    if not 0.0 <= lc.dropout < 1.0:
-        raise bad("learning", "dropout", "expected a probability in [0, 1)")
-    if lc.lr <= 0:
-        raise bad("learning", "lr", "expected > 0")
-    if lc.batch_size < 1:
-        raise bad("learning", "batch_size", "expected >= 1")
-    if lc.batches_per_epoch < -1:
-        raise bad("learning", "batches_per_epoch", "expected -1, 0 or a count")
-    if lc.keep_samples < 0:
-        raise bad("learning", "keep_samples", "expected 0 (forget after training) or a sample count")
-    if lc.lr_decay_rounds < 0:
-        raise bad("learning", "lr_decay_rounds", "expected 0 (constant) or a number of rounds")
-    if lc.epoch_steps < 1:
-        raise bad("learning", "epoch_steps", "expected >= 1")
-    if lc.share_timeout_steps < 1:
-        raise bad("learning", "share_timeout_steps", "expected >= 1")
-    if lc.member_timeout_steps < 0:
-        raise bad("learning", "member_timeout_steps", "expected >= 0 (0: auto)")
-    if not 0.0 < lc.max_weight < float("inf"):
-        raise bad("learning", "max_weight", "expected a finite value > 0")
-    if not 0.0 < lc.train_fraction <= 1.0:
-        raise bad("learning", "train_fraction", "expected a fraction in (0, 1]")
-    if lc.seed < 0:
-        raise bad("learning", "seed", "expected >= 0")
-    if lc.server_latency_steps < 1:
-        raise bad("learning", "server_latency_steps", "expected >= 1")
     if lc.mode != "none" and cfg.robot.sample_length < 80:
         raise bad("robot", "sample_length", "expected >= 80 when learning (32 observed + 48 predicted steps)")
-    v = cfg.viewer
-    if v.mode not in VIEWER_MODES:
-        raise bad("viewer", "mode", f"expected one of {', '.join(VIEWER_MODES)}")
-    if v.world_every < 1:
-        raise bad("viewer", "world_every", "expected >= 1")
-    if v.forecasters < 0:
-        raise bad("viewer", "forecasters", "expected >= 0")
-    if v.forecast_every < 1:
-        raise bad("viewer", "forecast_every", "expected >= 1")
-    for name in ("web_port", "grpc_port"):
-        if not 0 <= getattr(v, name) <= 65535:
-            raise bad("viewer", name, "expected a TCP port, 0 to 65535 (0: a free one)")
-    if v.web_port and v.web_port == v.grpc_port:
+
+
+def _check_viewer(cfg: Config, bad: Bad) -> None:
+    """The viewer's two ports differ."""
+    if cfg.viewer.web_port and cfg.viewer.web_port == cfg.viewer.grpc_port:
         raise bad("viewer", "web_port", "expected a port other than grpc_port")
-    if not v.bind.strip():
-        raise bad("viewer", "bind", "expected an address such as 127.0.0.1 or 0.0.0.0")
-    if not (v.connect_url.isdigit() or v.connect_url.startswith(RERUN_SCHEMES)
-            and v.connect_url.rstrip("/").endswith("/proxy")):
-        raise bad("viewer", "connect_url", "expected rerun+http://HOST:PORT/proxy (a Rerun viewer's gRPC "
-                  f"URL, default {DEFAULT_CONNECT_URL}) or a port number")
-    if not cfg.zenoh.listen.startswith(("tcp/", "udp/")):
-        raise bad("zenoh", "listen", "expected an endpoint like tcp/127.0.0.1:7447")
-    if cfg.zenoh.lease_ms < 100:
-        raise bad("zenoh", "lease_ms", "expected >= 100")
+
+
+def _check_auth(cfg: Config, bad: Bad) -> None:
+    """TLS and signed entries need the run's credentials ([zenoh] auth); TLS files come all three or none."""
     z = cfg.zenoh
     if z.tls and not z.auth:
         raise bad("zenoh", "tls", "needs auth = true (the clients' CA travels in their credentials files)")
@@ -616,71 +554,6 @@ def _validate(cfg: Config, origin: _Origins) -> None:
         raise bad("zenoh", given[0], f"needs {' and '.join(missing)} too (or none of them: generated per run)")
 
 
-def _validate_attack(cfg: Config, bad) -> None:
-    a, k = cfg.attack, cfg.run.robots
-    if a.kind not in ATTACK_KINDS:
-        raise bad("attack", "kind", f"expected one of {', '.join(ATTACK_KINDS)}")
-    for x in a.robots:
-        if isinstance(x, bool) or not isinstance(x, int) or not 0 <= x < k:
-            raise bad("attack", "robots", f"expected a list of robot ids in 0..{k - 1}")
-    if not 0.0 <= a.fraction <= 1.0:
-        raise bad("attack", "fraction", "expected a fraction in [0, 1]")
-    if a.start_step < 0:
-        raise bad("attack", "start_step", "expected >= 0")
-    if a.seed < 0:
-        raise bad("attack", "seed", "expected >= 0")
-    if a.noise_std < 0:
-        raise bad("attack", "noise_std", "expected >= 0")
-    if a.alie_z < 0:
-        raise bad("attack", "alie_z", "expected >= 0 (0: Baruch et al.'s z_max)")
-    if a.ipm_epsilon <= 0:
-        raise bad("attack", "ipm_epsilon", "expected > 0")
-    if a.replay_lag < 1:
-        raise bad("attack", "replay_lag", "expected >= 1")
-    if a.kind == "none":
-        return
-    if cfg.learning.mode == "none":
-        raise bad("attack", "kind", "an attack needs a learning mode: set [learning] mode = \"flowfl\" or \"fl\"")
-    if a.kind in STIGMERGY_ATTACKS and cfg.learning.mode != "flowfl":
-        raise bad("attack", "kind", "attacks the virtual stigmergy: needs [learning] mode = \"flowfl\"")
-    if not a.robots and round_half_up(a.fraction * k) == 0:
-        raise bad("attack", "kind", "no robot attacks: give [attack] robots or a fraction of at least one robot")
-
-
-def round_half_up(x: float) -> int:
-    """Round to the nearest integer, halves up (0.5 -> 1), the way fractions of robots are counted."""
-    return int(math.floor(x + 0.5))
-
-
-def _validate_faults(cfg: Config, bad) -> None:
-    f, k, steps = cfg.faults, cfg.run.robots, cfg.run.steps
-
-    def ints(name: str, lo: int, hi: int) -> None:
-        for x in getattr(f, name):
-            if isinstance(x, bool) or not isinstance(x, int) or not lo <= x < hi:
-                raise bad("faults", name, f"expected a list of integers in {lo}..{hi - 1}")
-
-    ints("kill", 0, k)
-    ints("freeze", 0, k)
-    ints("restart", 0, k)
-    ints("kill_at", 0, steps)
-    ints("freeze_at", 0, steps)
-    if set(f.kill) & set(f.freeze):
-        raise bad("faults", "freeze", "expected robots not also in [faults] kill")
-    if not 0.0 <= f.kill_fraction <= 1.0:
-        raise bad("faults", "kill_fraction", "expected a fraction in [0, 1]")
-    if f.freeze_for_s <= 0:
-        raise bad("faults", "freeze_for_s", "expected > 0")
-    if isinstance(f.freeze_for_steps, bool) or not isinstance(f.freeze_for_steps, int) or f.freeze_for_steps < 0:
-        raise bad("faults", "freeze_for_steps", "expected an integer >= 0 (0: wake after freeze_for_s)")
-    w = f.window
-    if (len(w) != 2 or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in w)
-            or not 0.0 <= w[0] < w[1] <= 1.0):
-        raise bad("faults", "window", "expected [start, end] fractions of the run, 0 <= start < end <= 1")
-    if f.partition_steps < 0:
-        raise bad("faults", "partition_steps", "expected >= 0")
-
-
 def from_dict(data: dict[str, Any], source: str = "<config>",
               origins: Mapping[tuple[str, str | None], str] | None = None) -> Config:
     """Build and validate a Config from parsed TOML data.
@@ -688,7 +561,7 @@ def from_dict(data: dict[str, Any], source: str = "<config>",
     `origins` maps (section, field) (or (section, None) for a whole section) to where that value
     came from when it was not `source`, e.g. `--set run.steps=5`: errors name that instead.
     """
-    origin = _Origins(source, origins)
+    origin = Origins(source, origins)
     if not isinstance(data, dict):
         raise ConfigError(f"{source}: expected a table of sections")
     sections: dict[str, Any] = {}
@@ -712,11 +585,6 @@ def from_dict(data: dict[str, Any], source: str = "<config>",
     cfg = Config(**sections)
     _validate(cfg, origin)
     return cfg
-
-
-Override = str | tuple[str, str]
-"""`section.field=value`, or (origin, `section.field=value`) to name the origin in errors
-(default `--set section.field=value`; the CLI's `--steps 5` passes ("--steps 5", "run.steps=5"))."""
 
 
 def viewer_option(values: typing.Sequence[str]) -> tuple[str, str | None]:
@@ -791,32 +659,4 @@ def load(path: str | Path, overrides: typing.Iterable[Override] = ()) -> Config:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML ({exc})") from None
-    in_file = set(data)
-    origins: dict[tuple[str, str | None], str] = {}
-    for ov in overrides:
-        label, ov = ov if isinstance(ov, tuple) else (f"--set {ov}", ov)
-        sec, name = apply_override(data, ov, label)
-        origins[(sec, name)] = label
-        if sec not in in_file:  # a section only overrides brought in (e.g. a misspelt one)
-            origins.setdefault((sec, None), label)
-    return from_dict(data, str(path), origins)
-
-
-def apply_override(data: dict[str, Any], override: str, source: str = "<override>") -> tuple[str, str]:
-    """Apply one `section.field=value` override (value parsed as TOML, else a string).
-
-    Returns (section, field). `source` names the override in errors (e.g. `--set run.x=1`).
-    """
-    key, sep, raw = override.partition("=")
-    sec, dot, name = key.strip().partition(".")
-    if not sep or not dot or not sec or not name:
-        raise ConfigError(f"{source}: expected section.field=value")
-    try:
-        value = tomllib.loads(f"v = {raw.strip()}")["v"]
-    except tomllib.TOMLDecodeError:
-        value = raw.strip()
-    data.setdefault(sec, {})
-    if not isinstance(data[sec], dict):
-        raise ConfigError(f"{source}: [{sec}] is not a table in the config file")
-    data[sec][name] = value
-    return sec, name
+    return from_dict(data, str(path), apply_overrides(data, overrides))

@@ -23,7 +23,7 @@ PACKAGES = ("flowfl", "world", "agent", "tools")
 LAYERS: tuple[tuple[str, ...], ...] = (
     ("flowfl.errors", "flowfl.log", "flowfl.frames", "flowfl.jsonio"),
     ("flowfl.wire",),
-    ("flowfl.config",),
+    ("flowfl.config", "flowfl.config_checks", "flowfl.config_overrides"),
     ("flowfl.learning",),
     ("flowfl.rundir",),
     ("flowfl.viewer",),
