@@ -13,7 +13,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from flowfl import rundir
+from flowfl import cli, rundir
 from flowfl.analysis.evaluate import period_of, split_samples
 from flowfl.learning import timesplit
 from flowfl.learning.model import OBSERVED, PREDICTED, Predictor, windows
@@ -165,13 +165,19 @@ def _one_line_exit_2(done: subprocess.CompletedProcess, *expect: str) -> str:
     return lines[0]
 
 
-def test_export_refuses_bad_input_in_one_line(runs, tmp_path):
+def test_export_refuses_bad_input_in_one_line(runs, tmp_path, capsys):
+    """In this process (`cli.main`, as the console script calls it); the first as a real command."""
+
+    def export(*args: str) -> subprocess.CompletedProcess:
+        code = cli.main(["export", *args])
+        return subprocess.CompletedProcess(args, code, "", capsys.readouterr().err)
+
     run_dir = runs["paper"]
     no_model = tmp_path / "no-model"
     no_model.mkdir()
     for name in (rundir.RUN_TOML, rundir.WORLD_JSON, rundir.TRAJECTORIES):
         shutil.copy(run_dir / name, no_model / name)
-    _one_line_exit_2(_flowfl("export", "model", str(no_model)), "has no final_model.npz")
+    _one_line_exit_2(_flowfl("export", "model", str(no_model)), "has no final_model.npz")  # a real command
     assert not (no_model / "export").exists()
 
     foreign = tmp_path / "foreign"
@@ -179,12 +185,12 @@ def test_export_refuses_bad_input_in_one_line(runs, tmp_path):
     with np.load(run_dir / rundir.FINAL_MODEL) as z:
         np.savez(foreign / rundir.FINAL_MODEL, weights=z["weights"], round=z["round"], hidden=z["hidden"],
                  model=np.str_("transformer"))
-    _one_line_exit_2(_flowfl("export", "model", str(foreign)), "final_model.npz", "model kind 'transformer'")
+    _one_line_exit_2(export("model", str(foreign)), "final_model.npz", "model kind 'transformer'")
 
     a_file = tmp_path / "a-file"
     a_file.write_text("not a directory")
-    _one_line_exit_2(_flowfl("export", "model", str(run_dir), "--out", str(a_file / "m.pt")), "is a file")
-    _one_line_exit_2(_flowfl("export", "dataset", str(run_dir), "--out", str(a_file)), "is a file")
-    _one_line_exit_2(_flowfl("export", "model", str(run_dir), "--out", str(tmp_path)), "is a directory")
-    _one_line_exit_2(_flowfl("export", "model", str(tmp_path / "missing")), "does not exist")
+    _one_line_exit_2(export("model", str(run_dir), "--out", str(a_file / "m.pt")), "is a file")
+    _one_line_exit_2(export("dataset", str(run_dir), "--out", str(a_file)), "is a file")
+    _one_line_exit_2(export("model", str(run_dir), "--out", str(tmp_path)), "is a directory")
+    _one_line_exit_2(export("model", str(tmp_path / "missing")), "does not exist")
     assert a_file.read_text() == "not a directory" and not (run_dir / "export").exists()
