@@ -43,7 +43,8 @@ def make_board(rid: RobotId, cfg: Config, size: int, initial: np.ndarray | None 
     if lc.mode == "fl":
         from flowfl.learning.server_board import ServerBoard
 
-        return ServerBoard(rid, k, lc.q_f, size, lc.max_weight, keyring if lc.sign_entries else None, lc.compress)
+        return ServerBoard(rid, k, lc.q_f, size, lc.max_weight, keyring if lc.sign_entries else None, lc.compress,
+                           run_limits(cfg, size).max_samples)
     raise ValueError(f"no learning tier for mode {lc.mode!r}")
 
 

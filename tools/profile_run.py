@@ -34,9 +34,9 @@ ROOT = Path(__file__).resolve().parents[1]
 PARTS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("training (torch)", ("torch/", "flowfl/learning/training.py", "flowfl/learning/model.py")),
     ("msgpack", ("msgpack",)),
-    ("codec", ("flowfl/wire/codec.py",)),
+    ("codec", ("flowfl/wire/codec",)),  # codec.py and the codec_*.py it gathers
     ("stigmergy merge", ("flowfl/learning/stigmergy.py",)),
-    ("validation", ("flowfl/learning/entry_checks.py",)),
+    ("validation", ("flowfl/learning/entry_checks.py", "flowfl/learning/update_check.py")),
     ("fedavg", ("flowfl/learning/fedavg.py",)),
     ("barrier / board", ("flowfl/learning/stigmergy_board.py", "flowfl/learning/barrier.py")),
     ("scheduling", ("flowfl/learning/scheduling.py", "agent/tiers.py")),

@@ -11,7 +11,8 @@ merged, so a refused entry is never stored, averaged or re-broadcast. The rules:
   writes only its own entries);
 - the round is at most `max_round` (below);
 - a barrier value is `READY`; a drop value lists robots of the run, canonically;
-- an update decodes (`codec.decode_update`), has the model's size (float32, flat), a sample count
+- an update decodes (`codec.decode_update`) and passes the one update check
+  (`flowfl.learning.update_check.check_update`): the model's size (float32, flat), a sample count
   in 0..`max_samples` (0: an abstention, shared by a learner whose epoch failed: it completes the
   round and carries no weight), and every weight finite with |w| <= `max_weight`.
 
@@ -41,8 +42,6 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
-import numpy as np
-
 from flowfl.config import Config
 from flowfl.errors import MessageError
 from flowfl.learning.barrier import (
@@ -53,9 +52,16 @@ from flowfl.learning.barrier import (
     parse_weights_key,
     quorum_for,
 )
-from flowfl.learning.fedavg import WEIGHT_DTYPE
 from flowfl.learning.stigmergy import Entry
 from flowfl.learning.timesplit import test_start
+from flowfl.learning.update_check import (
+    BAD_SHAPE,
+    DEFAULT_MAX_WEIGHT,
+    NON_FINITE,
+    SAMPLE_RANGE,
+    TOO_LARGE,
+    check_update,
+)
 from flowfl.wire import codec
 
 UNKNOWN_KEY = "unknown key"
@@ -65,21 +71,15 @@ ROUND_RANGE = "round out of range"
 BAD_BARRIER = "bad barrier value"
 BAD_DROP = "bad drop list"
 UNDECODABLE = "undecodable update"
-BAD_SHAPE = "wrong weight shape"
-SAMPLE_RANGE = "sample count out of range"
-NON_FINITE = "non-finite weights"
-TOO_LARGE = "weights too large"
 BAD_SIGNATURE = "bad signature"
 
 REASONS = (UNKNOWN_KEY, UNKNOWN_WRITER, FOREIGN_KEY, ROUND_RANGE, BAD_BARRIER, BAD_DROP, UNDECODABLE,
            BAD_SHAPE, SAMPLE_RANGE, NON_FINITE, TOO_LARGE, BAD_SIGNATURE)
-"""Every reason `check_entry` gives, for counters that list all of them."""
+"""Every reason `check_entry` gives, for counters that list all of them (an update's four are
+`flowfl.learning.update_check`'s)."""
 
 Verify = Callable[[str, Entry], bool]
 """`verify(key, entry)`: whether the entry carries its writer's valid signature (`flowfl.wire.signing`)."""
-
-#: The default bound on weight magnitudes (`[learning] max_weight`).
-DEFAULT_MAX_WEIGHT = 1000.0
 
 
 @dataclass(frozen=True)
@@ -116,21 +116,6 @@ def run_limits(cfg: Config, size: int) -> Limits:
 def unbounded(k: int, size: int, max_weight: float = DEFAULT_MAX_WEIGHT) -> Limits:
     """Limits that check keys, writers, shapes and magnitudes but not counts (unit tests)."""
     return Limits(k, size, 2**62, 2**62, float(max_weight))
-
-
-def check_weights(weights: np.ndarray, n_samples: int, limits: Limits) -> str | None:
-    """Return why an update's (weights, sample count) must be refused, or None."""
-    if (not isinstance(weights, np.ndarray) or weights.dtype != WEIGHT_DTYPE or weights.ndim != 1
-            or weights.size != limits.size):
-        return BAD_SHAPE
-    if isinstance(n_samples, bool) or not isinstance(n_samples, int | np.integer) \
-            or not 0 <= n_samples <= limits.max_samples:
-        return SAMPLE_RANGE
-    if not np.isfinite(weights).all():
-        return NON_FINITE
-    if weights.size and float(np.abs(weights).max()) > limits.max_weight:
-        return TOO_LARGE
-    return None
 
 
 def check_key(key: str, limits: Limits) -> str | None:
@@ -175,4 +160,4 @@ def check_entry(key: str, entry: Entry | None, limits: Limits, verify: Verify | 
         n, _loss, w = codec.decode_update(entry.value)
     except MessageError:
         return UNDECODABLE
-    return check_weights(w, n, limits)
+    return check_update(w, n, limits.size, limits.max_weight, limits.max_samples, abstention=True)

@@ -4,8 +4,9 @@ The new global weights are the average of the learners' flat weight vectors, eac
 number of samples n_k it trained on; the federated loss is the same weighted mean of the
 learners' losses (Eq. 2). Pure numpy: the server and every Flow-FL learner call the same code.
 
-A learner never averages what it cannot trust: `aggregate` checks each update against the
-expected weight-vector size first and counts the rejects with a reason instead of raising.
+A learner never averages what it cannot trust: `aggregate` checks each update first
+(`flowfl.learning.update_check.check_update`: size, dtype, finite, magnitude, a positive and
+bounded sample count) and counts the rejects with a reason instead of raising.
 `aggregate` then applies the run's aggregation rule (`[learning] aggregate`, an
 `flowfl.learning.plugins.AggregationRule`); FedAvg is the built-in "fedavg", `fedavg_rule`.
 """
@@ -21,10 +22,8 @@ from types import MappingProxyType
 import numpy as np
 
 from flowfl.learning.plugins import AggregationRule, RoundUpdate
+from flowfl.learning.update_check import BAD_SHAPE, DEFAULT_MAX_WEIGHT, WEIGHT_DTYPE, check_update
 from flowfl.wire.messages import RobotId
-
-#: The dtype of flat weight vectors on the wire and in the models.
-WEIGHT_DTYPE = np.dtype(np.float32)
 
 
 def fedavg(updates: Sequence[tuple[np.ndarray, int]]) -> np.ndarray:
@@ -62,42 +61,22 @@ def fedavg_rule(updates: Sequence[RoundUpdate], base: np.ndarray | None) -> np.n
 
 
 def check_aggregate(weights: object, size: int) -> str | None:
-    """Return why an aggregation rule's result breaks its contract, or None if it is sound."""
+    """Return why an aggregation rule's result breaks its contract, or None if it is sound.
+
+    The result is held to an update's weight checks (`check_update`: a flat float32 vector of
+    `size`, finite), not to `max_weight`: a rule may move the model past the bound of its inputs
+    (centred clipping adds the changes to the base), and the next round's updates are checked.
+    """
+    why = check_update(weights, 1, size, max_weight=math.inf)
+    if why is None:
+        return None
+    if why != BAD_SHAPE:
+        return "it returned NaN or infinite values"
     if not isinstance(weights, np.ndarray):
         return f"it returned a {type(weights).__name__}, not a numpy array"
     if weights.dtype != WEIGHT_DTYPE:
         return f"it returned dtype {weights.dtype}, expected {WEIGHT_DTYPE}"
-    if weights.shape != (size,):
-        return f"it returned shape {weights.shape}, expected ({size},) (the size of the updates)"
-    if not np.isfinite(weights).all():
-        return "it returned NaN or infinite values"
-    return None
-
-
-def validate_update(weights: object, n_samples: object, expected_size: int,
-                    max_weight: float = math.inf) -> str | None:
-    """Return why an update (flat weights, sample count) must not be averaged, or None if sound.
-
-    Weights of magnitude above `max_weight` are refused like non-finite ones: 3e38 is finite, but
-    an average that includes it makes every learner's next epoch overflow to NaN.
-    """
-    if not isinstance(weights, np.ndarray):
-        return f"weights are a {type(weights).__name__}, not a numpy array"
-    if weights.dtype != WEIGHT_DTYPE:
-        return f"weights have dtype {weights.dtype}, expected {WEIGHT_DTYPE}"
-    if weights.ndim != 1:
-        return f"weights have shape {weights.shape}, expected a flat vector"
-    if weights.size != expected_size:
-        return f"weights have {weights.size} values, expected {expected_size}"
-    if isinstance(n_samples, bool) or not isinstance(n_samples, Integral):
-        return f"sample count {n_samples!r} is not an integer"
-    if n_samples <= 0:
-        return f"sample count {n_samples} is not positive"
-    if not np.isfinite(weights).all():
-        return "weights hold NaN or infinite values"
-    if weights.size and float(np.abs(weights).max()) > max_weight:
-        return f"weights exceed {max_weight:g} in magnitude"
-    return None
+    return f"it returned shape {weights.shape}, expected ({size},) (the size of the updates)"
 
 
 @dataclass(frozen=True)
@@ -115,10 +94,11 @@ class AggregateResult:
 
 
 def aggregate(
-    updates: Mapping[RobotId, tuple[np.ndarray, int]], expected_size: int, max_weight: float = math.inf,
-    rule: AggregationRule = fedavg_rule, base: np.ndarray | None = None,
+    updates: Mapping[RobotId, tuple[np.ndarray, int]], expected_size: int, max_weight: float = DEFAULT_MAX_WEIGHT,
+    rule: AggregationRule = fedavg_rule, base: np.ndarray | None = None, max_samples: int | None = None,
 ) -> AggregateResult:
-    """Validate each robot's update and aggregate the valid ones with `rule` (FedAvg by default).
+    """Check each robot's update (`check_update`, a positive count of at most `max_samples`; None:
+    unbounded) and aggregate the sound ones with `rule` (FedAvg by default).
 
     Never raise on a bad update. `base` is the round's base model, passed to `rule`. A result
     that breaks the rule's contract (`check_aggregate`) raises ValueError: the rule is broken,
@@ -132,7 +112,7 @@ def aggregate(
         except (TypeError, ValueError):
             rejected[robot] = "update is not a (weights, sample count) pair"
             continue
-        reason = validate_update(weights, n_samples, expected_size, max_weight)
+        reason = check_update(weights, n_samples, expected_size, max_weight, max_samples)
         if reason is None:
             good.append((robot, weights, int(n_samples)))
         else:

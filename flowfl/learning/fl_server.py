@@ -17,8 +17,9 @@ step (robots' `FlReady` / `FlUpdate`); it returns the payloads to send (`FlStart
   r opens with the first `quorum` robots of the FIFO as learners; each gets START(r, learners,
   global weights).
 - Updates: an UPDATE from a learner of the open round for that round is checked
-  (`fedavg.validate_update`: size, dtype, NaN, magnitude above `max_weight`, positive count, and
-  a count at most `max_samples`, the bound every Flow-FL replica applies); anything else (wrong round, late,
+  (`flowfl.learning.update_check.check_update`, the check every Flow-FL replica applies: size,
+  dtype, a positive count of at most `max_samples`, NaN, magnitude above `max_weight`; a count of
+  0, an abstention, carries no weight and is refused); anything else (wrong round, late,
   not a learner, a second update, a sender id that does not match) is rejected and counted per
   reason, logged once per reason. A learner's update that fails the checks still counts as its
   answer (it will not send another).
@@ -47,11 +48,11 @@ from decimal import ROUND_CEILING, Decimal
 import numpy as np
 
 from flowfl.errors import MessageError
-from flowfl.learning.entry_checks import DEFAULT_MAX_WEIGHT
-from flowfl.learning.fedavg import aggregate, fedavg_rule, federated_loss, validate_update
+from flowfl.learning.fedavg import aggregate, fedavg_rule, federated_loss
 from flowfl.learning.plugins import AggregationRule
 from flowfl.learning.reputation import Tally, judge, report
 from flowfl.learning.robust import round_updates, treatment
+from flowfl.learning.update_check import DEFAULT_MAX_WEIGHT, check_update
 from flowfl.wire import codec
 from flowfl.wire.messages import (
     Addressed,
@@ -236,13 +237,16 @@ class FLServer:
             self._reject("second update from a learner", f"robot {sender}, round {r.round}")
             return
         r.answered.append(sender)
-        reason = validate_update(msg.weights, msg.n_samples, self.size, self.max_weight)
-        if reason is None and self.max_samples is not None and msg.n_samples > self.max_samples:
-            reason = f"sample count {msg.n_samples} above the run's bound {self.max_samples}"
+        reason = self._check(msg)
         if reason is not None:
-            self._reject(f"invalid update: {reason}", f"robot {sender}, round {r.round}")
+            self._reject(f"invalid update: {reason}", f"robot {sender}, round {r.round}, {msg.n_samples} samples, "
+                         f"weights of shape {np.shape(msg.weights)}")
             return
         self._updates[sender] = msg
+
+    def _check(self, msg: FlUpdate) -> str | None:
+        """Why an update must not be averaged (`check_update`), or None."""
+        return check_update(msg.weights, msg.n_samples, self.size, self.max_weight, self.max_samples)
 
     def _start(self, step: Step) -> list[Addressed]:
         learners = tuple(self.queue[: self.quorum])
@@ -262,12 +266,12 @@ class FLServer:
         r.step_done = step
         r.timed_out = len(r.answered) < len(r.learners)
         ups = self._updates
-        valid = {j: (u.weights, int(u.n_samples)) for j, u in ups.items()
-                 if validate_update(u.weights, u.n_samples, self.size, self.max_weight) is None}
+        valid = {j: (u.weights, int(u.n_samples)) for j, u in ups.items() if self._check(u) is None}
         self.tally.add(judge(valid, self.global_weights,
                              treatment(self.rule, round_updates(valid), self.global_weights)))
         res = aggregate({j: (u.weights, u.n_samples) for j, u in ups.items()}, self.size, self.max_weight,
-                        rule=self.rule, base=self.global_weights)  # the round's learners started from it
+                        rule=self.rule, base=self.global_weights,  # the round's learners started from it
+                        max_samples=self.max_samples)
         for j, why in res.rejected.items():  # validated on arrival: a second line of defence
             self._reject(f"invalid update: {why}", f"robot {j}, round {r.round}")
         r.used, r.total_samples = res.used, res.total_samples

@@ -27,9 +27,9 @@ import logging
 import numpy as np
 
 from flowfl.errors import MessageError
-from flowfl.learning.entry_checks import DEFAULT_MAX_WEIGHT, NON_FINITE, TOO_LARGE
 from flowfl.learning.fl_server import server_quorum
 from flowfl.learning.scheduling import Outgoing, Update, digest
+from flowfl.learning.update_check import DEFAULT_MAX_WEIGHT, check_update
 from flowfl.wire import codec
 from flowfl.wire.messages import FlDone, FlReady, FlStart, FlUpdate, Heard, RobotId, Step, View
 from flowfl.wire.signing import Keyring
@@ -46,7 +46,8 @@ class ServerBoard:
     """A rejoining robot may mark ready at once: the server holds the rounds."""
 
     def __init__(self, robot: RobotId, k: int, q_f: float, size: int,
-                 max_weight: float = DEFAULT_MAX_WEIGHT, keyring: Keyring | None = None, compress: str = "none") -> None:
+                 max_weight: float = DEFAULT_MAX_WEIGHT, keyring: Keyring | None = None, compress: str = "none",
+                 max_samples: int | None = None) -> None:
         if keyring is not None and (keyring.robot != robot or len(keyring.public) != k):
             raise ValueError(f"robot {robot} of {k} was given the keyring of robot {keyring.robot} "
                              f"of {len(keyring.public)}")
@@ -59,6 +60,8 @@ class ServerBoard:
         self.quorum = server_quorum(q_f, k)
         self.size = size
         self.max_weight = float(max_weight)
+        self.max_samples = max_samples
+        """The largest sample count the server accepts (`entry_checks.Limits.max_samples`); None: unbounded."""
         self.syncing = False
         self._fresh()
 
@@ -147,12 +150,9 @@ class ServerBoard:
         return {}
 
     def refuses(self, update: Update) -> str | None:
-        w = codec.roundtrip_weights(update.weights, self.compress)
-        if not np.isfinite(w).all():
-            return NON_FINITE
-        if w.size and float(np.abs(w).max()) > self.max_weight:
-            return TOO_LARGE
-        return None
+        """Why the server would refuse this robot's own update as it decodes it (0 samples: an abstention)."""
+        return check_update(codec.roundtrip_weights(update.weights, self.compress), update.n_samples, self.size,
+                            self.max_weight, self.max_samples, abstention=True)
 
     def missing(self, r: int) -> frozenset[RobotId]:
         return frozenset()

@@ -55,14 +55,14 @@ missing a learner's weights of a recent round, or behind on a round, asks for th
 Pruned relay (`[learning] relay = "pruned"`; the default "flood" re-broadcasts every new entry, as
 the paper's virtual stigmergy does). A learner's weights are most of what the flood carries, and
 in a dense swarm most of their re-broadcasts reach only robots that already heard them. A robot
-that broadcasts weights adds its neighbour list (`NEIGHBOURS_KEY`, from its view of that step);
+that broadcasts weights adds its neighbour list (a `NeighbourList`, from its view of that step);
 a robot that takes in new weights re-broadcasts them only if one of its own neighbours was a
 neighbour of none of the robots it heard them from this step (self-pruning of a broadcast: the
 sender's neighbours heard the sender). Lists are keyed by the radio's sender, not by a claimed id.
 What it decides is a function of the step's packets and neighbours, so live and replay still
 agree; a neighbour that missed the weights anyway (a lost packet, a robot that moved between
 two steps) gets them by the queries for missing weights, as with the flood. Barrier marks and
-drops are small and always flooded.
+drops are small and always flooded (`flowfl.learning.relay` holds the bookkeeping).
 
 Bounded replica: a replica keeps the weights of its last `KEEP_ROUNDS` complete rounds. When
 round c completes here, the updates of round c - KEEP_ROUNDS are forgotten (their model's digest
@@ -74,10 +74,10 @@ that finds itself more than `KEEP_ROUNDS` rounds behind the newest round it know
 Barrier and drop entries are small and kept.
 
 Rejoin: a robot that starts late or comes back after a gap has an empty replica (`reset`). It
-sends `SYNC_KEY` queries; a neighbour that hears one re-broadcasts the ready list, drop entries
-and updates of its newest complete round and the ready list of its open round, so the rejoining
-replica holds a complete round (and its model) after one exchange, instead of replaying every
-round from round 1 (`flowfl.learning.scheduling` adopts it).
+sends a `SyncRequest` every `QUERY_PERIOD` steps; a neighbour that hears one re-broadcasts the
+ready list, drop entries and updates of its newest complete round and the ready list of its open
+round, so the rejoining replica holds a complete round (and its model) after one exchange,
+instead of replaying every round from round 1 (`flowfl.learning.scheduling` adopts it).
 """
 
 from __future__ import annotations
@@ -104,15 +104,26 @@ from flowfl.learning.barrier import (
     weights_key,
     weights_prefix,
 )
-from flowfl.learning.entry_checks import REASONS, Limits, check_entry, check_weights, unbounded
+from flowfl.learning.entry_checks import REASONS, Limits, check_entry, unbounded
 from flowfl.learning.fedavg import aggregate, fedavg_rule
 from flowfl.learning.plugins import AggregationRule
+from flowfl.learning.relay import KnownPayloads, PrunedRelay
 from flowfl.learning.reputation import Tally, judge, report
 from flowfl.learning.robust import round_updates, treatment
 from flowfl.learning.scheduling import Outgoing, Update, digest
 from flowfl.learning.stigmergy import Entry, Put, Query, Stigmergy
+from flowfl.learning.update_check import check_update
 from flowfl.wire import codec
-from flowfl.wire.messages import Bundle, Heard, RobotId, Step, View
+from flowfl.wire.messages import (
+    BoardMessage,
+    Bundle,
+    Heard,
+    NeighbourList,
+    RobotId,
+    Step,
+    SyncRequest,
+    View,
+)
 from flowfl.wire.signing import Keyring
 
 log = logging.getLogger("flowfl.learning")
@@ -123,18 +134,11 @@ QUERY_PERIOD = 10
 ANNOUNCE_PERIOD = 50
 #: How many complete rounds back a robot keeps repairing (ready lists, missing weights).
 RECENT_ROUNDS = 3
-#: The key of a rejoin request (a `Query` no replica stores: the board answers it).
-SYNC_KEY = "sync"
-#: `[learning] relay = "pruned"`: the key of a robot's neighbour list, sent beside its `Put`s (a
-#: `Query` no replica stores: the receivers read it).
-NEIGHBOURS_KEY = "nbrs"
 RELAYS = ("flood", "pruned")
 WEIGHTS_PREFIX = f"{WEIGHTS}/"
 #: Complete rounds whose weights a replica keeps (the bounded replica, module docstring); more
 #: than RECENT_ROUNDS plus the rounds a neighbour may lag behind, or repair would miss them.
 KEEP_ROUNDS = 20
-#: Bytes of received `Put` payloads a board remembers, to skip decoding the ones it holds.
-KNOWN_BYTES = 2 * 1024 * 1024
 
 
 class StigmergyBoard:
@@ -174,7 +178,7 @@ class StigmergyBoard:
         self.quorum = quorum_for(q_f, k)
         self.size = size
         self.limits = limits if limits is not None else unbounded(k, size)
-        self.decode: Callable[[bytes], Put | Query] = codec.decode_vs
+        self.decode: Callable[[bytes], BoardMessage] = codec.decode_vs
         """Payload -> message; a replay shares one cached decoder among all K boards."""
         self.malformed = 0
         self.rejected_updates = 0
@@ -198,9 +202,8 @@ class StigmergyBoard:
         """round -> (weights stamp, base model, model) of `aggregate_round`."""
         self._sync_asked = False
         self._invalid_before: dict[str, int] = {}
-        self._known: dict[bytes, tuple[str, Entry]] = {}
-        """Payload -> (key, entry) of received `Put`s whose entry the replica took in (oldest first)."""
-        self._known_bytes = 0
+        self._known = KnownPayloads()
+        """Received `Put`s and `Bundle`s whose every entry the replica took in."""
         self._pruned_to = 0
         """Rounds up to this one have had their weights forgotten (`_prune`)."""
         self._pruned: dict[int, tuple[list[int], str | None]] = {}
@@ -241,82 +244,73 @@ class StigmergyBoard:
             neighbours = frozenset(n.id for n in view.neighbours)
             self._neighbour_views = view.neighbours
         if heard:
-            seen: set[bytes] = set()
-            known = self._known
-            pruned = self.relay == "pruned"
-            lists: dict[int, frozenset[int]] = {}  # sender -> its neighbours, as its list of this step says
-            held_back: list[tuple[str, tuple[int, ...]]] = []  # new weights not re-broadcast yet, senders
-            for h in heard:
-                payload = h.payload
-                if payload in seen:
-                    continue  # the same entry in two groups (a forged view): receiving it again is a no-op
-                seen.add(payload)
-                held = known.get(payload)
-                if held is not None:
-                    if type(held[0]) is str:
-                        if self.vs.receive_known(*held):
-                            continue  # flooded again: an entry this replica holds, already checked
-                    elif all(self.vs.peek(k) == e for k, e in held):
-                        for k, e in held:  # a bundle of entries all held: each taken again, a no-op
-                            self.vs.receive_known(k, e)
-                        continue
-                try:
-                    msg = self.decode(payload)
-                except MessageError as exc:
-                    self.malformed += 1
-                    log.warning("dropped a malformed stigmergy payload heard from robot(s) %s: %s",
-                                ", ".join(map(str, h.senders)), exc)
-                    continue
-                if type(msg) is Bundle:
-                    vs = self.vs
-                    for put in msg.puts:  # each as if it had come alone
-                        if self._pruned_to and self._is_pruned(put.key):
-                            self.ignored_pruned += 1
-                        elif not vs.receive_same(put.key, put.value, put.timestamp, put.writer):
-                            vs.receive(put)
-                    self._remember_bundle(payload, msg)
-                    continue
-                if type(msg) is Query and msg.key == SYNC_KEY:
-                    self._sync_asked = True
-                    continue
-                if type(msg) is Query and msg.key == NEIGHBOURS_KEY:
-                    ids = decode_drop(msg.value) if msg.value is not None else None
-                    if ids is not None:
-                        for sender in h.senders:  # the radio says who sent it; the claimed writer is not used
-                            lists[sender] = ids
-                    continue
-                if self._pruned_to and self._is_pruned(msg.key):
-                    self.ignored_pruned += 1
-                    continue
-                hold = pruned and type(msg) is Put and parse_weights_key(msg.key) is not None
-                if self.vs.receive(msg, relay=not hold) and hold:
-                    held_back.append((msg.key, h.senders))
-                if type(msg) is Put:
-                    self._remember(payload, msg)
-            for key, senders in held_back:
-                if self._covered(neighbours, senders, lists):
-                    self.relays_skipped += 1
-                else:
-                    self.vs.forward(key)
+            self._take_in(heard, neighbours)
         if not self.syncing:
-            if neighbours - self._neighbours:
-                self.vs.announce(barrier_prefix(completed + 1))
-            if step % ANNOUNCE_PERIOD == 0:
-                for r in range(max(1, completed - RECENT_ROUNDS + 1), completed + 1):
-                    self.vs.announce(barrier_prefix(r))
-                    self.vs.announce(drop_prefix(r))
+            self._anti_entropy(step, completed, neighbours)
         self._neighbours = neighbours
 
-    @staticmethod
-    def _covered(neighbours: frozenset[int], senders: tuple[int, ...], lists: dict[int, frozenset[int]]) -> bool:
-        """Whether every one of `neighbours` heard one of `senders` (by the senders' neighbour lists)."""
-        reached: set[int] = set(senders)
-        for s in senders:
-            ids = lists.get(s)
-            if ids is None:
-                return False
-            reached |= ids
-        return neighbours <= reached
+    def _take_in(self, heard: list[Heard], neighbours: frozenset[int]) -> None:
+        """This step's payloads, each distinct one once: entries merged, control traffic read."""
+        seen: set[bytes] = set()
+        relay = PrunedRelay() if self.relay == "pruned" else None
+        for h in heard:
+            payload = h.payload
+            if payload in seen:
+                continue  # the same entry in two groups (a forged view): receiving it again is a no-op
+            seen.add(payload)
+            if self._known.take_again(payload, self.vs):
+                continue  # flooded again: entries this replica holds, already checked
+            try:
+                msg = self.decode(payload)
+            except MessageError as exc:
+                self.malformed += 1
+                log.warning("dropped a malformed stigmergy payload heard from robot(s) %s: %s",
+                            ", ".join(map(str, h.senders)), exc)
+                continue
+            if type(msg) is Put or type(msg) is Query:
+                self._merge(payload, msg, h.senders, relay)
+            elif type(msg) is Bundle:
+                self._merge_bundle(payload, msg)
+            elif type(msg) is SyncRequest:
+                self._sync_asked = True
+            elif type(msg) is NeighbourList and relay is not None:
+                relay.hear(h.senders, msg.neighbours)
+        if relay is not None:
+            forward, skipped = relay.to_forward(neighbours)
+            self.relays_skipped += skipped
+            for key in forward:
+                self.vs.forward(key)
+
+    def _merge(self, payload: bytes, msg: Put | Query, senders: tuple[int, ...], relay: PrunedRelay | None) -> None:
+        """Algorithm 1: merge a received entry, or answer a query (new weights held back by a pruned relay)."""
+        if self._pruned_to and self._is_pruned(msg.key):
+            self.ignored_pruned += 1
+            return
+        hold = relay is not None and type(msg) is Put and parse_weights_key(msg.key) is not None
+        if self.vs.receive(msg, relay=not hold) and hold:
+            assert relay is not None
+            relay.hold(msg.key, senders)
+        if type(msg) is Put:
+            self._known.remember(payload, self.vs, (msg,))
+
+    def _merge_bundle(self, payload: bytes, msg: Bundle) -> None:
+        """Merge each `Put` of a bundle as if it had come alone."""
+        vs = self.vs
+        for put in msg.puts:
+            if self._pruned_to and self._is_pruned(put.key):
+                self.ignored_pruned += 1
+            elif not vs.receive_same(put.key, put.value, put.timestamp, put.writer):
+                vs.receive(put)
+        self._known.remember(payload, vs, msg.puts)
+
+    def _anti_entropy(self, step: Step, completed: int, neighbours: frozenset[int]) -> None:
+        """Re-broadcast the open round's ready list to new neighbours, the recent rounds' now and then."""
+        if neighbours - self._neighbours:
+            self.vs.announce(barrier_prefix(completed + 1))
+        if step % ANNOUNCE_PERIOD == 0:
+            for r in range(max(1, completed - RECENT_ROUNDS + 1), completed + 1):
+                self.vs.announce(barrier_prefix(r))
+                self.vs.announce(drop_prefix(r))
 
     def _is_pruned(self, key: object) -> bool:
         """Whether `key` is a weights key of a round whose weights this replica forgot."""
@@ -348,52 +342,25 @@ class StigmergyBoard:
         """Whether this replica knows of a round more than `KEEP_ROUNDS` after `completed` (then it rejoins)."""
         return self.barrier.last_known_round() > completed + KEEP_ROUNDS
 
-    def _remember(self, payload: bytes, msg: Put) -> None:
-        """Remember a received `Put` whose entry the replica now holds (the oldest go past `KNOWN_BYTES`)."""
-        if payload in self._known:
-            return
-        held = self.vs.peek(msg.key)
-        if held is None or held.timestamp != msg.timestamp or held.writer != msg.writer or held.value != msg.value:
-            return  # refused, or older than what is held: decoded and answered again next time
-        self._known[payload] = (msg.key, held)
-        self._known_bytes += len(payload)
-        while self._known_bytes > KNOWN_BYTES:
-            oldest = next(iter(self._known))
-            del self._known[oldest]
-            self._known_bytes -= len(oldest)
-
-    def _remember_bundle(self, payload: bytes, msg: Bundle) -> None:
-        """Remember a received `Bundle` whose every entry the replica now holds (as `_remember`)."""
-        if payload in self._known:
-            return
-        pairs = []
-        for put in msg.puts:
-            held = self.vs.peek(put.key)
-            if held is None or held.timestamp != put.timestamp or held.writer != put.writer or held.value != put.value:
-                return
-            pairs.append((put.key, held))
-        self._known[payload] = tuple(pairs)
-        self._known_bytes += len(payload)
-        while self._known_bytes > KNOWN_BYTES:
-            oldest = next(iter(self._known))
-            del self._known[oldest]
-            self._known_bytes -= len(oldest)
-
-    def _encode(self, messages: list) -> tuple[bytes, ...]:
+    def _encode(self, messages: list, sync: bool) -> tuple[bytes, ...]:
         """The radio payloads of this step's messages: with `bundle`, the Puts of barrier marks
-        and drops (two or more) in one `Bundle`, the rest one payload each (module docstring)."""
+        and drops (two or more) in one `Bundle`, the rest one payload each (module docstring); a
+        `SyncRequest` (`sync`) after the barrier marks and drops and before the weights."""
+        head: list[bytes] = []
+        alone = messages
         if self.bundle:
             small = [m for m in messages if type(m) is Put and not m.key.startswith(WEIGHTS_PREFIX)]
             if len(small) >= 2:
-                rest = [m for m in messages if not (type(m) is Put and not m.key.startswith(WEIGHTS_PREFIX))]
-                return (codec.encode_bundle(small), *(codec.encode_vs(m) for m in rest))
-        return tuple(codec.encode_vs(m) for m in messages)
+                head.append(codec.encode_bundle(small))
+                alone = [m for m in messages if not (type(m) is Put and not m.key.startswith(WEIGHTS_PREFIX))]
+        out = [*head, *(codec.encode_vs(m) for m in alone)]
+        if sync:
+            at = next((i for i, m in enumerate(alone) if m.key.startswith(WEIGHTS_PREFIX)), len(alone))
+            out.insert(len(head) + at, codec.encode_vs(SyncRequest()))
+        return tuple(out)
 
     def outgoing(self, step: Step, completed: int) -> Outgoing:
-        if self.syncing:
-            if step % QUERY_PERIOD == 0:
-                self.vs.get(SYNC_KEY)
-        else:
+        if not self.syncing:
             if self._sync_asked and completed >= 1:
                 self._answer_sync(completed)
             if step % QUERY_PERIOD == 0:
@@ -402,10 +369,10 @@ class StigmergyBoard:
         if not self.syncing:
             self._prune(completed)
         messages = self.vs.outgoing()
-        radio = self._encode(messages)
+        radio = self._encode(messages, sync=self.syncing and step % QUERY_PERIOD == 0)
         if self.relay == "pruned" and self._neighbours and any(
                 type(m) is Put and m.key.startswith(WEIGHTS_PREFIX) for m in messages):
-            radio += (codec.encode_vs(Query(NEIGHBOURS_KEY, encode_drop(self._neighbours), 1, self.robot)),)
+            radio += (codec.encode_vs(NeighbourList(tuple(sorted(self._neighbours)))),)
         return Outgoing(radio=radio)
 
     def _answer_sync(self, completed: int) -> None:
@@ -511,7 +478,9 @@ class StigmergyBoard:
 
     def refuses(self, update: Update) -> str | None:
         """Why the other replicas would refuse this robot's own update (None: they accept it)."""
-        return check_weights(codec.roundtrip_weights(update.weights, self.compress), update.n_samples, self.limits)
+        lim = self.limits
+        return check_update(codec.roundtrip_weights(update.weights, self.compress), update.n_samples, lim.size,
+                            lim.max_weight, lim.max_samples, abstention=True)
 
     def put_update(self, r: int, update: Update) -> None:
         self.vs.put(weights_key(r, self.robot),
@@ -635,9 +604,12 @@ class StigmergyBoard:
         if cached is not None and cached[0] == stamp and cached[1] is base:
             return cached[2]
         ups = {j: (u.weights, u.n_samples) for j, u in sorted(self.updates(r).items()) if u.n_samples != 0}  # 0: an abstention
+        lim = self.limits
         res = shared.AGGREGATES.get(
-            (shared.rule_key(self.rule), self.size, tuple((j, n) for j, (_, n) in ups.items())),
-            (base, *(w for w, _ in ups.values())), lambda: _read_only(aggregate(ups, self.size, rule=self.rule, base=base)))
+            (shared.rule_key(self.rule), self.size, lim.max_weight, lim.max_samples,
+             tuple((j, n) for j, (_, n) in ups.items())),
+            (base, *(w for w, _ in ups.values())),
+            lambda: _read_only(aggregate(ups, self.size, lim.max_weight, self.rule, base, lim.max_samples)))
         for j, reason in res.rejected.items():
             self._reject(f"update of robot {j} in round {r}: {reason}")
         self._models[r] = (stamp, base, res.weights)

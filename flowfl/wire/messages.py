@@ -356,6 +356,27 @@ class Bundle:
     puts: tuple[Put, ...]
 
 
+@dataclass(frozen=True)
+class SyncRequest:
+    """A rejoining robot asks its neighbours for the newest complete round (the board's "Rejoin").
+
+    No replica stores it: a board that hears one re-broadcasts the ready list, drop entries and
+    updates of its newest complete round and the ready list of its open round."""
+
+
+@dataclass(frozen=True)
+class NeighbourList:
+    """`[learning] relay = "pruned"`: the robots the sender had in radio range this step, sent beside
+    its weights (`flowfl.learning.relay`). It names no sender: receivers key it by the radio's."""
+
+    neighbours: tuple[RobotId, ...]
+    """Ascending, no repeats, at least one."""
+
+
+BoardMessage = Put | Query | Bundle | SyncRequest | NeighbourList
+"""What a Flow-FL board broadcasts: stigmergy messages and its own control traffic (`codec.decode_vs`)."""
+
+
 # ---------------------------------------------------------------- FL with a server (mode fl)
 
 

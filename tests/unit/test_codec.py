@@ -15,6 +15,7 @@ from flowfl.wire.messages import (
     LEARNER,
     OBSERVER,
     Addressed,
+    Bundle,
     Command,
     FlDone,
     FlReady,
@@ -23,12 +24,14 @@ from flowfl.wire.messages import (
     Heard,
     Inbox,
     Neighbour,
+    NeighbourList,
     Packet,
     RoundRecord,
     Sample,
     Sensors,
     ServerCommand,
     ServerView,
+    SyncRequest,
     View,
 )
 
@@ -162,6 +165,38 @@ def test_mutated_views_raise_message_error_only(positions):
 def test_stigmergy_messages_round_trip():
     for m in (Put("barrier/1/3", b"1", 4, 3), Query("weights/2/5", None, 0, 0), Query("k", b"v", 2, 9)):
         assert codec.decode_vs(codec.encode_vs(m)) == m
+
+
+def test_board_control_messages_round_trip():
+    for m in (SyncRequest(), NeighbourList((4,)), NeighbourList((0, 2, 7, 40_000)),
+              Bundle((Put("barrier/1/3", b"1", 4, 3), Put("drop/1/3", b"2", 1, 3, b"sig")))):
+        data = codec.encode_vs(m)
+        assert codec.payload_tag(data) == codec.TAG_VS  # the robot hands it to its learning tier
+        assert codec.decode_vs(data) == m
+    assert codec.encode_vs(SyncRequest()) == msgpack.packb(["vs", "s"], use_bin_type=True)
+    assert codec.encode_vs(NeighbourList((1, 3))) == msgpack.packb(["vs", "n", [1, 3]], use_bin_type=True)
+
+
+@pytest.mark.parametrize("body", [
+    ["s", None],                     # a sync request carries nothing
+    ["n"],                           # a list without ids
+    ["n", []],                       # names no robot
+    ["n", [3, 1]],                   # not ascending
+    ["n", [1, 1]],                   # a repeat
+    ["n", [-1, 2]],                  # not a robot id
+    ["n", [1, True]],
+    ["n", [1, 2.0]],
+    ["n", "1,2"],                    # the value of the old "nbrs" query
+    ["n", [1, 2], b"x"],
+    [["n"], [1]],                    # an unhashable kind
+    ["z"],                           # an unknown kind
+    [],
+])
+def test_garbled_board_control_messages_raise_message_error(body):
+    with pytest.raises(MessageError):
+        codec.decode_vs(msgpack.packb(["vs", *body], use_bin_type=True))
+    with pytest.raises(TypeError):
+        codec.encode_vs("sync")  # type: ignore[arg-type]
 
 
 def test_update_round_trip_and_bad_updates():

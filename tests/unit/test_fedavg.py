@@ -8,7 +8,14 @@ import math
 import numpy as np
 import pytest
 
-from flowfl.learning.fedavg import aggregate, fedavg, federated_loss, validate_update
+from flowfl.learning.fedavg import aggregate, fedavg, federated_loss
+from flowfl.learning.update_check import (
+    BAD_SHAPE,
+    NON_FINITE,
+    SAMPLE_RANGE,
+    TOO_LARGE,
+    check_update,
+)
 
 SIZE = 4
 
@@ -59,29 +66,38 @@ def test_fedavg_raises_on_misuse() -> None:
 
 
 @pytest.mark.parametrize(
-    "weights, n, needle",
+    "weights, n, reason",
     [
-        (_w(1, 2, 3), 5, "3 values"),
-        (np.zeros((2, 2), np.float32), 5, "shape"),
-        (np.zeros(SIZE, np.float64), 5, "dtype"),
-        (_w(1, float("nan"), 3, 4), 5, "NaN"),
-        (_w(1, float("inf"), 3, 4), 5, "infinite"),
-        (_w(1, 2, 3, -float("inf")), 5, "infinite"),
-        (_w(1, 2, 3, 4), -2, "not positive"),
-        (_w(1, 2, 3, 4), 0, "not positive"),
-        (_w(1, 2, 3, 4), 2.0, "not an integer"),
-        (_w(1, 2, 3, 4), True, "not an integer"),
-        ([1.0, 2.0, 3.0, 4.0], 5, "not a numpy array"),
+        (_w(1, 2, 3), 5, BAD_SHAPE),
+        (np.zeros((2, 2), np.float32), 5, BAD_SHAPE),
+        (np.zeros(SIZE, np.float64), 5, BAD_SHAPE),
+        ([1.0, 2.0, 3.0, 4.0], 5, BAD_SHAPE),
+        (_w(1, float("nan"), 3, 4), 5, NON_FINITE),
+        (_w(1, float("inf"), 3, 4), 5, NON_FINITE),
+        (_w(1, 2, 3, -float("inf")), 5, NON_FINITE),
+        (_w(1, 2, 3, 2000), 5, TOO_LARGE),
+        (_w(1, 2, 3, 4), -2, SAMPLE_RANGE),
+        (_w(1, 2, 3, 4), 0, SAMPLE_RANGE),
+        (_w(1, 2, 3, 4), 2.0, SAMPLE_RANGE),
+        (_w(1, 2, 3, 4), True, SAMPLE_RANGE),
+        (_w(1, 2, 3), 0, BAD_SHAPE),  # the shape is checked first
     ],
 )
-def test_validate_update_gives_a_reason(weights: object, n: object, needle: str) -> None:
-    reason = validate_update(weights, n, SIZE)
-    assert reason is not None and needle in reason
+def test_aggregate_refuses_what_the_update_check_refuses(weights: object, n: object, reason: str) -> None:
+    assert check_update(weights, n, SIZE) == reason
+    res = aggregate({3: (weights, n), 4: (_w(1, 2, 3, 4), 2)}, SIZE)  # type: ignore[dict-item]
+    assert res.rejected == {3: reason} and res.used == (4,)
 
 
-def test_validate_update_accepts_sound_update() -> None:
-    assert validate_update(_w(1, 2, 3, 4), 5, SIZE) is None
-    assert validate_update(_w(1, 2, 3, 4), np.int64(5), SIZE) is None
+def test_the_update_check_accepts_sound_updates() -> None:
+    assert check_update(_w(1, 2, 3, 4), 5, SIZE) is None
+    assert check_update(_w(1, 2, 3, 4), np.int64(5), SIZE) is None
+    assert check_update(_w(1, 2, 3, 1000), 5, SIZE) is None  # the default max_weight is [learning]'s
+    assert check_update(_w(1, 2, 3, 2000), 5, SIZE, max_weight=float("inf")) is None
+    assert check_update(_w(1, 2, 3, 4), 0, SIZE, abstention=True) is None  # a stigmergy entry may abstain
+    assert check_update(_w(1, 2, 3, 4), 9, SIZE, max_samples=9) is None
+    assert check_update(_w(1, 2, 3, 4), 10, SIZE, max_samples=9) == SAMPLE_RANGE
+    assert check_update(_w(1, 2, 3, 4), -1, SIZE, abstention=True) == SAMPLE_RANGE
 
 
 def test_aggregate_averages_valid_and_counts_rejects() -> None:

@@ -103,10 +103,10 @@ def test_bad_and_late_updates_are_rejected_and_counted(caplog):
     assert rej["update from a robot that is not a learner of the round"] == 1
     assert rej["update for a round that is not open"] == 1
     assert rej["update whose robot id does not match its sender"] == 1
-    assert rej["invalid update: weights have 7 values, expected 6"] == 1
+    assert rej["invalid update: wrong weight shape"] == 1
     assert rej["second update from a learner"] == 2
-    assert rej["invalid update: weights hold NaN or infinite values"] == 1
-    assert rej["invalid update: sample count -3 is not positive"] == 1
+    assert rej["invalid update: non-finite weights"] == 1
+    assert rej["invalid update: sample count out of range"] == 1
     assert rej["malformed payload"] == 1 and rej["a server message sent to the server"] == 1
     assert s.rejected_total() == 10
     # All three learners answered (with nothing valid): round 1 closed at step 1, global unchanged.

@@ -20,6 +20,7 @@ from flowfl.learning.stigmergy import Put, Query
 from flowfl.wire import codec
 from flowfl.wire.messages import (
     Addressed,
+    Bundle,
     Command,
     FlDone,
     FlReady,
@@ -27,12 +28,14 @@ from flowfl.wire.messages import (
     FlUpdate,
     Frame,
     Neighbour,
+    NeighbourList,
     Packet,
     RoundRecord,
     Sample,
     Sensors,
     ServerCommand,
     ServerView,
+    SyncRequest,
     View,
 )
 
@@ -63,7 +66,7 @@ def _reencodes_beacon(b):
 
 
 def _reencodes_vs(m):
-    assert isinstance(m, (Put, Query))
+    assert isinstance(m, (Put, Query, Bundle, SyncRequest, NeighbourList))
     assert codec.decode_vs(codec.encode_vs(m)) == m
 
 
@@ -130,7 +133,9 @@ VALID = {
                                              (b"up",)))],
     "status": [codec.encode_status({"step": 3, "live": 2, "rounds": 1})],
     "beacon": [codec.encode_beacon(3, 9)],
-    "vs": [codec.encode_vs(Put("weights/1/2", b"v", 3, 2)), codec.encode_vs(Query("barrier/1/", None, 0, 4))],
+    "vs": [codec.encode_vs(Put("weights/1/2", b"v", 3, 2)), codec.encode_vs(Query("barrier/1/", None, 0, 4)),
+           codec.encode_bundle([Put("barrier/1/2", b"1", 1, 2), Put("drop/1/2", b"3", 1, 2, b"s")]),
+           codec.encode_vs(SyncRequest()), codec.encode_vs(NeighbourList((0, 3, 9)))],
     "update": [codec.encode_update(40, 0.5, np.linspace(-1, 1, 12, dtype=np.float32))],
     "frame": [codec.encode_frame(Frame(4, np.zeros((3, 3)), np.array([[0, 1], [1, 0]], np.int32), (0, 1, 2),
                                        ("IDLE", "", "BARRIER"), (_rr(),), {"lights": [[1.0, 2.0]]}))],
@@ -158,7 +163,7 @@ def check(name: str, data: bytes) -> None:
 LEAVES = (st.none() | st.booleans() | st.integers(-(2**63), 2**64 - 1) | st.integers(-3, 100)
           | st.floats(allow_nan=True, allow_infinity=True) | st.text(max_size=12) | st.binary(max_size=24)
           | st.sampled_from(["<f4", "<f8", "<i4", "|u1", "|b1", "<c8", "O", "V8", "S3", "<M8", "learner",
-                             "observer", "p", "q", "r", "u", "s", "d"]))
+                             "observer", "p", "q", "r", "u", "s", "d", "b", "n"]))
 TREES = st.recursive(LEAVES, lambda ch: st.lists(ch, max_size=6) | st.dictionaries(st.text(max_size=4), ch,
                                                                                     max_size=3), max_leaves=30)
 

@@ -4,13 +4,14 @@ Rounds complete and replicas agree as with the flood, with fewer weight broadcas
 
 from __future__ import annotations
 
+import msgpack
 import numpy as np
 
-from flowfl.learning.barrier import READY, barrier_key, encode_drop, weights_key
+from flowfl.learning.barrier import READY, barrier_key, weights_key
 from flowfl.learning.scheduling import Update
-from flowfl.learning.stigmergy_board import NEIGHBOURS_KEY, StigmergyBoard
+from flowfl.learning.stigmergy_board import StigmergyBoard
 from flowfl.wire import codec
-from flowfl.wire.messages import Heard, Neighbour, Put, Query, View
+from flowfl.wire.messages import Heard, Neighbour, NeighbourList, Put, Query, View
 from tests.unit.test_learning import Swarm, codec_digest, full
 
 SIZE = 6
@@ -27,8 +28,8 @@ def _weights_put(writer: int = 0) -> bytes:
     return codec.encode_vs(Put(weights_key(1, writer), e.value, e.timestamp, e.writer, e.sig))
 
 
-def _list(robot: int, nbrs) -> bytes:
-    return codec.encode_vs(Query(NEIGHBOURS_KEY, encode_drop(frozenset(nbrs)), 1, robot))
+def _list(nbrs) -> bytes:
+    return codec.encode_vs(NeighbourList(tuple(sorted(nbrs))))
 
 
 def _relayed(board: StigmergyBoard) -> bool:
@@ -38,14 +39,14 @@ def _relayed(board: StigmergyBoard) -> bool:
 
 def test_weights_all_my_neighbours_heard_from_the_sender_are_not_relayed():
     b = StigmergyBoard(1, 5, 0.4, SIZE, relay="pruned")
-    b.receive(1, _view(1, 1, (0, 2)), [Heard(_weights_put(), (0,)), Heard(_list(0, (1, 2, 3)), (0,))], 0)
+    b.receive(1, _view(1, 1, (0, 2)), [Heard(_weights_put(), (0,)), Heard(_list((1, 2, 3)), (0,))], 0)
     assert b.vs.peek(weights_key(1, 0)) is not None  # taken in all the same
     assert not _relayed(b) and b.relays_skipped == 1
 
 
 def test_a_neighbour_the_sender_does_not_reach_gets_the_relay():
     b = StigmergyBoard(1, 5, 0.4, SIZE, relay="pruned")
-    b.receive(1, _view(1, 1, (0, 2, 4)), [Heard(_weights_put(), (0,)), Heard(_list(0, (1, 2)), (0,))], 0)
+    b.receive(1, _view(1, 1, (0, 2, 4)), [Heard(_weights_put(), (0,)), Heard(_list((1, 2)), (0,))], 0)
     assert _relayed(b) and b.relays_skipped == 0
 
 
@@ -54,16 +55,27 @@ def test_without_the_senders_list_or_with_the_flood_it_relays():
     b.receive(1, _view(1, 1, (0,)), [Heard(_weights_put(), (0,))], 0)
     assert _relayed(b)
     f = StigmergyBoard(1, 5, 0.4, SIZE)
-    f.receive(1, _view(1, 1, (0,)), [Heard(_weights_put(), (0,)), Heard(_list(0, (1,)), (0,))], 0)
+    f.receive(1, _view(1, 1, (0,)), [Heard(_weights_put(), (0,)), Heard(_list((1,)), (0,))], 0)
     assert _relayed(f)
 
 
 def test_two_senders_cover_together_and_a_claimed_writer_is_not_trusted():
     b = StigmergyBoard(1, 5, 0.4, SIZE, relay="pruned")
-    # Robot 3's list claims to be robot 0's: it counts as robot 3's (the radio's sender).
-    b.receive(1, _view(1, 1, (0, 2, 3, 4)), [Heard(_weights_put(), (0, 3)), Heard(_list(0, (1, 2)), (0,)),
-                                            Heard(codec.encode_vs(Query(NEIGHBOURS_KEY, b"1,4", 1, 0)), (3,))], 0)
+    # A list names no sender: robot 3's counts as robot 3's (the radio's sender).
+    b.receive(1, _view(1, 1, (0, 2, 3, 4)), [Heard(_weights_put(), (0, 3)), Heard(_list((1, 2)), (0,)),
+                                            Heard(_list((1, 4)), (3,))], 0)
     assert not _relayed(b)
+
+
+def test_a_garbled_neighbour_list_is_malformed_and_covers_nothing():
+    b = StigmergyBoard(1, 5, 0.4, SIZE, relay="pruned")
+    garbled = msgpack.packb([codec.TAG_VS, "n", [2, 1]], use_bin_type=True)  # not ascending
+    b.receive(1, _view(1, 1, (0, 2)), [Heard(_weights_put(), (0,)), Heard(garbled, (0,))], 0)
+    assert b.malformed == 1 and _relayed(b) and b.relays_skipped == 0
+    # The old form, a query of key "nbrs", is an entry of no key of the run: refused as such.
+    old = codec.encode_vs(Query("nbrs", b"1,2", 1, 0))
+    b.receive(2, _view(2, 1, (0, 2)), [Heard(old, (0,))], 0)
+    assert b.refused() == {"unknown key": 1}
 
 
 def test_a_broadcast_carries_the_neighbour_list_of_its_view():
@@ -71,10 +83,10 @@ def test_a_broadcast_carries_the_neighbour_list_of_its_view():
     b.receive(4, _view(4, 2, (1, 3)), [], 0)
     b.put_update(1, Update(np.ones(SIZE, np.float32), 4, 0.1))
     msgs = [codec.decode_vs(p) for p in b.outgoing(4, 0).radio]
-    lists = [m for m in msgs if isinstance(m, Query) and m.key == NEIGHBOURS_KEY]
-    assert len(lists) == 1 and lists[0].value == b"1,3"
+    lists = [m for m in msgs if isinstance(m, NeighbourList)]
+    assert lists == [NeighbourList((1, 3))] and isinstance(msgs[-1], NeighbourList)
     b.vs.put(barrier_key(2, 2), READY)  # a step without weights: no list
-    assert not [m for m in map(codec.decode_vs, b.outgoing(5, 0).radio) if isinstance(m, Query)]
+    assert not [m for m in map(codec.decode_vs, b.outgoing(5, 0).radio) if isinstance(m, NeighbourList)]
 
 
 class _Pruned(Swarm):
