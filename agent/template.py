@@ -26,9 +26,25 @@ from pathlib import Path
 from flowfl.errors import ExitCode
 
 #: Imported before any fork so that every robot shares them.
-PRELOAD = ("numpy", "msgpack", "zenoh", "pymunk", "torch", "torch.nn", "torch.optim", "torch._dynamo",
-           "rerun", "rerun.blueprint", "flowfl.viewer.viz", "flowfl.viewer.serve", "flowfl.learning.model", "agent.tiers", "flowfl.learning.scheduling", "flowfl.learning.stigmergy_board",
+PRELOAD = ("numpy", "msgpack", "zenoh", "pymunk",
+           "rerun", "rerun.blueprint", "flowfl.viewer.viz", "flowfl.viewer.serve", "agent.tiers", "flowfl.learning.scheduling", "flowfl.learning.stigmergy_board",
            "agent.main", "agent.robot", "agent.controllers", "flowfl.viewer.robot", "agent.recorder")
+
+
+#: Imported before any fork too when the run learns (torch, and torch._dynamo, which torch's first
+#: optimiser step imports: seconds, and hundreds of MB a robot); a robot that does not learn never
+#: imports torch, so a run without learning starts without it.
+LEARNING_PRELOAD = ("torch", "torch.nn", "torch.optim", "torch._dynamo", "flowfl.learning.model")
+
+
+def learns(run_toml: Path) -> bool:
+    """Whether the run at `run_toml` learns (True if it cannot be read: the children say why)."""
+    from flowfl import config
+
+    try:
+        return config.load(run_toml).learning.mode != "none"
+    except Exception:
+        return True
 
 
 def preload(modules=PRELOAD) -> None:
@@ -106,7 +122,7 @@ def _child(rid: int, connect: str, run_toml: Path, out: Path, log_dir: Path, cre
 
 def serve(connect: str, run_toml: Path, out: Path, log_dir: Path, creds_dir: Path | None = None) -> int:
     """Read spawn requests on stdin until it closes; report pids and exits on stdout."""
-    preload()
+    preload(PRELOAD + (LEARNING_PRELOAD if learns(run_toml) else ()))
     warm_up(run_toml)
     freeze_heap()
     children: dict[int, int] = {}  # pid -> robot id
