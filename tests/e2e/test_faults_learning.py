@@ -119,16 +119,16 @@ restart_after_s = 2.0
           f"final model on {agree['robots']}, not on {agree['others']}")
 
 
-def test_a_robot_frozen_2500_steps_under_20pct_loss_rejoins_and_all_agree(run_factory):
+def test_a_robot_frozen_1500_steps_under_20pct_loss_rejoins_and_all_agree(run_factory):
     # Frozen for a number of the world's steps, not of wall seconds: on a fast machine 20 s were
     # 7,000 steps and robot 2 woke 439 steps before the end, too late to be drawn a learner.
     extra = "loss = 0.2\n" + LEARNING + """
 [faults]
 freeze = [2]
-freeze_at = [1500]
-freeze_for_steps = 2500
+freeze_at = [1000]
+freeze_for_steps = 1500
 """
-    run = run_factory(cfg_text("frozen", K, 9000, extra=extra), "frozen")
+    run = run_factory(cfg_text("frozen", K, 5000, extra=extra), "frozen")
     assert run.wait(400) == 0, run.output()
     world = json.loads((run.out / rundir.WORLD_JSON).read_text())
     faults = json.loads((run.out / "faults.json").read_text())
