@@ -13,6 +13,7 @@ jobs run `flowfl.cli replay/sweep/up` too) carry neither and are never touched.
 
 from __future__ import annotations
 
+import logging
 import os
 import signal
 import sys
@@ -78,6 +79,17 @@ def pytest_sessionfinish(session, exitstatus):
         sys.stderr.write(text + "\n")
     if session.exitstatus == pytest.ExitCode.OK:
         session.exitstatus = pytest.ExitCode.TESTS_FAILED
+
+
+@pytest.fixture(autouse=True)
+def flowfl_logger_restored():
+    """Give the `flowfl` logger back as it was: a test that calls `cli.main` in this process sets
+    it up on the stderr pytest captured for that test, which is closed once the test ends (later
+    records would each print a logging error)."""
+    logger = logging.getLogger("flowfl")
+    saved = (logger.handlers[:], logger.level, logger.propagate)
+    yield
+    logger.handlers[:], logger.level, logger.propagate = saved[0], saved[1], saved[2]
 
 
 @pytest.fixture

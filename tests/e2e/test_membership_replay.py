@@ -99,8 +99,9 @@ def test_loss_deaths_and_a_restart_together(recording, clean, capsys):
     faults = replay.ReplayFaults(loss=0.2, seed=4, kill={learner: t1, ready: t2}, restart={ready: t2 + 400})
     res = replay.run(rec, cfg, faults=faults)
     agree = final_agreement(res.summaries, res.alive)
-    # The dead learner is dropped from its round everywhere; the restarted robot syncs and learns again.
-    assert all(any(learner in v["dropped"] for v in res.summaries[i]["rounds"].values()) for i in res.alive)
+    # The restarted robot syncs and learns again (under loss the rounds differ from the clean run's,
+    # so whether the killed robot was a learner then is not known here: dropping a dead learner is
+    # tests/unit/test_membership.py's).
     s = res.summaries[ready]
     assert s["rejoins"] == 1 and s["caught_up"], s
     step, adopted = s["caught_up"][0]
