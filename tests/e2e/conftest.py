@@ -153,3 +153,42 @@ def tiny_sweep(plain_run, tmp_path_factory) -> Sweep:
     p = subprocess.run(args, capture_output=True, text=True, timeout=600)
     assert p.returncode == 0, p.stderr[-3000:]
     return Sweep(datasets, base / "cells", base / "reports", args, p.stderr)
+
+
+#: Eight robots that learn with Flow-FL, epochs of 40 steps, 4,000 steps (test_faults_learning's
+#: fault-free run: [radio] beacon_period 1, seed 3, no line of sight).
+K8_ROBOTS, K8_STEPS = 8, 4000
+K8_LEARNING = """
+[clock]
+suspend_after_s = 2.0
+
+[learning]
+mode = "flowfl"
+quota = 8
+q_f = 0.5
+epoch_steps = 40
+"""
+
+
+def k8_config(name: str, steps: int = K8_STEPS, extra: str = "") -> str:
+    """The eight-robot learning config, named `name`, with `extra` appended (e.g. a [faults] section)."""
+    return f"""
+[run]
+name = "{name}"
+behavior = "avoidance"
+robots = {K8_ROBOTS}
+steps = {steps}
+seed = 3
+
+[radio]
+beacon_period = 1
+{K8_LEARNING}{extra}"""
+
+
+@pytest.fixture(scope="session")
+def k8_run(tmp_path_factory) -> Path:
+    """The eight-robot learning run without faults. Read by test_faults_learning (which robot is a
+    learner or ready when, for the faulty run of the same seed to kill; the fault-free rate of
+    rounds) and test_membership_replay (the recording its replays inject faults into)."""
+    base = tmp_path_factory.mktemp("k8-run")
+    return finished_run(write_config(base / "clean.toml", k8_config("clean")), base / "run", timeout=400).out

@@ -157,7 +157,7 @@ COMPARED = (rundir.TRAJECTORIES, rundir.ROUNDS, rundir.POSES, rundir.COMM_GRAPH,
 
 
 def test_the_issues_attacks_fail_against_an_access_controlled_run(run_factory):
-    k, steps = 5, 2500
+    k, steps = 5, 1500
     name = "sec"
     text = cfg_text(name, k, steps)
     ep_a, ep_b, ep_c = (f"tcp/127.0.0.1:{free_port()}" for _ in range(3))

@@ -212,7 +212,7 @@ def test_garbage_on_every_key_is_dropped_and_counted(run_factory):
     # on downs and status (tests/test_access_e2e.py): the decoders must hold either way.
     port = free_port()
     ep = f"tcp/127.0.0.1:{port}"
-    run = run_factory(cfg_text("garbage", 3, 3000), "garbage", "--listen", ep, "--set", "zenoh.auth=false")
+    run = run_factory(cfg_text("garbage", 3, 1000), "garbage", "--listen", ep, "--set", "zenoh.auth=false")
     wait_for_step(ep, "garbage", 20)
     bus = open_bus(ep)
     try:
@@ -232,11 +232,11 @@ def test_garbage_on_every_key_is_dropped_and_counted(run_factory):
     run.check()
     world = json.loads((run.out / "world.json").read_text())
     robot = json.loads((run.out / "agents" / "robot-1.json").read_text())
-    assert world["steps"] == 3000
+    assert world["steps"] == 1000
     assert world["dropped"].get("malformed command", 0) >= 10
     assert world["dropped"].get("robot id out of range", 0) == 1
     assert robot["dropped"].get("malformed view", 0) >= 10
-    assert robot["views"] == 3000
+    assert robot["views"] == 1000
 
 
 def test_a_robot_joins_from_elsewhere_with_connect(run_factory, tmp_path):

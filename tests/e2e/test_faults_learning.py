@@ -11,19 +11,8 @@ import json
 
 from flowfl import rundir
 from flowfl.analysis.vote import final_agreement
-from tests.e2e.test_backbone import cfg_text
-
-K = 8
-LEARNING = """
-[clock]
-suspend_after_s = 2.0
-
-[learning]
-mode = "flowfl"
-quota = 8
-q_f = 0.5
-epoch_steps = 40
-"""
+from tests.e2e.conftest import K8_ROBOTS as K
+from tests.e2e.conftest import K8_STEPS, k8_config
 
 
 def rounds_of(out) -> list:
@@ -61,11 +50,10 @@ def assert_one_model_or_explained(agree: dict) -> None:
     assert len(agree["robots"]) >= len(agree["others"]), agree
 
 
-def test_two_deaths_one_a_learner_and_a_restart(run_factory):
-    steps = 4000
-    clean = run_factory(cfg_text("clean", K, steps, extra=LEARNING), "clean")
-    assert clean.wait(300) == 0, clean.output()
-    rows = rounds_of(clean.out)
+def test_two_deaths_one_a_learner_and_a_restart(run_factory, k8_run):
+    """The fault-free run is the shared eight-robot recording (tests/e2e/conftest.py)."""
+    steps = K8_STEPS
+    rows = rounds_of(k8_run)
     # A learner in mid-epoch between steps 1000 and 1800, and another robot waiting at the
     # barrier (ready, round not started) somewhere after that, as the fault-free run says.
     learner = next((r.robot, (r.step_quorum_seen + r.step_shared) // 2) for r in sorted(rows, key=lambda r: r.step_quorum_seen)
@@ -81,7 +69,7 @@ kill_at = [{s_a}, {s_b}]
 restart = [{b}]
 restart_after_s = 2.0
 """
-    run = run_factory(cfg_text("kills", K, steps, extra=LEARNING + faults), "kills")
+    run = run_factory(k8_config("kills", extra=faults), "kills")
     assert run.wait(300) == 0, run.output()
     frows = rounds_of(run.out)
     world = json.loads((run.out / rundir.WORLD_JSON).read_text())
@@ -122,13 +110,14 @@ restart_after_s = 2.0
 def test_a_robot_frozen_1500_steps_under_20pct_loss_rejoins_and_all_agree(run_factory):
     # Frozen for a number of the world's steps, not of wall seconds: on a fast machine 20 s were
     # 7,000 steps and robot 2 woke 439 steps before the end, too late to be drawn a learner.
-    extra = "loss = 0.2\n" + LEARNING + """
+    extra = """
 [faults]
 freeze = [2]
 freeze_at = [1000]
 freeze_for_steps = 1500
 """
-    run = run_factory(cfg_text("frozen", K, 5000, extra=extra), "frozen")
+    run = run_factory(k8_config("frozen", 5000, extra).replace("beacon_period = 1\n", "beacon_period = 1\nloss = 0.2\n"),
+                      "frozen")
     assert run.wait(400) == 0, run.output()
     world = json.loads((run.out / rundir.WORLD_JSON).read_text())
     faults = json.loads((run.out / "faults.json").read_text())

@@ -15,7 +15,8 @@ from tests.helpers import dump_logs, small_learning_config, start_run, write_con
 
 
 def test_a_full_disk_stops_the_run_naming_the_file_and_the_robots_exit_cleanly(tmp_path):
-    cfg = write_config(tmp_path / "run.toml", small_learning_config("full-disk"))
+    # Nothing learns: the world's writer is what fails (a learning run's end is the tests below).
+    cfg = write_config(tmp_path / "run.toml", small_learning_config("full-disk").replace('mode = "flowfl"', 'mode = "none"'))
     out = tmp_path / "out"
     out.mkdir()
     os.symlink("/dev/full", out / rundir.TRAJECTORIES)

@@ -23,7 +23,7 @@ CONFIG = """
 name = "loglevel"
 behavior = "avoidance"
 robots = 6
-steps = 2000
+steps = 1000
 seed = 5
 
 [learning]

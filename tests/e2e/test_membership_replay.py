@@ -1,4 +1,4 @@
-"""Replays of a recorded 8-robot run with faults injected (`flowfl.experiments.replay.ReplayFaults`):
+"""Replays of a recorded 8-robot learning run with faults injected (`flowfl.experiments.replay.ReplayFaults`):
 deaths, radio loss, restarts, freezes and forged updates, each against the same run without them.
 
 The pure tests of the same rules, on K tiers over a simulated radio, are in
@@ -13,6 +13,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from flowfl import rundir
 from flowfl.analysis.vote import final_agreement
 from flowfl.experiments import replay
 from flowfl.learning.barrier import READY, barrier_key, weights_key
@@ -20,42 +21,23 @@ from flowfl.learning.fedavg import fedavg
 from flowfl.learning.stigmergy import Put
 from flowfl.wire import codec
 from flowfl.wire.messages import LEARNER
-from tests.helpers import start_run, write_config
-
-RECORDING = """
-[run]
-name = "faults"
-behavior = "avoidance"
-robots = 8
-steps = 4000
-seed = 3
-
-[clock]
-mode = "lockstep"
-
-[learning]
-mode = "none"
-
-[sensing]
-line_of_sight = true
-robots_block = true
-"""
 
 
 @pytest.fixture(scope="module")
-def recording(tmp_path_factory):
-    """An 8-robot, 4,000-step run recorded once (robots move and record; nothing learns)."""
-    tmp = tmp_path_factory.mktemp("membership")
-    run = start_run(write_config(tmp / "rec.toml", RECORDING), tmp / "rec")
-    run.check(300)
-    rec = replay.load_recording(run.out)
-    return rec, replay.replay_config(rec.cfg, mode="flowfl", quota=8, q_f=0.5)
+def recording(k8_run):
+    """The shared 8-robot, 4,000-step learning run (tests/e2e/conftest.py) and its replay config."""
+    rec = replay.load_recording(k8_run)
+    return rec, replay.replay_config(rec.cfg)
 
 
 @pytest.fixture(scope="module")
-def clean(recording):
+def clean(recording, k8_run):
+    """Its replay without faults, which is the live run, round for round."""
     rec, cfg = recording
-    return replay.run(rec, cfg)
+    res = replay.run(rec, cfg)
+    assert [(r.round, r.robot, r.role, r.step_ready, r.step_done) for r in res.records] == [
+        (r.round, r.robot, r.role, r.step_ready, r.step_done) for r in rundir.read_rounds(k8_run / rundir.ROUNDS)]
+    return res
 
 
 def victims(clean: replay.ReplayResult) -> tuple[int, int, int, int]:
@@ -88,9 +70,11 @@ def _board(res, i):
 def test_a_frozen_robot_rejoins_after_it_wakes(recording, clean):
     rec, cfg = recording
     learner, t1, _, _ = victims(clean)
-    res = replay.run(rec, cfg, faults=replay.ReplayFaults(freeze={learner: (t1, t1 + 200)}))
+    # Frozen for 1,000 steps: the others complete several rounds meanwhile (epochs of 40 steps),
+    # so it wakes far behind and must catch up.
+    res = replay.run(rec, cfg, faults=replay.ReplayFaults(freeze={learner: (t1, t1 + 1000)}))
     s = res.summaries[learner]
-    assert s["rejoins"] == 1 and s["caught_up"] and s["caught_up"][0][0] - (t1 + 200) <= 100
+    assert s["rejoins"] == 1 and s["caught_up"] and s["caught_up"][0][0] - (t1 + 1000) <= 100
     assert final_agreement(res.summaries, res.alive)["agreed"]
 def test_loss_deaths_and_a_restart_together(recording, clean, capsys):
     """Robot deaths (one a learner mid-epoch, one ready), a restart and 20% loss, at once."""
