@@ -150,12 +150,20 @@ def finished_run(config: Path, out: Path, *args: str, timeout: float = 300) -> R
 
 
 
-def replay_into(run_dir: Path, out: Path, *sets: str) -> Path:
-    """`flowfl replay RUN_DIR --out OUT [--set SECTION.FIELD=VALUE ...]` as a user runs it; OUT."""
-    args = [a for s in sets for a in ("--set", s)]
-    p = subprocess.run(flowfl("replay", str(run_dir), "--out", str(out), "--no-progress", *args),
-                       capture_output=True, text=True, timeout=300, cwd=ROOT)
-    assert p.returncode == 0, p.stderr
+def replay_into(run_dir: Path, out: Path, *sets: str, real: bool = False) -> Path:
+    """`flowfl replay RUN_DIR --out OUT [--set SECTION.FIELD=VALUE ...]`; OUT.
+
+    In this process through `flowfl.cli.main` (what the console script calls: the same parsing and
+    handler, without a new interpreter importing torch again), or with `real` as a command of its own.
+    """
+    args = ["replay", str(run_dir), "--out", str(out), "--no-progress", *[a for s in sets for a in ("--set", s)]]
+    if real:
+        p = subprocess.run(flowfl(*args), capture_output=True, text=True, timeout=300, cwd=ROOT)
+        assert p.returncode == 0, p.stderr
+    else:
+        from flowfl import cli
+
+        assert cli.main(args) == 0, f"flowfl {' '.join(args)} failed"
     return out
 
 

@@ -112,13 +112,13 @@ def plain_run(tmp_path_factory) -> Path:
 @pytest.fixture(scope="session")
 def flowfl_features_replay(flowfl_features_run, tmp_path_factory) -> Path:
     """`flowfl replay` of the Flow-FL feature recording, nothing changed: it must equal the live run."""
-    return replay_into(flowfl_features_run, tmp_path_factory.mktemp("flowfl-features-replay") / "same")
+    return replay_into(flowfl_features_run, tmp_path_factory.mktemp("flowfl-features-replay") / "same", real=True)
 
 
 @pytest.fixture(scope="session")
 def fl_features_replay(fl_features_run, tmp_path_factory) -> Path:
     """`flowfl replay` of the FL feature recording, nothing changed: it must equal the live run."""
-    return replay_into(fl_features_run, tmp_path_factory.mktemp("fl-features-replay") / "same")
+    return replay_into(fl_features_run, tmp_path_factory.mktemp("fl-features-replay") / "same", real=True)
 
 
 def tiny_sweep_args(datasets: Path, cells: Path, reports: Path, *extra: str) -> list[str]:

@@ -10,9 +10,14 @@ from __future__ import annotations
 
 import csv
 
+import pytest
+
 from flowfl import rundir
 from tests.helpers import model_of as _model
 from tests.helpers import replay_into as _replay
+
+#: It reads shared recordings (tests/e2e/conftest.py): one xdist worker runs all their readers.
+pytestmark = pytest.mark.xdist_group("feature-recordings")
 
 
 def _sent(run_dir) -> int:

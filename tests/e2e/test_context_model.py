@@ -10,10 +10,14 @@ import shutil
 import subprocess
 
 import numpy as np
+import pytest
 
 from flowfl import rundir
 from flowfl.experiments import replay
 from tests.helpers import flowfl
+
+#: It reads shared recordings (tests/e2e/conftest.py): one xdist worker runs all their readers.
+pytestmark = pytest.mark.xdist_group("feature-recordings")
 
 
 def _replay_equals_live(live_out, replayed):

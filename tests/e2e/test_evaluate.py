@@ -18,6 +18,9 @@ from flowfl.learning.model import OBSERVED, PREDICTED, initial_weights
 from tests.e2e.conftest import FLOWFL_STEPS as STEPS
 from tests.helpers import ROOT, dump_logs, flowfl
 
+#: It reads shared recordings (tests/e2e/conftest.py): one xdist worker runs all their readers.
+pytestmark = pytest.mark.xdist_group("recordings")
+
 PNGS = ("loss.png", "round_timing.png", "barrier.png", "trajectories.png")
 
 
@@ -167,7 +170,7 @@ def _cli(*args: str) -> subprocess.CompletedProcess:
     return subprocess.run(flowfl(*args), capture_output=True, text=True, cwd=ROOT, timeout=120)
 
 
-def test_json_outputs_of_rounds_dataset_stats_and_evaluate(runs, tmp_path) -> None:
+def test_json_outputs_of_rounds_dataset_stats_and_evaluate(runs, tmp_path, capsys) -> None:
     """`--json` on `flowfl rounds`, `dataset stats` and `evaluate`: strict JSON alone on stdout, the
     same figures as the tables and the files."""
     learn, plain = runs
@@ -200,9 +203,9 @@ def test_json_outputs_of_rounds_dataset_stats_and_evaluate(runs, tmp_path) -> No
     assert doc["windows"] == 0 and doc["per_window_mean"] is None and doc["per_window_stdev"] is None
 
     out = tmp_path / "eval"
-    done = _evaluate(str(learn), "--out", str(out), "--json")
-    assert done.returncode == 0, done.stderr
-    doc = _strict(done.stdout)
+    capsys.readouterr()
+    assert cli.main(["evaluate", str(learn), "--out", str(out), "--json"]) == 0  # as the console script
+    doc = _strict(capsys.readouterr().out)
     assert doc["out"] == str(out)
     assert {k: v for k, v in doc.items() if k != "out"} == _strict((out / rundir.EVAL_JSON).read_text())
     assert doc["predictors"]["final_model"]["n"] == doc["n_test"] > 0 and doc["rounds"]

@@ -19,6 +19,9 @@ from flowfl.learning import timesplit
 from flowfl.learning.model import OBSERVED, PREDICTED, Predictor, windows
 from tests.helpers import ROOT, dump_logs, flowfl
 
+#: It reads shared recordings (tests/e2e/conftest.py): one xdist worker runs all their readers.
+pytestmark = pytest.mark.xdist_group("recordings")
+
 #: Run by a fresh interpreter: flowfl (and the repository's other packages) cannot be imported,
 #: so the model file alone, with torch, must give the forecast.
 CHILD = r"""

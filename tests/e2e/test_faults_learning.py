@@ -9,10 +9,15 @@ from __future__ import annotations
 
 import json
 
+import pytest
+
 from flowfl import rundir
 from flowfl.analysis.vote import final_agreement
 from tests.e2e.conftest import K8_ROBOTS as K
 from tests.e2e.conftest import K8_STEPS, k8_config
+
+#: It reads shared recordings (tests/e2e/conftest.py): one xdist worker runs all their readers.
+pytestmark = pytest.mark.xdist_group("k8-recording")
 
 
 def rounds_of(out) -> list:

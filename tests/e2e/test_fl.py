@@ -3,10 +3,14 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from flowfl import rundir
 from flowfl.wire.messages import LEARNER
 from tests.e2e.conftest import FL_LATENCY as LATENCY
+
+#: It reads shared recordings (tests/e2e/conftest.py): one xdist worker runs all their readers.
+pytestmark = pytest.mark.xdist_group("recordings")
 
 K = 6
 

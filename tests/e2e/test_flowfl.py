@@ -5,12 +5,16 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pytest
 
 from flowfl import rundir
 from flowfl.analysis import rounds
 from flowfl.learning.barrier import quorum_for
 from flowfl.learning.scheduling import digest
 from flowfl.wire.messages import LEARNER
+
+#: It reads shared recordings (tests/e2e/conftest.py): one xdist worker runs all their readers.
+pytestmark = pytest.mark.xdist_group("recordings")
 
 
 def test_flowfl_learns_and_every_replica_agrees(flowfl_run):

@@ -22,6 +22,9 @@ from flowfl.learning.stigmergy import Put
 from flowfl.wire import codec
 from flowfl.wire.messages import LEARNER
 
+#: It reads shared recordings (tests/e2e/conftest.py): one xdist worker runs all their readers.
+pytestmark = pytest.mark.xdist_group("k8-recording")
+
 
 @pytest.fixture(scope="module")
 def recording(k8_run):

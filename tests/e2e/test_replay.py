@@ -5,11 +5,15 @@ from __future__ import annotations
 import subprocess
 
 import numpy as np
+import pytest
 
 from flowfl import rundir
 from flowfl.experiments import replay
 from tests.e2e.conftest import FLOWFL_STEPS
 from tests.helpers import flowfl
+
+#: It reads shared recordings (tests/e2e/conftest.py): one xdist worker runs all their readers.
+pytestmark = pytest.mark.xdist_group("recordings")
 
 
 def test_replay_of_a_lossless_live_run_gives_the_same_rounds_and_final_weights(flowfl_run, tmp_path):

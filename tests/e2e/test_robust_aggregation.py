@@ -8,9 +8,14 @@ trim.
 
 from __future__ import annotations
 
+import pytest
+
 from flowfl import rundir
 from tests.helpers import model_of as _model
 from tests.helpers import replay_into as _replay
+
+#: It reads shared recordings (tests/e2e/conftest.py): one xdist worker runs all their readers.
+pytestmark = pytest.mark.xdist_group("feature-recordings")
 
 
 def _live_equals_replay_and_differs_from_fedavg(live, same, tmp_path, rule: str, rounds: int):

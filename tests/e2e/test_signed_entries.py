@@ -30,6 +30,9 @@ from flowfl.wire import codec, signing
 from flowfl.wire.access import load_credentials
 from tests.helpers import ROOT, flowfl, small_learning_config
 
+#: It reads shared recordings (tests/e2e/conftest.py): one xdist worker runs all their readers.
+pytestmark = pytest.mark.xdist_group("feature-recordings")
+
 CONFIG = small_learning_config("signed", "sign_entries = true")
 
 

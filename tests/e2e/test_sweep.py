@@ -6,9 +6,14 @@ from __future__ import annotations
 import json
 import subprocess
 
+import pytest
+
 from flowfl.experiments import results
 from tests.e2e.conftest import PLAIN_STEPS
 from tests.helpers import flowfl
+
+#: It reads shared recordings (tests/e2e/conftest.py): one xdist worker runs all their readers.
+pytestmark = pytest.mark.xdist_group("recordings")
 
 
 def strict_json(text: str):

@@ -18,6 +18,9 @@ from tests.e2e.conftest import tiny_sweep_args
 from tests.helpers import flowfl
 from tools.bench_sweep import digests
 
+#: It reads shared recordings (tests/e2e/conftest.py): one xdist worker runs all their readers.
+pytestmark = pytest.mark.xdist_group("recordings")
+
 pytest.importorskip("distributed")
 
 def children(pid: int) -> list[int]:

@@ -32,7 +32,8 @@ q_f = 0.5
 [viewer]
 forecast_every = 1
 """
-SHORT = CONFIG.replace(f"steps = {STEPS}", "steps = 200")
+#: 200 steps, nothing learns: what these runs check is where the recording goes.
+SHORT = CONFIG.replace(f"steps = {STEPS}", "steps = 200").replace('mode = "flowfl"', 'mode = "none"')
 
 
 def _rows(path: Path) -> dict[str, int]:
@@ -75,7 +76,7 @@ def test_connect_to_nothing_warns_once_and_the_run_goes_on(run_factory):
     run.check(300)
     out = run.output()
     assert out.count("no Rerun viewer answers at " + url) == 1, out
-    assert (run.out / "final_model.npz").exists()
+    assert json.loads((run.out / "world.json").read_text())["steps"] == 200
     # No process of the run tried the dead URL (each would have said so in its log).
     logs = {f.name: f.read_text() for f in (run.out / "logs").glob("*.log")}
     assert "world.log" in logs and not [n for n, text in logs.items() if "does not answer" in text]
@@ -97,7 +98,7 @@ def test_web_mode_uses_the_configured_ports(run_factory):
     g, w = free_port(), free_port()
     while w == g:
         w = free_port()
-    run = run_factory(SHORT.replace('mode = "flowfl"', 'mode = "none"'), "webports", "--viewer", "web",
+    run = run_factory(SHORT, "webports", "--viewer", "web",
                       "--set", f"viewer.grpc_port={g}", "--set", f"viewer.web_port={w}")
     run.check(300)
     procs = run.processes()
