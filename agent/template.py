@@ -31,10 +31,11 @@ PRELOAD = ("numpy", "msgpack", "zenoh", "pymunk",
            "agent.main", "agent.robot", "agent.controllers", "flowfl.viewer.robot", "agent.recorder")
 
 
-#: Imported before any fork too when the run learns (torch, and torch._dynamo, which torch's first
-#: optimiser step imports: seconds, and hundreds of MB a robot); a robot that does not learn never
-#: imports torch, so a run without learning starts without it.
-LEARNING_PRELOAD = ("torch", "torch.nn", "torch.optim", "torch._dynamo", "flowfl.learning.model")
+#: Imported before any fork too when the run learns (torch: seconds, and hundreds of MB a robot);
+#: a robot that does not learn never imports torch, so a run without learning starts without it.
+#: (torch.optim, and the torch._dynamo its first step imports, are not needed: the local epoch
+#: makes RMSprop's step itself, `flowfl.learning.model._rmsprop_step`.)
+LEARNING_PRELOAD = ("torch", "torch.nn", "flowfl.learning.model")
 
 
 def learns(run_toml: Path) -> bool:
