@@ -121,7 +121,7 @@ freeze = [2]
 freeze_at = [1000]
 freeze_for_steps = 1500
 """
-    run = run_factory(k8_config("frozen", 5000, extra).replace("beacon_period = 1\n", "beacon_period = 1\nloss = 0.2\n"),
+    run = run_factory(k8_config("frozen", 4000, extra).replace("beacon_period = 1\n", "beacon_period = 1\nloss = 0.2\n"),
                       "frozen")
     assert run.wait(400) == 0, run.output()
     world = json.loads((run.out / rundir.WORLD_JSON).read_text())

@@ -21,6 +21,9 @@ import pytest
 
 from tests.helpers import ROOT, Run, free_port
 
+#: Its tests share a module fixture: one xdist worker runs them all.
+pytestmark = pytest.mark.xdist_group("installed-wheel")
+
 STEPS = 600
 
 

@@ -8,6 +8,9 @@ import pytest
 from flowfl.viewer import serve as viewer
 from flowfl.viewer.viz import ROUND, STEP, entities
 
+#: Its tests share a module fixture: one xdist worker runs them all.
+pytestmark = pytest.mark.xdist_group("viewer-saved")
+
 CONFIG = """
 [run]
 name = "saved"

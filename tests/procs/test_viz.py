@@ -23,6 +23,9 @@ from flowfl.viewer import arena, palette, stream
 from flowfl.viewer import serve as viewer
 from flowfl.viewer.entities import entities
 
+#: Its tests share a module fixture: one xdist worker runs them all.
+pytestmark = pytest.mark.xdist_group("viz-saved")
+
 ROOT = Path(__file__).resolve().parents[2]
 APP = "flowfl_test_viz"
 
