@@ -163,7 +163,8 @@ def test_the_issues_attacks_fail_against_an_access_controlled_run(run_factory):
     ep_a, ep_b, ep_c = (f"tcp/127.0.0.1:{free_port()}" for _ in range(3))
     attacked = run_factory(text, "attacked", "--listen", ep_a)
     clean = run_factory(text, "clean", "--listen", ep_b)
-    open_run = run_factory(text, "open", "--listen", ep_c, "--set", "zenoh.auth=false")
+    # Without learning: what it shows is that forged commands land (their round record included).
+    open_run = run_factory(text, "open", "--listen", ep_c, "--set", "zenoh.auth=false", "--set", 'learning.mode="none"')
     n_params = model.initial_weights(0).size
 
     # Nobody gets in without this run's credentials.
@@ -235,9 +236,9 @@ def test_a_faked_token_of_an_absent_robot_is_denied(run_factory):
     # Robot 2 never starts; robot 0's credentials declare its token as soon as the router is up. Had
     # the token gone through, the world would wait for robot 2's answer every step (missed answers).
     ep = f"tcp/127.0.0.1:{free_port()}"
-    run = run_factory(cfg_text("ghost", 3, 600, "startup_timeout_s = 4.0\n").replace("deadline_s = 5.0",
-                                                                                    "deadline_s = 1.0"),
-                      "ghost", "--listen", ep, "--agents", "0-1")
+    text = cfg_text("ghost", 3, 600, "startup_timeout_s = 4.0\n")
+    text = text.replace('mode = "flowfl"', 'mode = "none"').replace("deadline_s = 5.0", "deadline_s = 1.0")
+    run = run_factory(text, "ghost", "--listen", ep, "--agents", "0-1")
     fake = open_bus(ep, run.out, "robot-0")
     try:
         fake.declare_alive(keys.robot_alive("ghost", 2))
