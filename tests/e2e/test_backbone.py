@@ -13,6 +13,7 @@ import numpy as np
 
 from flowfl import rundir
 from flowfl.errors import MessageError
+from flowfl.procs.pids import pid_alive
 from flowfl.wire import codec, keys
 from tests.helpers import ROOT, flowfl, free_port, open_bus
 
@@ -306,9 +307,9 @@ def test_ctrl_c_stops_every_process_and_keeps_the_files(run_factory):
     assert code == 130, run.output()
     pids = [info["router"], info["world"], info["template"], *info["robots"].values()]
     t_end = time.monotonic() + 10
-    while time.monotonic() < t_end and any(_alive(p) for p in pids):
+    while time.monotonic() < t_end and any(pid_alive(int(p)) for p in pids):
         time.sleep(0.1)
-    assert not [p for p in pids if _alive(p)], "every process of the run has exited"
+    assert not [p for p in pids if pid_alive(int(p))], "every process of the run has exited"
     world = json.loads((run.out / "world.json").read_text())
     assert 100 <= world["steps"] < 20000
     steps, _ = rundir.read_poses(run.out / rundir.POSES)
@@ -316,17 +317,6 @@ def test_ctrl_c_stops_every_process_and_keeps_the_files(run_factory):
     for rid in range(3):
         assert (run.out / "agents" / f"robot-{rid}.json").exists()
 
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(int(pid), 0)
-    except ProcessLookupError:
-        return False
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
-    except OSError:
-        return False
 
 
 class BeaconTap(Tap):
